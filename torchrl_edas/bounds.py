@@ -59,7 +59,9 @@ class TranslationBounds:
     Examples:
         >>> import torch
         >>> from torchrl_edas import TranslationBounds
-        >>> bounds = TranslationBounds({"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])})
+        >>> bounds = TranslationBounds(
+        ...     {"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
+        ... )
         >>> bounds.width["position"]
         tensor([0.6000, 0.6000])
         >>> u = bounds.sample((5,), generator=torch.Generator().manual_seed(0))
@@ -131,9 +133,7 @@ class TranslationBounds:
                     f"shape {tuple(hi.shape)}"
                 )
             if lo.dtype != hi.dtype:
-                raise ValueError(
-                    f"low[{name!r}] is {lo.dtype} but high[{name!r}] is {hi.dtype}"
-                )
+                raise ValueError(f"low[{name!r}] is {lo.dtype} but high[{name!r}] is {hi.dtype}")
             if not lo.is_floating_point():
                 raise TypeError(
                     f"bounds of {name!r} must have a floating dtype, got {lo.dtype} "
@@ -215,7 +215,9 @@ class TranslationBounds:
         return total
 
     def sample(
-        self, batch_shape: Sequence[int] | torch.Size | int, generator: torch.Generator | None = None
+        self,
+        batch_shape: Sequence[int] | torch.Size | int,
+        generator: torch.Generator | None = None,
     ) -> TensorDictBase:
         """Draws offsets ``u ~ U[low, high]``, independently per element and dimension.
 
@@ -287,7 +289,9 @@ class TranslationBounds:
         torch.save(payload, Path(path))
 
     @classmethod
-    def load(cls, path: str | Path, map_location: str | torch.device | None = None) -> TranslationBounds:
+    def load(
+        cls, path: str | Path, map_location: str | torch.device | None = None
+    ) -> TranslationBounds:
         """Loads bounds written by :meth:`save`."""
         payload = torch.load(Path(path), map_location=map_location, weights_only=True)
         version = payload.get("format_version") if isinstance(payload, dict) else None
@@ -330,7 +334,8 @@ class TranslationBounds:
         dim_w = max(len(r[1]) for r in [header, *rows])
         num_w = max(len(c) for r in [header, *rows] for c in r[2:])
         lines = [
-            "  " + "  ".join([r[0].ljust(name_w), r[1].rjust(dim_w), *(c.rjust(num_w) for c in r[2:])])
+            "  "
+            + "  ".join([r[0].ljust(name_w), r[1].rjust(dim_w), *(c.rjust(num_w) for c in r[2:])])
             for r in [header, *rows]
         ]
         return "TranslationBounds(\n" + "\n".join(lines) + "\n)"

@@ -1,0 +1,169 @@
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from tensordict import TensorDict
+
+from torchrl_edas import TranslationBounds
+
+
+def pm_bounds(dtype=torch.float32):
+    return TranslationBounds(
+        {
+            "position": (
+                torch.tensor([-0.3, -0.2], dtype=dtype),
+                torch.tensor([0.3, 0.4], dtype=dtype),
+            ),
+            "velocity": (torch.zeros(2, dtype=dtype), torch.zeros(2, dtype=dtype)),
+        }
+    )
+
+
+def test_from_tensordicts_equals_from_mapping():
+    low = TensorDict({"position": torch.tensor([-0.3, -0.2]), "velocity": torch.zeros(2)}, [])
+    high = TensorDict({"position": torch.tensor([0.3, 0.4]), "velocity": torch.zeros(2)}, [])
+    assert TranslationBounds(low=low, high=high) == pm_bounds()
+
+
+def test_width_keys_and_getitem():
+    b = pm_bounds()
+    assert b.keys == ["position", "velocity"]
+    torch.testing.assert_close(b.width["position"], torch.tensor([0.6, 0.6]))
+    lo, hi = b["velocity"]
+    assert torch.equal(lo, hi)
+    assert b.numel == 4
+    with pytest.raises(KeyError, match="'goal' has no bounds"):
+        b["goal"]
+
+
+def test_nested_keys():
+    b = TranslationBounds({("agent", "pos"): ([-1.0], [1.0])})
+    assert b.keys == [("agent", "pos")]
+    assert b.sample(3)["agent", "pos"].shape == (3, 1)
+    assert "agent.pos" in repr(b)
+
+
+def test_entropy_sums_log_widths_and_floors_zero_widths():
+    b = TranslationBounds({"x": ([0.0, 0.0, 0.0], [2.0, 0.5, 0.0])})
+    expected = math.log(2.0) + math.log(0.5) + math.log(1e-8)
+    assert b.entropy().item() == pytest.approx(expected, rel=1e-6)
+    assert b.entropy(floor=1e-3).item() == pytest.approx(
+        math.log(2.0) + math.log(0.5) + math.log(1e-3), rel=1e-6
+    )
+    with pytest.raises(ValueError, match="floor must be > 0"):
+        b.entropy(floor=0.0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    lows=st.lists(st.floats(-10, 10), min_size=1, max_size=6),
+    widths=st.lists(st.floats(0, 5), min_size=6, max_size=6),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_samples_lie_within_bounds(lows, widths, seed):
+    low = torch.tensor(lows, dtype=torch.float64)
+    high = low + torch.tensor(widths[: len(lows)], dtype=torch.float64)
+    b = TranslationBounds({"s": (low, high)})
+    u = b.sample((64,), generator=torch.Generator().manual_seed(seed))["s"]
+    assert u.shape == (64, len(lows))
+    assert u.dtype == torch.float64
+    assert bool(((u >= low) & (u <= high)).all())
+    zero = high == low
+    assert bool((u[:, zero] == low[zero]).all())
+
+
+def test_sample_is_uniform_and_seeded():
+    b = TranslationBounds({"x": ([-1.0], [3.0])})
+    u1 = b.sample((20000,), generator=torch.Generator().manual_seed(3))["x"]
+    u2 = b.sample((20000,), generator=torch.Generator().manual_seed(3))["x"]
+    assert torch.equal(u1, u2)
+    assert u1.mean().item() == pytest.approx(1.0, abs=0.05)
+    # Var of U[a, b] is (b - a)^2 / 12.
+    assert u1.var().item() == pytest.approx(16 / 12, rel=0.05)
+    hist = torch.histc(u1, bins=4, min=-1, max=3)
+    assert bool((hist > 4500).all() and (hist < 5500).all())
+
+
+def test_save_load_round_trip_is_exact(tmp_path):
+    b = TranslationBounds(
+        {
+            "position": (
+                torch.tensor([-0.123456789], dtype=torch.float64),
+                torch.tensor([0.3], dtype=torch.float64),
+            ),
+            ("n", "v"): (
+                torch.zeros(2, 3),
+                torch.rand(2, 3, generator=torch.Generator().manual_seed(0)),
+            ),
+        }
+    )
+    b.save(tmp_path / "b.pt")
+    loaded = TranslationBounds.load(tmp_path / "b.pt")
+    assert loaded == b
+    assert loaded.low["position"].dtype == torch.float64
+    assert loaded.low["n", "v"].shape == (2, 3)
+
+
+def test_load_rejects_foreign_files(tmp_path):
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a TranslationBounds file"):
+        TranslationBounds.load(tmp_path / "other.pt")
+
+
+def test_to_dtype_and_to_dict():
+    b = pm_bounds().to(torch.float64)
+    assert b.dtype == torch.float64
+    assert b.low["position"].dtype == torch.float64
+    d = pm_bounds().to_dict()
+    assert d["low"]["position"] == pytest.approx([-0.3, -0.2])
+    assert d["high"]["velocity"] == [0.0, 0.0]
+
+
+def test_repr_is_a_table():
+    text = repr(pm_bounds())
+    lines = text.splitlines()
+    assert lines[1].split() == ["key", "dim", "low", "high", "width"]
+    assert lines[2].split() == ["position", "0", "-0.300", "0.300", "0.600"]
+    assert lines[5].split() == ["velocity", "1", "0.000", "0.000", "0.000"]
+
+
+def test_bounds_are_copied_not_aliased():
+    low = torch.tensor([-1.0])
+    b = TranslationBounds({"x": (low, torch.tensor([1.0]))})
+    low.fill_(5.0)
+    assert b.low["x"].item() == -1.0
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        ({"bounds": {"x": ([1.0, 0.0], [2.0, -0.5])}}, ValueError, r"low > high at x\[1\]"),
+        ({"bounds": {"x": ([0.0, float("nan")], [1.0, 1.0])}}, ValueError, r"low of x\[1\] is nan"),
+        ({"bounds": {"x": ([0.0], [float("inf")])}}, ValueError, r"high of x\[0\] is inf"),
+        ({"bounds": {"x": ([0.0, 0.0], [1.0])}}, ValueError, r"low\['x'\] has shape \(2,\)"),
+        ({"bounds": {"x": (torch.tensor([0]), torch.tensor([1]))}}, TypeError, "floating dtype"),
+        ({"bounds": {"x": (0.0, 1.0, 2.0)}}, ValueError, r"bounds\['x'\] must be a pair"),
+        ({"bounds": {}}, ValueError, "non-empty mapping"),
+        ({}, ValueError, "needs `bounds` or both"),
+        (
+            {"low": {"x": torch.zeros(1)}, "high": {"y": torch.zeros(1)}},
+            ValueError,
+            r"only in low \['x'\], only in high \['y'\]",
+        ),
+        (
+            {"low": {"x": torch.zeros(1)}, "high": {"x": torch.zeros(1, dtype=torch.float64)}},
+            ValueError,
+            "float32 but",
+        ),
+        (
+            {"bounds": {"x": (0.0, 1.0)}, "low": {"x": torch.zeros(1)}},
+            ValueError,
+            "not both",
+        ),
+    ],
+)
+def test_validation_names_the_key_and_dimension(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        TranslationBounds(**kwargs)

@@ -1,0 +1,314 @@
+"""Step 3 of EDAS: translate sampled transitions by offsets drawn from the learned bounds."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
+from torchrl.envs.transforms import Transform
+
+from torchrl_edas.bounds import TranslationBounds, key_str
+
+__all__ = ["EquivariantAugment", "augment"]
+
+
+class EquivariantAugment(Transform):
+    """Translates every sampled transition by an offset ``u ~ U[low, high]`` (EDAS, step 3).
+
+    A replay-buffer transform: on ``rb.sample()`` it draws one offset per sampled element
+    and adds it to every state key ``k`` of the bounds, to ``("next", k)``, and to every
+    goal key mapped to ``k`` (and to ``("next", goal)`` where the data has it). All linked
+    keys share the same draw, so ``("next", k) - k`` and ``goal - k`` are unchanged: for
+    translation-equivariant dynamics the translated transition is as valid as the original,
+    and rewards that depend on goal-state distances are unchanged. On ``rb.extend()`` it is
+    the identity, so the storage keeps the raw data and costs nothing extra.
+
+    Args:
+        bounds: the offsets' bounds, one entry per state key.
+
+    Keyword Args:
+        goal_keys: ``{goal_key: state_key}``: goal entries that live in the coordinates of a
+            state key and must move with it, e.g. ``{"goal": "position"}``.
+        p: the probability that an element is translated; the others pass through unchanged.
+        traj_key: when given, all elements of the batch that share a value of this key (a
+            trajectory id, e.g. ``("collector", "traj_ids")`` for a ``SliceSampler``) share one
+            offset and one ``p`` decision.
+        generator: a ``torch.Generator`` for reproducible draws. Offsets are drawn on the
+            generator's device, then moved to the data's device; without a generator they are
+            drawn on the data's device. They always have the data's dtype.
+
+    Like TorchRL's transforms, ``forward`` writes the translated entries into the
+    tensordict it receives (entries are replaced, never written into, so a replay buffer's
+    storage is untouched) and returns it.
+
+    The offsets of the last call are in :attr:`last_offsets`; ``t(td, offsets=...)`` applies
+    given offsets instead of drawing new ones, so a call can be replayed.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_edas import EquivariantAugment, TranslationBounds
+        >>> data = TensorDict(
+        ...     {"position": torch.zeros(100, 2), "goal": torch.ones(100, 2),
+        ...      "next": {"position": torch.full((100, 2), 0.1)}},
+        ...     batch_size=[100],
+        ... )
+        >>> bounds = TranslationBounds({"position": ([-0.3, -0.3], [0.3, 0.3])})
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
+        >>> _ = rb.extend(data)
+        >>> _ = rb.append_transform(
+        ...     EquivariantAugment(bounds, goal_keys={"goal": "position"},
+        ...                        generator=torch.Generator().manual_seed(0)))
+        >>> batch = rb.sample()
+        >>> delta = batch["next", "position"] - batch["position"]
+        >>> torch.allclose(delta, torch.full((8, 2), 0.1))
+        True
+        >>> torch.allclose(batch["goal"] - batch["position"], torch.ones(8, 2))
+        True
+        >>> bool((batch["position"] != 0).all())
+        True
+    """
+
+    def __init__(
+        self,
+        bounds: TranslationBounds,
+        *,
+        goal_keys: Mapping[NestedKey, NestedKey] | None = None,
+        p: float = 1.0,
+        traj_key: NestedKey | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if not isinstance(bounds, TranslationBounds):
+            raise TypeError(f"bounds must be a TranslationBounds, got {type(bounds)}")
+        if not (isinstance(p, (int, float)) and 0.0 <= p <= 1.0):
+            raise ValueError(f"p must be a probability in [0, 1], got {p!r}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator, got {type(generator)}")
+        state_keys = bounds.keys
+        goal_keys = {unravel_key(g): unravel_key(s) for g, s in (goal_keys or {}).items()}
+        for goal, state in goal_keys.items():
+            if state not in state_keys:
+                raise ValueError(
+                    f"goal_keys maps {key_str(goal)!r} to {key_str(state)!r}, which has no "
+                    f"bounds; state keys are {[key_str(k) for k in state_keys]}"
+                )
+            if goal in state_keys:
+                raise ValueError(f"{key_str(goal)!r} is a state key; it cannot also be a goal key")
+        # The targets of each state key: itself, its next value, then its goals; ("next", goal)
+        # is optional because offline data often stores the goal once per transition.
+        self._targets = {}
+        for k in state_keys:
+            targets = [(k, True), (_next(k), True)]
+            for g, s in goal_keys.items():
+                if s == k:
+                    targets += [(g, True), (_next(g), False)]
+            self._targets[k] = targets
+        keys = [t for k in state_keys for t, _ in self._targets[k]]
+        super().__init__(in_keys=keys, out_keys=keys)
+        self.state_keys = state_keys
+        self.goal_keys = goal_keys
+        self.p = float(p)
+        self.traj_key = None if traj_key is None else unravel_key(traj_key)
+        self.generator = generator
+        self._shapes = [bounds.low.get(k).shape for k in state_keys]
+        self._numels = [math.prod(s) for s in self._shapes]
+        # Flat buffers: one random draw per call covers every dimension of every key, and
+        # rb.dumps()/loads() save and restore them with the transform's state_dict.
+        self.register_buffer("low", torch.cat([bounds.low.get(k).reshape(-1) for k in state_keys]))
+        self.register_buffer(
+            "high", torch.cat([bounds.high.get(k).reshape(-1) for k in state_keys])
+        )
+        self._last: tuple[torch.Tensor, torch.Size] | None = None
+
+    @property
+    def bounds(self) -> TranslationBounds:
+        """The bounds in use (restored from the state dict after ``rb.loads``)."""
+        lows = self.low.split(self._numels)
+        highs = self.high.split(self._numels)
+        return TranslationBounds(
+            low={k: v.reshape(s) for k, v, s in zip(self.state_keys, lows, self._shapes)},
+            high={k: v.reshape(s) for k, v, s in zip(self.state_keys, highs, self._shapes)},
+        )
+
+    @property
+    def last_offsets(self) -> TensorDictBase | None:
+        """The offsets applied by the last call, one entry per state key (``None`` before)."""
+        if self._last is None:
+            return None
+        flat, batch_shape = self._last
+        return TensorDict(
+            dict(zip(self.state_keys, self._split(flat, batch_shape))), batch_size=batch_shape
+        )
+
+    def _split(self, flat: torch.Tensor, batch_shape: torch.Size) -> list[torch.Tensor]:
+        return [
+            u.reshape(batch_shape + shape)
+            for u, shape in zip(flat.split(self._numels, dim=-1), self._shapes)
+        ]
+
+    def _draw(self, tensordict: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
+        """Flat offsets ``[*batch, D]`` in the dtype and on the device of ``like``."""
+        batch_shape = tensordict.batch_size
+        groups = None
+        if self.traj_key is not None:
+            traj = tensordict.get(self.traj_key, None)
+            if traj is None:
+                raise KeyError(
+                    f"traj_key {key_str(self.traj_key)!r} not found in the sampled batch "
+                    f"(keys: {_keys(tensordict)})"
+                )
+            if traj.shape != batch_shape:
+                raise ValueError(
+                    f"traj_key {key_str(self.traj_key)!r} has shape {tuple(traj.shape)}, "
+                    f"expected the batch shape {tuple(batch_shape)}"
+                )
+            _, groups = torch.unique(traj.reshape(-1), return_inverse=True)
+            n = int(groups.max()) + 1 if groups.numel() else 0
+        else:
+            n = batch_shape.numel()
+        gen = self.generator
+        draw_device = gen.device if gen is not None else like.device
+        dtype = like.dtype
+        low = self.low.to(device=draw_device, dtype=dtype)
+        width = self.high.to(device=draw_device, dtype=dtype) - low
+        eps = torch.rand((n, low.numel()), generator=gen, device=draw_device, dtype=dtype)
+        flat = torch.minimum(torch.addcmul(low, width, eps), low + width)
+        if self.p < 1.0:
+            keep = torch.rand((n, 1), generator=gen, device=draw_device, dtype=dtype) < self.p
+            flat = flat * keep
+        if groups is not None:
+            flat = flat[groups.to(draw_device)]
+        return flat.to(like.device).reshape(batch_shape + low.shape)
+
+    def forward(
+        self, tensordict: TensorDictBase, offsets: TensorDictBase | None = None
+    ) -> TensorDictBase:
+        """Translates ``tensordict`` by fresh offsets, or by ``offsets`` when given."""
+        batch_shape = tensordict.batch_size
+        if offsets is None:
+            first = self._get(tensordict, self.state_keys[0], batch_shape + self._shapes[0])
+            flat = self._draw(tensordict, first)
+            per_key = self._split(flat, batch_shape)
+        else:
+            per_key = [
+                self._offset(offsets, k, batch_shape + s)
+                for k, s in zip(self.state_keys, self._shapes)
+            ]
+            flat = torch.cat([u.reshape(*batch_shape, -1) for u in per_key], dim=-1)
+        for key, shape, u in zip(self.state_keys, self._shapes, per_key):
+            expected = batch_shape + shape
+            for target, required in self._targets[key]:
+                x = self._get(tensordict, target, expected, required=required, state=key)
+                if x is not None:
+                    tensordict.set(target, x + u.to(x.dtype))
+        self._last = (flat, batch_shape)
+        return tensordict
+
+    def _offset(self, offsets: TensorDictBase, key: NestedKey, expected: torch.Size):
+        u = offsets.get(key, None) if isinstance(offsets, TensorDictBase) else None
+        if u is None:
+            raise KeyError(f"offsets must be a TensorDict with an entry {key_str(key)!r}")
+        if u.shape != expected:
+            raise ValueError(
+                f"offsets[{key_str(key)!r}] has shape {tuple(u.shape)}, expected {tuple(expected)}"
+            )
+        return u
+
+    @staticmethod
+    def _get(
+        tensordict: TensorDictBase,
+        key: NestedKey,
+        expected: torch.Size,
+        required: bool = True,
+        state: NestedKey | None = None,
+    ) -> torch.Tensor | None:
+        x = tensordict.get(key, None)
+        if x is None:
+            if not required:
+                return None
+            raise KeyError(
+                f"EquivariantAugment: {key_str(key)!r} not found in the sampled batch "
+                f"(keys: {_keys(tensordict)})"
+            )
+        if x.shape != expected:
+            what = "" if state is None or key == state else f" (it moves with {key_str(state)!r})"
+            raise ValueError(
+                f"EquivariantAugment: {key_str(key)!r}{what} has shape {tuple(x.shape)}, "
+                f"expected {tuple(expected)} (batch {tuple(tensordict.batch_size)} + the "
+                "bounds' feature shape)"
+            )
+        if not x.is_floating_point():
+            raise TypeError(
+                f"EquivariantAugment: {key_str(key)!r} is {x.dtype}; translations need floats"
+            )
+        return x
+
+    def _env_error(self, *args, **kwargs):
+        raise RuntimeError(
+            "EquivariantAugment is a replay-buffer transform: it translates sampled "
+            "transitions (state, next state and goal together) and cannot run inside an "
+            "environment (TransformedEnv). Append it to a replay buffer instead: "
+            "rb.append_transform(EquivariantAugment(...))."
+        )
+
+    _call = _env_error
+    _reset = _env_error
+    _step = _env_error
+
+    def __repr__(self) -> str:
+        goals = {key_str(g): key_str(s) for g, s in self.goal_keys.items()}
+        return (
+            f"{type(self).__name__}(state_keys={[key_str(k) for k in self.state_keys]}, "
+            f"goal_keys={goals}, p={self.p}, traj_key="
+            f"{None if self.traj_key is None else key_str(self.traj_key)!r})"
+        )
+
+
+def _next(key: NestedKey) -> tuple[str, ...]:
+    return ("next", key) if isinstance(key, str) else ("next", *key)
+
+
+def _keys(tensordict: TensorDictBase) -> list[str]:
+    return sorted(key_str(k) for k in tensordict.keys(include_nested=True, leaves_only=True))
+
+
+def augment(
+    data: TensorDictBase,
+    bounds: TranslationBounds,
+    *,
+    copies: int = 1,
+    goal_keys: Mapping[NestedKey, NestedKey] | None = None,
+    traj_key: NestedKey | None = None,
+    generator: torch.Generator | None = None,
+) -> TensorDictBase:
+    """The paper's materialized augmented dataset D' = the union of ``copies`` translated copies.
+
+    Each copy translates every element of ``data`` by its own fresh offset (or every
+    trajectory, with ``traj_key``), exactly as :class:`EquivariantAugment` does at sample
+    time. ``data`` is left untouched. The result holds ``copies * len(data)`` elements
+    (concatenated along the first batch dimension, copy after copy): prefer the
+    on-the-fly transform when memory matters.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_edas import TranslationBounds, augment
+        >>> data = TensorDict({"x": torch.zeros(4, 1), "next": {"x": torch.ones(4, 1)}}, [4])
+        >>> out = augment(data, TranslationBounds({"x": ([-1.0], [1.0])}), copies=3,
+        ...               generator=torch.Generator().manual_seed(0))
+        >>> out.batch_size, bool((data["x"] == 0).all())
+        (torch.Size([12]), True)
+        >>> torch.allclose(out["next", "x"] - out["x"], torch.ones(12, 1))
+        True
+    """
+    if not isinstance(copies, int) or copies < 1:
+        raise ValueError(f"copies must be a positive integer, got {copies!r}")
+    if not isinstance(data, TensorDictBase) or not data.batch_dims:
+        raise ValueError("data must be a TensorDict with at least one batch dimension")
+    transform = EquivariantAugment(
+        bounds, goal_keys=goal_keys, traj_key=traj_key, generator=generator
+    )
+    return torch.cat([transform(data.copy()) for _ in range(copies)], dim=0)
