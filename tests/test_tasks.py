@@ -1,0 +1,120 @@
+"""Goal-conditioned tasks, their physics, envs and datasets."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import MemoryMappedTensor
+from torchrl.envs import DMControlEnv
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_edas.tasks import (
+    BatchedPhysics,
+    GoalEnv,
+    PointMassTask,
+    noisy_point_mass_dataset,
+    point_mass_dataset,
+)
+
+TASKS = [PointMassTask()]
+
+
+@pytest.fixture(scope="module")
+def pm_data():
+    return point_mass_dataset(100, seed=0)
+
+
+@pytest.mark.parametrize("task", TASKS, ids=lambda t: t.domain)
+def test_physics_matches_dmcontrol_env(task):
+    """Our batched stepping reproduces TorchRL's DMControlEnv step for step."""
+    env = DMControlEnv(task.domain, task.task)
+    td = env.reset()
+    physics = BatchedPhysics(task.domain, task.task, batch=2)
+    qpos = td["position"].numpy()[None].repeat(2, 0)
+    physics.set_state(qpos, td["velocity"].numpy()[None].repeat(2, 0))
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        action = rng.uniform(-1, 1, task.action_dim)
+        td = env.step(td.set("action", torch.as_tensor(action)))["next"]
+        qpos, qvel = physics.step(np.stack([action, action]))
+        np.testing.assert_allclose(qpos[0], td["position"].numpy(), atol=1e-12)
+        np.testing.assert_allclose(qvel[1], td["velocity"].numpy(), atol=1e-12)
+
+
+@pytest.mark.parametrize("batch_size", [(), (4,)])
+@pytest.mark.parametrize("task", TASKS, ids=lambda t: t.domain)
+def test_env_specs(task, batch_size):
+    check_env_specs(GoalEnv(task, batch_size=batch_size, max_steps=7, seed=0))
+
+
+def test_env_reset_honours_given_start_and_goal():
+    task = PointMassTask()
+    env = GoalEnv(task, batch_size=(2,), seed=0)
+    given = env.reset().empty()
+    given["position"] = torch.tensor([[0.1, -0.2], [0.0, 0.05]], dtype=torch.float64)
+    given["velocity"] = torch.zeros(2, 2, dtype=torch.float64)
+    given["goal"] = torch.tensor([[0.2, 0.2], [-0.1, 0.0]], dtype=torch.float64)
+    td = env.reset(given, set_state=True)
+    torch.testing.assert_close(td["position"], given["position"])
+    torch.testing.assert_close(td["goal"], given["goal"])
+    td = env.step(td.set("action", torch.zeros(2, 2, dtype=torch.float64)))
+    torch.testing.assert_close(td["next", "goal"], given["goal"])
+
+
+def test_env_rejects_bad_action_shape():
+    env = GoalEnv(PointMassTask(), batch_size=(2,), seed=0)
+    td = env.reset().set("action", torch.zeros(2, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="action"):
+        env.step(td)
+
+
+def test_point_mass_dataset_layout(pm_data):
+    task = PointMassTask()
+    assert pm_data.batch_size == (100 * 300,)
+    traj = pm_data["collector", "traj_ids"]
+    assert traj.dtype == torch.int64 and torch.equal(traj.unique(), torch.arange(100))
+    by_traj = pm_data.reshape(100, 300)
+    # one trajectory per row: next state of step t is the state of step t + 1
+    torch.testing.assert_close(by_traj["next", "position"][:, :-1], by_traj["position"][:, 1:])
+    done = by_traj["next", "done"].squeeze(-1)
+    assert done[:, -1].all() and not done[:, :-1].any()
+    assert not pm_data["next", "terminated"].any()
+    assert (pm_data["goal"] == 0).all() and (pm_data["next", "goal"] == 0).all()
+    expected = task.reward(pm_data["next", "position"], pm_data["goal"])
+    torch.testing.assert_close(pm_data["next", "reward"], expected)
+    for key in ["position", "velocity", "goal", "action", ("next", "position")]:
+        assert pm_data[key].dtype == torch.float64, key
+    assert pm_data["action"].abs().max() <= 1
+
+
+def test_point_mass_dataset_ends_at_rest_at_centre(pm_data):
+    task = PointMassTask()
+    final = pm_data.reshape(100, 300)[:, -1]["next"]
+    assert (final["position"].norm(dim=-1) < task.success_radius).all()
+    assert final["velocity"].norm(dim=-1).max() < 1e-3
+    starts = pm_data.reshape(100, 300)[:, 0]["position"]
+    # random starts cover the arena, not just the centre
+    assert (starts.abs().max(0).values > 0.2).all() and starts.std(0).min() > 0.1
+
+
+def test_point_mass_dataset_is_seeded_and_cached(tmp_path, pm_data):
+    small = point_mass_dataset(3, seed=1, steps=20, cache_dir=tmp_path)
+    again = point_mass_dataset(3, seed=1, steps=20, cache_dir=tmp_path)
+    assert isinstance(again["position"], MemoryMappedTensor)
+    assert len(list(tmp_path.iterdir())) == 1
+    assert (again == small).all()
+    other = point_mass_dataset(3, seed=2, steps=20, cache_dir=tmp_path)
+    assert not torch.equal(other["position"], small["position"])
+    assert len(list(tmp_path.iterdir())) == 2
+    assert torch.equal(point_mass_dataset(100, seed=0)["action"], pm_data["action"])
+
+
+def test_noisy_point_mass_dataset(pm_data):
+    scale = 0.01
+    noisy = noisy_point_mass_dataset(100, seed=0, noise_scale=scale)
+    right = pm_data["position"][:, 0] > 0
+    delta = noisy["next", "position"] - pm_data["next", "position"]
+    assert (delta[~right] == 0).all() and (delta[right] != 0).all()
+    assert delta.abs().max() <= scale
+    assert (noisy["position"] == pm_data["position"]).all()
+    expected = PointMassTask().reward(noisy["next", "position"], noisy["goal"])
+    torch.testing.assert_close(noisy["next", "reward"], expected)
