@@ -1,5 +1,7 @@
 """Goal-conditioned tasks, their physics, envs and datasets."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -11,11 +13,13 @@ from torchrl_edas.tasks import (
     BatchedPhysics,
     GoalEnv,
     PointMassTask,
+    ReacherTask,
     noisy_point_mass_dataset,
     point_mass_dataset,
+    reacher_dataset,
 )
 
-TASKS = [PointMassTask()]
+TASKS = [PointMassTask(), ReacherTask()]
 
 
 @pytest.fixture(scope="module")
@@ -118,3 +122,46 @@ def test_noisy_point_mass_dataset(pm_data):
     assert (noisy["position"] == pm_data["position"]).all()
     expected = PointMassTask().reward(noisy["next", "position"], noisy["goal"])
     torch.testing.assert_close(noisy["next", "reward"], expected)
+
+
+def test_reacher_dataset_reaches_train_goals_only():
+    task = ReacherTask()
+    data = reacher_dataset(40, seed=0).reshape(40, 100)
+    goals = data["goal"][:, 0]
+    assert (data["goal"] == goals.unsqueeze(1)).all()  # one goal per trajectory
+    low, high = task.train_shoulder
+    assert ((goals[:, 0] >= low) & (goals[:, 0] < high)).all()
+    final = data[:, -1]["next"]
+    assert (task.distance(final["position"], final["goal"]) < task.success_radius).all()
+    # the terminal shoulder angles (mod 2 pi) stay in the train half circle: test goals unseen
+    shoulder = torch.remainder(final["position"][:, 0] + math.pi, 2 * math.pi) - math.pi
+    test = task.sample_goals(200, split="test", generator=torch.Generator().manual_seed(1))
+    gap = task.distance(
+        torch.stack([shoulder, final["position"][:, 1]], -1)[:, None], test[None]
+    ).min()
+    assert gap > 0.0 and (test[:, 0].cos() <= 1e-9).all()
+    starts = data[:, 0]["position"][:, 0]
+    assert (starts.cos() < 0).any() and (starts.cos() > 0).any()
+
+
+@pytest.mark.parametrize("task", TASKS, ids=lambda t: t.domain)
+def test_goal_translation_leaves_reward_unchanged(task):
+    """The goal lives in joint coordinates: translating both keeps their distance."""
+    g = torch.Generator().manual_seed(0)
+    position, _ = task.sample_starts(64, generator=g)
+    goal = task.sample_goals(64, split="test", generator=g)
+    shift = torch.randn(64, task.position_dim, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(
+        task.distance(position + shift, goal + shift), task.distance(position, goal)
+    )
+
+
+def test_task_validation():
+    with pytest.raises(ValueError, match="start_range"):
+        PointMassTask(start_range=0.5)
+    with pytest.raises(ValueError, match="train_shoulder"):
+        ReacherTask(train_shoulder=(0.0, 7.0))
+    with pytest.raises(ValueError, match="split"):
+        PointMassTask().sample_goals(2, split="val")
+    with pytest.raises(ValueError, match="coordinates"):
+        PointMassTask().distance(torch.zeros(2, 3), torch.zeros(2, 3))

@@ -16,9 +16,10 @@ from tqdm.auto import tqdm
 from torchrl_edas.tasks.base import GoalTask
 from torchrl_edas.tasks.env import GoalEnv
 from torchrl_edas.tasks.point_mass import PointMassTask
+from torchrl_edas.tasks.reacher import ReacherTask
 from torchrl_edas.tasks.scripted import scripted_policy
 
-__all__ = ["collect", "noisy_point_mass_dataset", "point_mass_dataset"]
+__all__ = ["collect", "noisy_point_mass_dataset", "point_mass_dataset", "reacher_dataset"]
 
 TRAJ_KEY = ("collector", "traj_ids")
 
@@ -203,6 +204,55 @@ def noisy_point_mass_dataset(
     tag = "-".join(f"{k}{v}" for k, v in sorted(kwargs.items()) if k not in ("task", "progress"))
     name = f"noisy_point_mass-n{num_trajectories}-s{seed}-u{noise_scale}-{tag}-{_task_tag(task)}"
     return _cached(name, cache_dir, build)
+
+
+def reacher_dataset(
+    num_trajectories: int = 100,
+    *,
+    seed: int = 0,
+    steps: int = 100,
+    noise_std: float = 0.5,
+    cache_dir: str | Path | None = None,
+    task: ReacherTask | None = None,
+    progress: bool = False,
+) -> TensorDictBase:
+    """The Planar Reacher (hard) dataset: each trajectory reaches its own *train* goal.
+
+    Goals (target joint angles) are drawn from ``task.sample_goals(split="train")``, so
+    the dataset's terminal states cover only the train half of the shoulder circle and test
+    goals (the other half) are unseen (Fig. 5d). Starts are uniform over the shoulder circle.
+    Same keys and layout as :func:`point_mass_dataset`; ``"goal"`` varies per trajectory.
+
+    Args:
+        num_trajectories: how many trajectories (and train goals).
+
+    Keyword Args:
+        seed: seeds goals, starts and noise.
+        steps: transitions per trajectory (the noise-free controller settles within 60).
+        noise_std: action noise far from the goal.
+        cache_dir: as :func:`point_mass_dataset`.
+        task: a configured ``ReacherTask`` (default ``ReacherTask()``).
+        progress: show a progress bar.
+
+    Examples:
+        >>> data = reacher_dataset(2, steps=100)
+        >>> final = data.reshape(2, 100)[:, -1]
+        >>> task = ReacherTask()
+        >>> bool((task.distance(final["next", "position"], final["goal"]) < 0.1).all())
+        True
+    """
+    task = task or ReacherTask()
+    goals = task.sample_goals(
+        num_trajectories, split="train", generator=torch.Generator().manual_seed(seed)
+    )
+    name = f"reacher-n{num_trajectories}-s{seed}-T{steps}-noise{noise_std}-{_task_tag(task)}"
+    return _cached(
+        name,
+        cache_dir,
+        lambda: collect(
+            task, goals, steps=steps, seed=seed, noise_std=noise_std, progress=progress
+        ),
+    )
 
 
 def _task_tag(task: GoalTask) -> str:

@@ -1,0 +1,94 @@
+"""Evaluation: the scripted controller succeeds on train and test goals, a random policy fails."""
+
+import pytest
+import torch
+from tensordict.nn import InteractionType, TensorDictModule
+from torch import nn
+from torchrl.collectors import RandomPolicy
+from torchrl.modules import ProbabilisticActor, TanhNormal
+
+from torchrl_edas.tasks import Evaluator, PointMassTask, ReacherTask, scripted_policy
+
+TASKS = [PointMassTask(), ReacherTask()]
+
+
+def _goals(task, split, n=20):
+    return task.sample_goals(n, split=split, generator=torch.Generator().manual_seed(3))
+
+
+@pytest.mark.parametrize("split", ["train", "test"])
+@pytest.mark.parametrize("task", TASKS, ids=lambda t: t.domain)
+def test_scripted_succeeds_random_fails(task, split):
+    evaluator = Evaluator(task, _goals(task, split), steps=300, seed=1)
+    scripted = evaluator(scripted_policy(task))
+    assert scripted["success_rate"] >= 0.95 and scripted["normalized_return"] >= 0.95
+    random = evaluator(RandomPolicy(evaluator.env.action_spec))
+    assert random["success_rate"] <= 0.3 and random["normalized_return"] <= 0.3
+    for result in (scripted, random):
+        normalized = result["episodes"]["normalized_return"]
+        assert ((normalized >= 0) & (normalized <= 1)).all()
+
+
+def test_point_mass_test_goals_far_from_centre():
+    goals = _goals(PointMassTask(), "test", n=500)
+    assert goals.norm(dim=-1).min() >= 0.1 and goals.abs().max() <= 0.25
+
+
+class _Stalled(nn.Module):
+    """Zero action for the first `delay` steps, then the scripted controller."""
+
+    def __init__(self, task, delay):
+        super().__init__()
+        self.task, self.delay, self.t = task, delay, 0
+
+    def forward(self, position, velocity, goal):
+        self.t += 1
+        action = self.task.scripted_action(position, velocity, goal)
+        return action * 0 if self.t <= self.delay else action
+
+
+def test_normalized_return_is_return_over_scripted_return():
+    task = PointMassTask()
+    evaluator = Evaluator(task, _goals(task, "test", n=8), steps=300)
+    stalled = TensorDictModule(
+        _Stalled(task, delay=50), in_keys=["position", "velocity", "goal"], out_keys=["action"]
+    )
+    episodes = evaluator(stalled)["episodes"]
+    expected = episodes["return"] / episodes["reference_return"]
+    torch.testing.assert_close(episodes["normalized_return"], expected)
+    assert (expected < 1).all() and (expected > 0).all()
+    # a second call starts from the same states: the evaluator is reusable
+    again = evaluator(scripted_policy(task))["episodes"]
+    torch.testing.assert_close(again["return"], episodes["reference_return"])
+
+
+def test_deterministic_actions_are_used():
+    """A stochastic actor gives the same episodes twice: its deterministic action is used."""
+    task = PointMassTask()
+    evaluator = Evaluator(task, _goals(task, "test", n=4), steps=300)
+    net = TensorDictModule(
+        lambda p, v, g: (task.scripted_action(p, v, g), torch.ones_like(p)),
+        in_keys=["position", "velocity", "goal"],
+        out_keys=["loc", "scale"],
+    )
+    actor = ProbabilisticActor(
+        net,
+        in_keys=["loc", "scale"],
+        distribution_class=TanhNormal,
+        default_interaction_type=InteractionType.RANDOM,
+    )
+    first, second = (evaluator(actor)["episodes"] for _ in range(2))
+    torch.testing.assert_close(first["final_distance"], second["final_distance"])
+    sampled = evaluator.env.rollout(20, actor)["action"]
+    assert not torch.equal(sampled, evaluator.env.rollout(20, actor)["action"])
+
+
+def test_unreachable_goal_is_an_error():
+    task = PointMassTask()
+    with pytest.raises(ValueError, match="never reaches goals"):
+        Evaluator(task, torch.full((2, 2), 0.25, dtype=torch.float64), steps=3)
+
+
+def test_bad_goal_shape_is_an_error():
+    with pytest.raises(ValueError, match="goals must be"):
+        Evaluator(PointMassTask(), torch.zeros(3, 4))
