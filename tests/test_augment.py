@@ -61,7 +61,7 @@ def transform(**kwargs):
     return EquivariantAugment(pm_bounds(), **kwargs)
 
 
-def check_translation(before, after, offsets, bounds, goal_keys):
+def check_translation(before, after, offsets, bounds, goal_keys, ignore=()):
     """Every invariant of a joint translation, for one batch."""
     for key in bounds.keys:
         u = offsets[key]
@@ -75,7 +75,7 @@ def check_translation(before, after, offsets, bounds, goal_keys):
         torch.testing.assert_close(after[goal] - after[state], before[goal] - before[state])
     touched = set(bounds.keys) | {("next", k) for k in bounds.keys} | set(goal_keys)
     for key in before.keys(include_nested=True, leaves_only=True):
-        if key not in touched:
+        if key not in touched and key not in ignore:
             assert torch.equal(after[key], before[key]), key
 
 
@@ -446,3 +446,76 @@ def test_offsets_are_created_on_the_data_device():
     out = t(data)
     assert out["position"].device.type == "cuda"
     assert t.last_offsets["position"].device.type == "cuda"
+
+
+@pytest.mark.slow
+@settings(max_examples=1000, deadline=None)
+@given(
+    storage=st.sampled_from(["tensor", "memmap"]),
+    sampler=st.sampled_from(["random", "without_replacement", "slice"]),
+    float64=st.booleans(),
+    p=st.floats(0.0, 1.0),
+    per_trajectory=st.booleans(),
+    slices=st.integers(1, 8),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_soak_every_buffer_configuration_keeps_the_invariants(
+    storage, sampler, float64, p, per_trajectory, slices, seed
+):
+    import tempfile
+
+    dtype = torch.float64 if float64 else torch.float32
+    raw = make_data(n=120, traj_len=10, dtype=dtype, seed=seed)
+    with tempfile.TemporaryDirectory() as scratch:
+        store = (
+            LazyTensorStorage(120)
+            if storage == "tensor"
+            else LazyMemmapStorage(120, scratch_dir=scratch)
+        )
+        chosen = {
+            "random": None,
+            "without_replacement": SamplerWithoutReplacement(),
+            "slice": SliceSampler(slice_len=5, traj_key=TRAJ),
+        }[sampler]
+        rb = TensorDictReplayBuffer(storage=store, sampler=chosen, batch_size=5 * slices)
+        rb.extend(raw)
+        t = transform(
+            p=p,
+            traj_key=TRAJ if per_trajectory else None,
+            generator=torch.Generator().manual_seed(seed),
+        )
+        rb.append_transform(t)
+        for _ in range(3):
+            batch = rb.sample()
+            before = raw[batch["index"].reshape(-1)]
+            # A SliceSampler marks slice ends as truncated/done: TorchRL's doing, not ours.
+            ignore = {("next", "done"), ("next", "truncated")} if sampler == "slice" else ()
+            check_translation(
+                before, batch, t.last_offsets, t.bounds, {"goal": "position"}, ignore=ignore
+            )
+            if per_trajectory:
+                u, ids = t.last_offsets["position"], batch[TRAJ]
+                for traj in ids.unique():
+                    rows = u[ids == traj]
+                    assert torch.equal(rows, rows[:1].expand_as(rows))
+        stored = rb.storage[torch.arange(120)]
+        assert torch.equal(stored["position"], raw["position"])
+
+
+def test_new_bounds_from_a_state_dict_take_effect_after_sampling():
+    data = make_data()
+    t = transform()
+    t(data.clone())
+    wide = EquivariantAugment(
+        TranslationBounds(
+            {"position": ([5.0, 5.0], [6.0, 6.0]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
+        ),
+        goal_keys={"goal": "position"},
+    )
+    t.load_state_dict(wide.state_dict())
+    t(data.clone())
+    assert bool((t.last_offsets["position"] >= 5.0).all())
+    t64 = t.to(torch.float64)
+    t64(make_data(dtype=torch.float64))
+    assert t64.last_offsets["position"].dtype == torch.float64
+    assert bool((t64.last_offsets["position"] >= 5.0).all())

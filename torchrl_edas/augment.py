@@ -122,6 +122,9 @@ class EquivariantAugment(Transform):
             "high", torch.cat([bounds.high.get(k).reshape(-1) for k in state_keys])
         )
         self._last: tuple[torch.Tensor, torch.Size] | None = None
+        self._cache: dict = {}
+        # One state key with a flat feature shape: the flat draw is already its offset.
+        self._flat_is_key = len(state_keys) == 1 and len(self._shapes[0]) == 1
 
     @property
     def bounds(self) -> TranslationBounds:
@@ -149,6 +152,25 @@ class EquivariantAugment(Transform):
             for u, shape in zip(flat.split(self._numels, dim=-1), self._shapes)
         ]
 
+    def _bounds_as(self, device: torch.device, dtype: torch.dtype):
+        # Cached per device and dtype: converting the bounds at every call would cost as much
+        # as the translation itself.
+        cached = self._cache.get((device, dtype))
+        if cached is None:
+            cached = self._cache[(device, dtype)] = (
+                self.low.to(device, dtype),
+                self.high.to(device, dtype),
+            )
+        return cached
+
+    def _apply(self, fn, recurse=True):
+        self._cache = {}
+        return super()._apply(fn, recurse)
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        self._cache = {}
+        return super()._load_from_state_dict(*args, **kwargs)
+
     def _draw(self, tensordict: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
         """Flat offsets ``[*batch, D]`` in the dtype and on the device of ``like``."""
         batch_shape = tensordict.batch_size
@@ -170,40 +192,49 @@ class EquivariantAugment(Transform):
         else:
             n = batch_shape.numel()
         gen = self.generator
-        draw_device = gen.device if gen is not None else like.device
-        dtype = like.dtype
-        low = self.low.to(device=draw_device, dtype=dtype)
-        width = self.high.to(device=draw_device, dtype=dtype) - low
-        eps = torch.rand((n, low.numel()), generator=gen, device=draw_device, dtype=dtype)
-        flat = torch.minimum(torch.addcmul(low, width, eps), low + width)
+        device = gen.device if gen is not None else like.device
+        low, high = self._bounds_as(device, like.dtype)
+        eps = torch.rand((n, low.shape[0]), generator=gen, device=device, dtype=like.dtype)
+        # lerp computes high - (high - low) * (1 - eps) for eps >= 0.5, so draws never
+        # round past high (low + width * eps can, by one ulp).
+        flat = torch.lerp(low, high, eps)
         if self.p < 1.0:
-            keep = torch.rand((n, 1), generator=gen, device=draw_device, dtype=dtype) < self.p
+            keep = torch.rand((n, 1), generator=gen, device=device, dtype=like.dtype) < self.p
             flat = flat * keep
         if groups is not None:
-            flat = flat[groups.to(draw_device)]
-        return flat.to(like.device).reshape(batch_shape + low.shape)
+            flat = flat[groups.to(device)]
+        if flat.device != like.device:
+            flat = flat.to(like.device)
+        return flat.view(batch_shape + low.shape)
 
     def forward(
         self, tensordict: TensorDictBase, offsets: TensorDictBase | None = None
     ) -> TensorDictBase:
         """Translates ``tensordict`` by fresh offsets, or by ``offsets`` when given."""
         batch_shape = tensordict.batch_size
+        # Read and check every target before anything is written: a bad batch fails whole.
+        values = []
+        for key, shape in zip(self.state_keys, self._shapes):
+            expected = batch_shape + shape
+            values.append(
+                [
+                    self._get(tensordict, target, expected, required, key)
+                    for target, required in self._targets[key]
+                ]
+            )
         if offsets is None:
-            first = self._get(tensordict, self.state_keys[0], batch_shape + self._shapes[0])
-            flat = self._draw(tensordict, first)
-            per_key = self._split(flat, batch_shape)
+            flat = self._draw(tensordict, values[0][0])
+            per_key = [flat] if self._flat_is_key else self._split(flat, batch_shape)
         else:
             per_key = [
                 self._offset(offsets, k, batch_shape + s)
                 for k, s in zip(self.state_keys, self._shapes)
             ]
             flat = torch.cat([u.reshape(*batch_shape, -1) for u in per_key], dim=-1)
-        for key, shape, u in zip(self.state_keys, self._shapes, per_key):
-            expected = batch_shape + shape
-            for target, required in self._targets[key]:
-                x = self._get(tensordict, target, expected, required=required, state=key)
+        for key, u, xs in zip(self.state_keys, per_key, values):
+            for (target, _), x in zip(self._targets[key], xs):
                 if x is not None:
-                    tensordict.set(target, x + u.to(x.dtype))
+                    tensordict.set(target, x + (u if u.dtype == x.dtype else u.to(x.dtype)))
         self._last = (flat, batch_shape)
         return tensordict
 

@@ -1,0 +1,124 @@
+"""What EquivariantAugment costs at rb.sample() time, measured side by side in one run.
+
+For each batch size and state size, the same buffer is sampled with no transform, with an
+identity Transform (TorchRL's own cost of having any transform) and with EquivariantAugment;
+the three are interleaved repeat after repeat and the medians compared. Then the memory of the
+materialized ``augment(copies=M)`` is compared with on-the-fly augmentation, which stores nothing.
+
+    python benchmarks/augment_overhead.py [--repeats 30] [--calls 200] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.transforms import Transform
+
+from torchrl_edas import EquivariantAugment, TranslationBounds, augment
+
+
+class Identity(Transform):
+    def forward(self, tensordict):
+        return tensordict
+
+
+def dataset(n: int, dim: int) -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(n, dim, generator=g)
+    return TensorDict(
+        {
+            "observation": obs,
+            "goal": torch.randn(n, dim, generator=g),
+            "action": torch.randn(n, 2, generator=g),
+            "next": {
+                "observation": obs + 0.01,
+                "reward": torch.zeros(n, 1),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        batch_size=[n],
+    )
+
+
+def bounds_for(dim: int) -> TranslationBounds:
+    # Half the dimensions translatable (positions), half not (velocities), as in Point Mass.
+    half = dim // 2
+    high = torch.cat([torch.full((half,), 0.3), torch.zeros(dim - half)])
+    return TranslationBounds({"observation": (-high, high)})
+
+
+def buffer(data: TensorDict, batch: int, transform: Transform | None) -> TensorDictReplayBuffer:
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=batch)
+    rb.extend(data)
+    if transform is not None:
+        rb.append_transform(transform)
+    return rb
+
+
+def time_calls(rb: TensorDictReplayBuffer, calls: int) -> float:
+    start = time.perf_counter()
+    for _ in range(calls):
+        rb.sample()
+    return (time.perf_counter() - start) / calls
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--calls", type=int, default=200)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--size", type=int, default=100_000, help="transitions in the buffer")
+    parser.add_argument("--copies", type=int, default=10, help="M for augment(copies=M)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {args.threads} thread(s), buffer of {args.size} transitions")
+    print(f"medians of {args.repeats} interleaved repeats of {args.calls} rb.sample() calls\n")
+    print(
+        f"{'batch':>6} {'dim':>4} {'none us':>9} {'ident us':>9} {'edas us':>9} "
+        f"{'edas/ident':>10} {'edas/none':>10} {'ident/none':>10}"
+    )
+    for batch in (256, 4096):
+        for dim in (4, 64):
+            data = dataset(args.size, dim)
+            rbs = {
+                "none": buffer(data, batch, None),
+                "identity": buffer(data, batch, Identity()),
+                "edas": buffer(
+                    data,
+                    batch,
+                    EquivariantAugment(bounds_for(dim), goal_keys={"goal": "observation"}),
+                ),
+            }
+            for rb in rbs.values():
+                time_calls(rb, 20)
+            times = {name: [] for name in rbs}
+            for _ in range(args.repeats):
+                for name, rb in rbs.items():
+                    times[name].append(time_calls(rb, args.calls))
+            med = {name: statistics.median(t) * 1e6 for name, t in times.items()}
+            print(
+                f"{batch:>6} {dim:>4} {med['none']:>9.1f} {med['identity']:>9.1f} "
+                f"{med['edas']:>9.1f} {med['edas'] / med['identity']:>10.3f} "
+                f"{med['edas'] / med['none']:>10.3f} {med['identity'] / med['none']:>10.3f}"
+            )
+
+    data = dataset(args.size, 4)
+    stored = data.bytes()
+    materialized = augment(
+        data, bounds_for(4), copies=args.copies, goal_keys={"goal": "observation"}
+    )
+    print(
+        f"\nmemory, 4-dim state, {args.size} transitions: storage {stored / 2**20:.1f} MiB; "
+        "on-the-fly EquivariantAugment adds 0 bytes of storage (one [batch, dim] draw per call); "
+        f"augment(copies={args.copies}) holds {materialized.bytes() / 2**20:.1f} MiB "
+        f"({materialized.bytes() / stored:.1f}x the dataset)"
+    )
+
+
+if __name__ == "__main__":
+    main()
