@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 
 def make_actor(obs_keys, obs_dim: int, action_dim: int, *, action_key="action", cells=32):
     """A TanhNormal ProbabilisticActor reading ``obs_keys`` (concatenated by the MLP)."""
     mlp = MLP(in_features=obs_dim, out_features=2 * action_dim, num_cells=[cells, cells])
-    module = TensorDictModule(
-        torch.nn.Sequential(mlp, NormalParamExtractor()),
-        in_keys=list(obs_keys),
-        out_keys=["loc", "scale"],
+    # The MLP concatenates its inputs; the extractor then splits its output.
+    module = TensorDictSequential(
+        TensorDictModule(mlp, in_keys=list(obs_keys), out_keys=["params"]),
+        TensorDictModule(NormalParamExtractor(), in_keys=["params"], out_keys=["loc", "scale"]),
     )
     return ProbabilisticActor(
         module,

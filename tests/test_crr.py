@@ -256,11 +256,10 @@ def test_target_params_are_copies_that_move_under_soft_update():
     updater.step()
     expected = old_target.apply(lambda t, p: 0.9 * t + 0.1 * p, online.detach())
     torch.testing.assert_close(target, expected, check_device=False)
-    actor_target = loss.target_actor_network_params
-    assert not torch.equal(
-        actor_target.flatten_keys()["module.0.module.0.0.weight"],
-        loss.actor_network_params.flatten_keys()["module.0.module.0.0.weight"],
-    )
+    # The target policy is a copy too, moved by the same update.
+    actor_pairs = _leaves(loss.actor_network_params, loss.target_actor_network_params)
+    assert all(p.data_ptr() != t.data_ptr() for p, t in actor_pairs)
+    assert not any(torch.equal(p, t) for p, t in actor_pairs)
 
 
 def test_hard_update_copies_after_the_interval():
