@@ -3,6 +3,7 @@
 from torchrl_edas.augment import EquivariantAugment, augment
 from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.objectives import CRRLoss
+from torchrl_edas.relabel import HindsightRelabel
 
-__all__ = ["CRRLoss", "EquivariantAugment", "TranslationBounds", "augment"]
+__all__ = ["CRRLoss", "EquivariantAugment", "HindsightRelabel", "TranslationBounds", "augment"]
 __version__ = "0.1.0"

@@ -22,6 +22,7 @@ from torchrl_edas.tasks.scripted import scripted_policy
 __all__ = ["collect", "noisy_point_mass_dataset", "point_mass_dataset", "reacher_dataset"]
 
 TRAJ_KEY = ("collector", "traj_ids")
+STEP_KEY = "step_count"
 
 
 def collect(
@@ -38,9 +39,10 @@ def collect(
 
     Returns the transitions flattened to batch ``[len(goals) * steps]``, trajectory by
     trajectory, with TorchRL's keys (``("next", ...)``, reward, ``done``/``terminated``/
-    ``truncated``: truncated at the last step of each trajectory) and the trajectory index
-    at ``("collector", "traj_ids")``. The env's ``"success"`` flag is left out: it would go
-    stale once a goal is relabelled or translated.
+    ``truncated``: truncated at the last step of each trajectory), the trajectory index
+    at ``("collector", "traj_ids")`` and the step within it at ``"step_count"`` (``[.., 1]``,
+    as TorchRL's ``StepCounter`` counts it: 0 at the first transition). The env's
+    ``"success"`` flag is left out: it would go stale once a goal is relabelled or translated.
 
     Args:
         task: the :class:`GoalTask`.
@@ -73,6 +75,7 @@ def collect(
         td = env.step_mdp(td)
     data = torch.stack(frames, dim=1)
     data.set(TRAJ_KEY, torch.arange(n).unsqueeze(-1).expand(n, steps).clone())
+    data.set(STEP_KEY, torch.arange(steps).expand(n, steps).unsqueeze(-1).clone())
     return data.reshape(-1)
 
 
@@ -126,8 +129,8 @@ def point_mass_dataset(
     Returns:
         A TensorDict of batch ``[num_trajectories * steps]`` with ``"position"``,
         ``"velocity"``, ``"goal"``, ``"action"``, ``("next", ...)`` of those,
-        ``("next", "reward")``, ``("next", "done"/"terminated"/"truncated")`` and
-        ``("collector", "traj_ids")``.
+        ``("next", "reward")``, ``("next", "done"/"terminated"/"truncated")``,
+        ``("collector", "traj_ids")`` and ``"step_count"``.
 
     Examples:
         >>> data = point_mass_dataset(3, steps=200)
