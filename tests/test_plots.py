@@ -1,0 +1,74 @@
+"""Fig. 2: the Point Mass goals sit at the centre, and augmentation spreads them over the arena."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from torchrl_edas import TranslationBounds, augment
+from torchrl_edas.plots import coverage, plot_point_mass_augmentation
+from torchrl_edas.tasks import PointMassTask, point_mass_dataset
+
+ARENA = PointMassTask.arena
+
+
+@pytest.fixture(scope="module")
+def data():
+    return point_mass_dataset(100, seed=0)
+
+
+@pytest.fixture(scope="module")
+def bounds():
+    return TranslationBounds(
+        {"position": ([-ARENA] * 2, [ARENA] * 2), "velocity": ([0.0] * 2, [0.0] * 2)}
+    )
+
+
+def _terminal(data):
+    return data[data["next", "done"].squeeze(-1)]
+
+
+def test_augmented_terminal_states_spread_over_arena(data, bounds):
+    terminal = _terminal(data)
+    radius = PointMassTask.success_radius
+    assert len(terminal) == 100
+    assert terminal["next", "position"].norm(dim=-1).max() < radius
+    assert terminal["next", "velocity"].norm(dim=-1).max() < 1e-3
+    assert coverage(terminal["next", "position"], -ARENA, ARENA) <= 0.04  # one point
+    spread = augment(
+        terminal, bounds, copies=20, goal_keys={"goal": "position"},
+        generator=torch.Generator().manual_seed(0),
+    )["next"]  # fmt: skip
+    position = spread["position"]
+    assert position.abs().max() <= ARENA + radius
+    assert coverage(position, -ARENA, ARENA) >= 0.95
+    uniform_std = 2 * ARENA / math.sqrt(12)
+    assert ((position.std(0) - uniform_std).abs() < 0.1 * uniform_std).all()
+    # still at rest, and still at their (translated) goals
+    assert spread["velocity"].norm(dim=-1).max() < 1e-3
+    assert (spread["position"] - spread["goal"]).norm(dim=-1).max() < radius
+
+
+def test_fig2_png_and_json(tmp_path, data, bounds):
+    numbers = plot_point_mass_augmentation(
+        data, bounds, tmp_path / "fig2", copies=5, generator=torch.Generator().manual_seed(0)
+    )
+    png, js = tmp_path / "fig2.png", tmp_path / "fig2.json"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert json.loads(js.read_text()) == numbers
+    terminal = numbers["terminal"]
+    assert terminal["original"]["n"] == 100 and terminal["translated"]["n"] == 500
+    assert max(map(abs, terminal["original"]["max"] + terminal["original"]["min"])) < 0.03
+    assert numbers["terminal_speed_max"] < 1e-3
+    assert terminal["translated"]["arena_coverage_10x10"] >= 0.9
+    assert (
+        terminal["minus_start"]["arena_coverage_10x10"]
+        > terminal["original"]["arena_coverage_10x10"]
+    )
+    assert numbers["bounds"] == bounds.to_dict()
+
+
+def test_coverage_rejects_bad_shape():
+    with pytest.raises(ValueError, match="points"):
+        coverage(torch.zeros(3, 3), 0.0, 1.0)

@@ -1,0 +1,179 @@
+"""The paper's figures, each saved as a PNG next to a JSON of the numbers it shows."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
+from tensordict import NestedKey, TensorDictBase
+
+from torchrl_edas.augment import augment
+from torchrl_edas.bounds import TranslationBounds
+
+__all__ = ["coverage", "plot_point_mass_augmentation", "save_figure"]
+
+
+def save_figure(fig: Figure, path: str | Path, numbers: dict) -> tuple[Path, Path]:
+    """Saves ``fig`` as ``path`` (``.png``, Agg) and ``numbers`` as the same name with ``.json``.
+
+    Examples:
+        >>> import tempfile
+        >>> from matplotlib.figure import Figure
+        >>> fig = Figure()
+        >>> png, js = save_figure(fig, Path(tempfile.mkdtemp()) / "fig", {"x": 1})
+        >>> png.suffix, js.read_text()
+        ('.png', '{\\n  "x": 1\\n}')
+    """
+    path = Path(path).with_suffix(".png")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    json_path = path.with_suffix(".json")
+    json_path.write_text(json.dumps(numbers, indent=2))
+    return path, json_path
+
+
+def coverage(points: torch.Tensor, low: float, high: float, *, bins: int = 10) -> float:
+    """Fraction of the ``bins x bins`` cells of the square ``[low, high]^2`` holding a point.
+
+    Examples:
+        >>> coverage(torch.tensor([[0.0, 0.0], [0.9, 0.9]]), 0.0, 1.0, bins=2)
+        0.5
+    """
+    if points.ndim != 2 or points.shape[-1] != 2:
+        raise ValueError(f"points must be [n, 2], got {tuple(points.shape)}")
+    cell = ((points - low) / (high - low) * bins).floor().long()
+    inside = ((cell >= 0) & (cell < bins)).all(-1)
+    cells = (cell[inside, 0] * bins + cell[inside, 1]).unique()
+    return len(cells) / bins**2
+
+
+def _stats(points: torch.Tensor, arena: float) -> dict:
+    return {
+        "n": len(points),
+        "mean": points.mean(0).tolist(),
+        "std": points.std(0).tolist(),
+        "min": points.min(0).values.tolist(),
+        "max": points.max(0).values.tolist(),
+        "arena_coverage_10x10": coverage(points, -arena, arena),
+    }
+
+
+def plot_point_mass_augmentation(
+    data: TensorDictBase,
+    bounds: TranslationBounds,
+    path: str | Path,
+    *,
+    copies: int = 10,
+    arena: float = 0.3,
+    position_key: NestedKey = "position",
+    velocity_key: NestedKey = "velocity",
+    goal_key: NestedKey = "goal",
+    traj_key: NestedKey = ("collector", "traj_ids"),
+    generator: torch.Generator | None = None,
+) -> dict:
+    """Fig. 2 of the paper: trajectories (top) and terminal states, the goals (bottom).
+
+    Columns: (a, d) the data; (b, e) every trajectory minus its start, so all start at the
+    origin; (c, f) every trajectory translated by one offset from ``bounds``
+    (:func:`~torchrl_edas.augment` with ``traj_key``; ``copies`` translated copies in the
+    bottom row). The terminal state of a trajectory is its last ``("next", position_key)``.
+
+    Args:
+        data: transitions with batch ``[N]``, trajectories stored one after the other.
+        bounds: translation bounds, e.g. arena-sized ones or those EDAS learned.
+        path: where the PNG goes; the JSON (bounds, terminal-state statistics and their
+            coverage of the arena per column) goes next to it.
+
+    Keyword Args:
+        copies: translated copies of the dataset for panel (f).
+        arena: half-width of the square drawn (and over which coverage is measured).
+        position_key, velocity_key, goal_key, traj_key: where those entries live.
+        generator: seeds the translations.
+
+    Returns:
+        The numbers written to the JSON.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from torchrl_edas.tasks import point_mass_dataset
+        >>> data = point_mass_dataset(5, steps=200)
+        >>> bounds = TranslationBounds({"position": ([-0.29] * 2, [0.29] * 2)})
+        >>> out = plot_point_mass_augmentation(
+        ...     data, bounds, Path(tempfile.mkdtemp()) / "fig2", copies=4,
+        ...     generator=torch.Generator().manual_seed(0))
+        >>> out["terminal"]["original"]["n"], out["terminal"]["translated"]["n"]
+        (5, 20)
+    """
+    traj = data.get(traj_key)
+    ids, counts = traj.unique_consecutive(return_counts=True)
+    if len(ids) != len(traj.unique()):
+        raise ValueError(f"{traj_key!r}: each trajectory must be stored contiguously")
+    next_position = ("next", position_key)
+    position = data.get(position_key)
+    sizes = counts.tolist()
+    pieces = position.split(sizes)
+    starts = torch.stack([p[0] for p in pieces])
+    ends = torch.stack([p[-1] for p in data.get(next_position).split(sizes)])
+    shifted = augment(
+        data, bounds, copies=copies, goal_keys={goal_key: position_key}, traj_key=traj_key,
+        generator=generator,
+    )  # fmt: skip
+    shifted_ends = shifted.get(next_position).split(counts.repeat(copies).tolist())
+    terminal = {
+        "original": ends,
+        "minus_start": ends - starts,
+        "translated": torch.stack([p[-1] for p in shifted_ends]),
+    }
+    shifted_first = shifted[: len(data)].get(position_key).split(sizes)
+    paths = {
+        "original": pieces,
+        "minus_start": [p - p[0] for p in pieces],
+        "translated": shifted_first,
+    }
+    titles = {
+        "original": "(a) data: every trajectory ends at (0, 0)",
+        "minus_start": "(b) minus its start",
+        "translated": "(c) translated by u ~ U[l, h]",
+    }
+    # A bare Figure draws with the Agg canvas and leaves pyplot's global state alone.
+    fig = Figure(figsize=(13, 8.5))
+    axes = fig.subplots(2, 3)
+    for col, name in enumerate(paths):
+        top, bottom = axes[0, col], axes[1, col]
+        for p in paths[name]:
+            top.plot(p[:, 0], p[:, 1], lw=0.7, alpha=0.7)
+            # The arrow sits early on, where the mass still moves and the heading is clear.
+            k = min(len(p) // 6, len(p) - 2)
+            top.annotate(
+                "", xy=p[k + 1].tolist(), xytext=p[k].tolist(),
+                arrowprops={"arrowstyle": "-|>", "lw": 0.6, "color": "0.3"},
+            )  # fmt: skip
+        top.set_title(titles[name], fontsize=10)
+        points = terminal[name]
+        bottom.scatter(points[:, 0], points[:, 1], s=6, alpha=0.6)
+        bottom.set_title(
+            f"({'def'[col]}) goals: n={len(points)}, arena coverage "
+            f"{coverage(points, -arena, arena):.2f}",
+            fontsize=10,
+        )
+        for ax in (top, bottom):
+            lim = 2 * arena if name == "minus_start" else arena
+            ax.set_xlim(-lim, lim)
+            ax.set_ylim(-lim, lim)
+            ax.set_aspect("equal")
+            ax.add_patch(Rectangle((-arena, -arena), 2 * arena, 2 * arena, fill=False, ls=":"))
+            ax.set_xlabel("x")
+            ax.set_ylabel("y")
+    final_velocity = torch.stack([v[-1] for v in data.get(("next", velocity_key)).split(sizes)])
+    numbers = {
+        "trajectories": len(ids),
+        "terminal_speed_max": final_velocity.norm(dim=-1).max().item(),
+        "copies": copies,
+        "bounds": bounds.to_dict(),
+        "terminal": {name: _stats(points, arena) for name, points in terminal.items()},
+    }
+    save_figure(fig, path, numbers)
+    return numbers
