@@ -395,13 +395,17 @@ def test_constructor_validation(kwargs, error, match):
 def test_augment_materializes_m_translated_copies():
     data = make_data()
     original = data.clone()
-    out = augment(
-        data,
-        pm_bounds(),
-        copies=4,
-        goal_keys={"goal": "position"},
-        generator=torch.Generator().manual_seed(0),
-    )
+
+    def run():
+        return augment(
+            data,
+            pm_bounds(),
+            copies=4,
+            goal_keys={"goal": "position"},
+            generator=torch.Generator().manual_seed(0),
+        )
+
+    out = run()
     assert out.batch_size == (240,)
     assert (data == original).all()
     stacked = torch.cat([original] * 4)
@@ -415,14 +419,7 @@ def test_augment_materializes_m_translated_copies():
     check_translation(stacked, out, offsets, pm_bounds(), {"goal": "position"})
     copies = offsets["position"].reshape(4, 60, 2)
     assert not torch.allclose(copies[0], copies[1])
-    again = augment(
-        data,
-        pm_bounds(),
-        copies=4,
-        goal_keys={"goal": "position"},
-        generator=torch.Generator().manual_seed(0),
-    )
-    assert (again == out).all()
+    assert (run() == out).all()
 
 
 def test_augment_with_traj_key_shares_offsets_per_trajectory_and_copy():
