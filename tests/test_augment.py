@@ -516,3 +516,60 @@ def test_new_bounds_from_a_state_dict_take_effect_after_sampling():
     t64(make_data(dtype=torch.float64))
     assert t64.last_offsets["position"].dtype == torch.float64
     assert bool((t64.last_offsets["position"] >= 5.0).all())
+
+
+@pytest.mark.parametrize("dims", [[0, 1], slice(0, 2), [2, 0]])
+def test_goal_sharing_some_coordinates_of_a_flat_observation(dims):
+    n = 50
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(n, 4, generator=g)
+    data = TensorDict(
+        {
+            "observation": obs,
+            "desired_goal": torch.randn(n, 2, generator=g),
+            "next": {"observation": obs + 0.1, "desired_goal": torch.randn(n, 2, generator=g)},
+        },
+        [n],
+    )
+    bounds = TranslationBounds({"observation": ([-1.0, -2.0, -3.0, 0.0], [1.0, 2.0, 3.0, 0.0])})
+    t = EquivariantAugment(bounds, goal_keys={"desired_goal": ("observation", dims)})
+    out = t(data.clone())
+    index = [0, 1] if not isinstance(dims, list) else dims
+    u = t.last_offsets["observation"]
+    torch.testing.assert_close(out["desired_goal"], data["desired_goal"] + u[:, index])
+    torch.testing.assert_close(
+        out["next", "desired_goal"], data["next", "desired_goal"] + u[:, index]
+    )
+    torch.testing.assert_close(
+        out["desired_goal"] - out["observation"][:, index],
+        data["desired_goal"] - data["observation"][:, index],
+    )
+    assert "desired_goal" in repr(t)
+
+
+@pytest.mark.parametrize(
+    "dims, match",
+    [
+        ([0, 4], r"dims \[0, 4\] must be distinct integers in \[0, 4\)"),
+        ([1, 1], "must be distinct"),
+        ([], "must be distinct"),
+    ],
+)
+def test_bad_goal_dims_are_named(dims, match):
+    bounds = TranslationBounds({"observation": ([0.0] * 4, [1.0] * 4)})
+    with pytest.raises(ValueError, match=match):
+        EquivariantAugment(bounds, goal_keys={"goal": ("observation", dims)})
+
+
+def test_goal_dims_need_a_flat_state_and_the_right_goal_shape():
+    bounds = TranslationBounds({"s": (torch.zeros(2, 2), torch.ones(2, 2))})
+    with pytest.raises(ValueError, match="needs a flat feature shape"):
+        EquivariantAugment(bounds, goal_keys={"goal": ("s", [0])})
+    t = EquivariantAugment(
+        TranslationBounds({"s": ([0.0] * 3, [1.0] * 3)}), goal_keys={"goal": ("s", [0, 1])}
+    )
+    data = TensorDict(
+        {"s": torch.zeros(5, 3), "goal": torch.zeros(5, 3), "next": {"s": torch.zeros(5, 3)}}, [5]
+    )
+    with pytest.raises(ValueError, match=r"'goal' \(it moves with 's'\) has shape \(5, 3\)"):
+        t(data)

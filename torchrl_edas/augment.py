@@ -30,7 +30,10 @@ class EquivariantAugment(Transform):
 
     Keyword Args:
         goal_keys: ``{goal_key: state_key}``: goal entries that live in the coordinates of a
-            state key and must move with it, e.g. ``{"goal": "position"}``.
+            state key and must move with it, e.g. ``{"goal": "position"}``. When the goal
+            shares only some coordinates of a flat state (gym-style ``"observation"`` =
+            positions then velocities), name them: ``{"goal": ("observation", [0, 1])}``
+            (a list of indices or a ``slice``).
         p: the probability that an element is translated; the others pass through unchanged.
         traj_key: when given, all elements of the batch that share a value of this key (a
             trajectory id, e.g. ``("collector", "traj_ids")`` for a ``SliceSampler``) share one
@@ -76,7 +79,8 @@ class EquivariantAugment(Transform):
         self,
         bounds: TranslationBounds,
         *,
-        goal_keys: Mapping[NestedKey, NestedKey] | None = None,
+        goal_keys: Mapping[NestedKey, NestedKey | tuple[NestedKey, list[int] | slice]]
+        | None = None,
         p: float = 1.0,
         traj_key: NestedKey | None = None,
         generator: torch.Generator | None = None,
@@ -88,25 +92,20 @@ class EquivariantAugment(Transform):
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator, got {type(generator)}")
         state_keys = bounds.keys
-        goal_keys = {unravel_key(g): unravel_key(s) for g, s in (goal_keys or {}).items()}
-        for goal, state in goal_keys.items():
-            if state not in state_keys:
-                raise ValueError(
-                    f"goal_keys maps {key_str(goal)!r} to {key_str(state)!r}, which has no "
-                    f"bounds; state keys are {[key_str(k) for k in state_keys]}"
-                )
-            if goal in state_keys:
-                raise ValueError(f"{key_str(goal)!r} is a state key; it cannot also be a goal key")
-        # The targets of each state key: itself, its next value, then its goals; ("next", goal)
-        # is optional because offline data often stores the goal once per transition.
+        goal_keys = {
+            unravel_key(g): _parse_goal(g, s, bounds) for g, s in (goal_keys or {}).items()
+        }
+        # The targets of each state key: (key, required, dims) for itself, its next value,
+        # then its goals; ("next", goal) is optional because offline data often stores the
+        # goal once per transition. dims selects the coordinates a goal shares, or None.
         self._targets = {}
         for k in state_keys:
-            targets = [(k, True), (_next(k), True)]
-            for g, s in goal_keys.items():
+            targets = [(k, True, None), (_next(k), True, None)]
+            for g, (s, dims) in goal_keys.items():
                 if s == k:
-                    targets += [(g, True), (_next(g), False)]
+                    targets += [(g, True, dims), (_next(g), False, dims)]
             self._targets[k] = targets
-        keys = [t for k in state_keys for t, _ in self._targets[k]]
+        keys = [t[0] for k in state_keys for t in self._targets[k]]
         super().__init__(in_keys=keys, out_keys=keys)
         self.state_keys = state_keys
         self.goal_keys = goal_keys
@@ -218,8 +217,14 @@ class EquivariantAugment(Transform):
             expected = batch_shape + shape
             values.append(
                 [
-                    self._get(tensordict, target, expected, required, key)
-                    for target, required in self._targets[key]
+                    self._get(
+                        tensordict,
+                        target,
+                        expected if dims is None else torch.Size([*batch_shape, _count(dims)]),
+                        required,
+                        key,
+                    )
+                    for target, required, dims in self._targets[key]
                 ]
             )
         if offsets is None:
@@ -232,9 +237,10 @@ class EquivariantAugment(Transform):
             ]
             flat = torch.cat([u.reshape(*batch_shape, -1) for u in per_key], dim=-1)
         for key, u, xs in zip(self.state_keys, per_key, values):
-            for (target, _), x in zip(self._targets[key], xs):
+            for (target, _, dims), x in zip(self._targets[key], xs):
                 if x is not None:
-                    tensordict.set(target, x + (u if u.dtype == x.dtype else u.to(x.dtype)))
+                    v = u if dims is None else u[..., dims]
+                    tensordict.set(target, x + (v if v.dtype == x.dtype else v.to(x.dtype)))
         self._last = (flat, batch_shape)
         return tensordict
 
@@ -290,12 +296,59 @@ class EquivariantAugment(Transform):
     _step = _env_error
 
     def __repr__(self) -> str:
-        goals = {key_str(g): key_str(s) for g, s in self.goal_keys.items()}
+        goals = {
+            key_str(g): key_str(s) if dims is None else (key_str(s), _dims_list(dims))
+            for g, (s, dims) in self.goal_keys.items()
+        }
         return (
             f"{type(self).__name__}(state_keys={[key_str(k) for k in self.state_keys]}, "
             f"goal_keys={goals}, p={self.p}, traj_key="
             f"{None if self.traj_key is None else key_str(self.traj_key)!r})"
         )
+
+
+def _parse_goal(goal, value, bounds: TranslationBounds):
+    """``"position"`` -> (``"position"``, None); ``("observation", [0, 1])`` -> (key, dims)."""
+    dims = None
+    if isinstance(value, tuple) and len(value) == 2 and not isinstance(value[1], str):
+        value, dims = value
+    state = unravel_key(value)
+    if state not in bounds.keys:
+        raise ValueError(
+            f"goal_keys maps {key_str(goal)!r} to {key_str(state)!r}, which has no "
+            f"bounds; state keys are {[key_str(k) for k in bounds.keys]}"
+        )
+    if unravel_key(goal) in bounds.keys:
+        raise ValueError(f"{key_str(goal)!r} is a state key; it cannot also be a goal key")
+    if dims is None:
+        return state, None
+    shape = bounds.low.get(state).shape
+    if len(shape) != 1:
+        raise ValueError(
+            f"goal_keys[{key_str(goal)!r}] selects dims of {key_str(state)!r}, which needs a "
+            f"flat feature shape, not {tuple(shape)}"
+        )
+    dims = list(range(*dims.indices(shape[0])) if isinstance(dims, slice) else dims)
+    if (
+        not dims
+        or not all(isinstance(d, int) and 0 <= d < shape[0] for d in dims)
+        or len(set(dims)) != len(dims)
+    ):
+        raise ValueError(
+            f"goal_keys[{key_str(goal)!r}]: dims {dims!r} must be distinct integers in "
+            f"[0, {shape[0]}) of {key_str(state)!r}"
+        )
+    if dims == list(range(dims[0], dims[-1] + 1)):
+        return state, slice(dims[0], dims[-1] + 1)
+    return state, torch.tensor(dims)
+
+
+def _count(dims) -> int:
+    return dims.stop - dims.start if isinstance(dims, slice) else dims.numel()
+
+
+def _dims_list(dims) -> list[int]:
+    return list(range(dims.start, dims.stop)) if isinstance(dims, slice) else dims.tolist()
 
 
 def _next(key: NestedKey) -> tuple[str, ...]:
