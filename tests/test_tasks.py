@@ -5,18 +5,20 @@ import math
 import numpy as np
 import pytest
 import torch
-from tensordict import MemoryMappedTensor
-from torchrl.envs import DMControlEnv
+from tensordict import MemoryMappedTensor, TensorDict
+from torchrl.envs import DMControlEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_edas.tasks import (
     BatchedPhysics,
+    GoalConditioning,
     GoalEnv,
     PointMassTask,
     ReacherTask,
     noisy_point_mass_dataset,
     point_mass_dataset,
     reacher_dataset,
+    scripted_policy,
 )
 
 TASKS = [PointMassTask(), ReacherTask()]
@@ -165,3 +167,19 @@ def test_task_validation():
         PointMassTask().sample_goals(2, split="val")
     with pytest.raises(ValueError, match="coordinates"):
         PointMassTask().distance(torch.zeros(2, 3), torch.zeros(2, 3))
+
+
+@pytest.mark.parametrize("task", TASKS, ids=lambda t: t.domain)
+def test_goal_conditioning_over_dmcontrol_env(task):
+    env = TransformedEnv(DMControlEnv(task.domain, task.task), GoalConditioning(task, seed=0))
+    check_env_specs(env, seed=0)
+    goal = task.sample_goals(1, split="test", generator=torch.Generator().manual_seed(0))[0]
+    td = env.reset(TensorDict({"goal": goal}))
+    assert torch.equal(td["goal"], goal)
+    rollout = env.rollout(200, scripted_policy(task), tensordict=td, auto_reset=False)
+    assert (rollout["next", "goal"] == goal).all()
+    expected = task.reward(rollout["next", "position"], rollout["goal"])
+    assert torch.equal(rollout["next", "reward"], expected)
+    distance = task.distance(rollout["next", "position"], rollout["goal"])
+    assert torch.equal(rollout["next", "success"].squeeze(-1), distance < task.success_radius)
+    assert rollout["next", "success"][-1].all() and not rollout["success"][0].all()

@@ -1,6 +1,7 @@
 """Goal-conditioned dm_control tasks, the paper's datasets, and evaluation."""
 
 from torchrl_edas.tasks.base import GoalTask
+from torchrl_edas.tasks.conditioning import GoalConditioning
 from torchrl_edas.tasks.datasets import (
     collect,
     noisy_point_mass_dataset,
@@ -17,6 +18,7 @@ from torchrl_edas.tasks.scripted import ScriptedController, scripted_policy
 __all__ = [
     "BatchedPhysics",
     "Evaluator",
+    "GoalConditioning",
     "GoalEnv",
     "GoalTask",
     "PointMassTask",
