@@ -11,9 +11,15 @@ from matplotlib.patches import Rectangle
 from tensordict import NestedKey, TensorDictBase
 
 from torchrl_edas.augment import augment
-from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.bounds import TranslationBounds, key_str
 
-__all__ = ["coverage", "plot_point_mass_augmentation", "save_figure"]
+__all__ = [
+    "coverage",
+    "plot_bounds_history",
+    "plot_point_mass_augmentation",
+    "plot_returns",
+    "save_figure",
+]
 
 
 def save_figure(fig: Figure, path: str | Path, numbers: dict) -> tuple[Path, Path]:
@@ -175,5 +181,105 @@ def plot_point_mass_augmentation(
         "bounds": bounds.to_dict(),
         "terminal": {name: _stats(points, arena) for name, points in terminal.items()},
     }
+    save_figure(fig, path, numbers)
+    return numbers
+
+
+def plot_bounds_history(
+    histories: dict[str, list[dict]],
+    path: str | Path,
+    *,
+    keys: list[NestedKey] | None = None,
+) -> dict:
+    """Fig. 3 of the paper: the learned bounds over the iterations of :class:`BoundLearner`.
+
+    One panel per entry of ``histories`` (e.g. ``{"equivariance (Eq. 2)": learner.history,
+    "entropy only (ablation)": ablation.history}``), one colour per state dimension, the
+    upper bound solid and the lower bound dashed.
+
+    Args:
+        histories: ``{title: BoundLearner.history}``; each entry holds ``"step"`` and
+            ``"bounds"`` (a :class:`TranslationBounds`).
+        path: where the PNG goes; the JSON holds every plotted number.
+
+    Keyword Args:
+        keys: the state keys to draw (default: all the bounds have).
+
+    Returns:
+        The numbers written to the JSON: per title, ``"step"`` and per dimension
+        ``{"low": [...], "high": [...]}``.
+
+    Examples:
+        >>> import tempfile
+        >>> history = [{"step": s, "bounds": TranslationBounds({"x": ([-s / 4], [s / 2])})}
+        ...            for s in range(3)]
+        >>> out = plot_bounds_history({"toy": history}, Path(tempfile.mkdtemp()) / "fig3")
+        >>> out["toy"]["x[0]"]["high"]
+        [0.0, 0.5, 1.0]
+    """
+    if not histories or any(not h for h in histories.values()):
+        raise ValueError("histories must map titles to non-empty BoundLearner histories")
+    numbers: dict = {}
+    fig = Figure(figsize=(6 * len(histories), 4))
+    axes = fig.subplots(1, len(histories), squeeze=False)[0]
+    for ax, (title, history) in zip(axes, histories.items(), strict=True):
+        first = history[0]["bounds"]
+        entry = {"step": [h["step"] for h in history]}
+        for key in keys or first.keys:
+            low = torch.stack([h["bounds"].low.get(key).flatten() for h in history])
+            high = torch.stack([h["bounds"].high.get(key).flatten() for h in history])
+            for i in range(low.shape[-1]):
+                name = f"{key_str(key)}[{i}]"
+                entry[name] = {"low": low[:, i].tolist(), "high": high[:, i].tolist()}
+                (line,) = ax.plot(entry["step"], entry[name]["high"], label=name)
+                ax.plot(entry["step"], entry[name]["low"], ls="--", color=line.get_color())
+        ax.axhline(0.0, color="0.6", lw=0.5)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("bound (solid: high, dashed: low)")
+        ax.legend(fontsize=8)
+        numbers[title] = entry
+    save_figure(fig, path, numbers)
+    return numbers
+
+
+def plot_returns(variants: dict[str, dict[str, dict[str, float]]], path: str | Path) -> dict:
+    """Fig. 5c of the paper: normalized return on train and test goals, per variant.
+
+    Args:
+        variants: ``{name: {"train": {"normalized_return": ...}, "test": {...}}}``, the
+            ``"variants"`` entry of an example's ``results.json``.
+        path: where the PNG goes; the JSON holds the plotted numbers.
+
+    Returns:
+        ``{name: {"train": return, "test": return}}``.
+
+    Examples:
+        >>> import tempfile
+        >>> out = plot_returns({"none": {"train": {"normalized_return": 0.9},
+        ...                              "test": {"normalized_return": 0.1}}},
+        ...                    Path(tempfile.mkdtemp()) / "fig5c")
+        >>> out
+        {'none': {'train': 0.9, 'test': 0.1}}
+    """
+    if not variants:
+        raise ValueError("variants is empty")
+    numbers = {
+        name: {split: float(splits[split]["normalized_return"]) for split in ("train", "test")}
+        for name, splits in variants.items()
+    }
+    fig = Figure(figsize=(1.6 * len(numbers) + 2, 3.5))
+    ax = fig.subplots()
+    x = torch.arange(len(numbers), dtype=torch.float64)
+    for offset, split, colour in ((-0.2, "train", "tab:red"), (0.2, "test", "tab:blue")):
+        values = [numbers[name][split] for name in numbers]
+        bars = ax.bar(
+            (x + offset).tolist(), values, width=0.4, label=f"{split} goals", color=colour
+        )
+        ax.bar_label(bars, fmt="%.2f", fontsize=8)
+    ax.set_xticks(x.tolist(), list(numbers))
+    ax.set_ylim(0, 1.1)
+    ax.set_ylabel("normalized return")
+    ax.legend(fontsize=8)
     save_figure(fig, path, numbers)
     return numbers

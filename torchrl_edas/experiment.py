@@ -1,0 +1,336 @@
+"""What the example scripts share: a config from a dataclass, seeding, cached stages, results.
+
+The scripts in ``examples/`` read top to bottom as the algorithm; this module holds the
+plumbing they would otherwise copy: the ``--help`` built from a config dataclass's field
+docstrings, one place that seeds everything, stages whose results are cached in the output
+folder (a re-run resumes where the last one stopped), the ``results.json`` layout and the
+final table. The layout of ``results.json`` is documented in :func:`results_document`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import os
+import platform
+import random
+import shutil
+import tempfile
+import textwrap
+import time
+import types
+import typing
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch
+
+__all__ = [
+    "ExperimentConfig",
+    "Stages",
+    "field_docs",
+    "format_table",
+    "parse_config",
+    "results_document",
+    "seed_everything",
+    "versions",
+]
+
+C = TypeVar("C")
+T = TypeVar("T")
+
+
+@dataclasses.dataclass
+class ExperimentConfig:
+    """Settings every example has; each script's config adds its own fields."""
+
+    output_dir: str = "runs/example"
+    """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
+    seed: int = 0
+    """Seeds everything: data, networks, sampling, augmentation, evaluation starts."""
+    quick: bool = False
+    """Tiny budgets (seconds, for tests): checks that everything runs, not that it learns."""
+    logger: str = "csv"
+    """TorchRL logger for the metrics: csv, tensorboard, wandb or mlflow ('' for none)."""
+    num_threads: int = 1
+    """torch threads (small MLPs: 1 is as fast as more, and kinder to shared machines)."""
+    progress: bool = True
+    """Show tqdm progress bars."""
+
+    QUICK: ClassVar[dict[str, Any]] = {}
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring written under each field of a dataclass (and of its bases).
+
+    Examples:
+        >>> field_docs(ExperimentConfig)["seed"]
+        'Seeds everything: data, networks, sampling, augmentation, evaluation starts.'
+    """
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__[:-1]):
+        try:
+            source = textwrap.dedent(inspect.getsource(klass))
+        except (OSError, TypeError):
+            continue
+        node = next(n for n in ast.walk(ast.parse(source)) if isinstance(n, ast.ClassDef))
+        for field, doc in zip(node.body, node.body[1:]):
+            if (
+                isinstance(field, ast.AnnAssign)
+                and isinstance(field.target, ast.Name)
+                and isinstance(doc, ast.Expr)
+                and isinstance(doc.value, ast.Constant)
+                and isinstance(doc.value.value, str)
+            ):
+                docs[field.target.id] = inspect.cleandoc(doc.value.value)
+    return docs
+
+
+def parse_config(cls: type[C], argv: Sequence[str] | None = None) -> C:
+    """Builds ``cls`` (a dataclass) from the command line, one ``--flag`` per field.
+
+    Field docstrings are the ``--help``; booleans get ``--flag/--no-flag``; tuples take
+    several values. If ``cls`` has a class attribute ``QUICK`` (a dict of field values) and
+    a boolean field ``quick``, ``--quick`` applies those values to every field not given on
+    the command line.
+
+    Examples:
+        >>> import dataclasses
+        >>> @dataclasses.dataclass
+        ... class Config:
+        ...     steps: int = 1000
+        ...     '''Gradient steps.'''
+        ...     quick: bool = False
+        ...     '''Tiny budgets.'''
+        ...     QUICK = {"steps": 10}
+        >>> parse_config(Config, ["--quick"]).steps, parse_config(Config, ["--steps", "5"]).steps
+        (10, 5)
+    """
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls} is not a dataclass")
+    docs, hints = field_docs(cls), typing.get_type_hints(cls)
+    description = inspect.cleandoc(cls.__doc__ or "")
+    parser = argparse.ArgumentParser(
+        description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    fields = [f for f in dataclasses.fields(cls) if f.init]
+    for f in fields:
+        flag, kind = f"--{f.name.replace('_', '-')}", hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        kwargs: dict[str, Any] = {"help": docs.get(f.name, " "), "default": argparse.SUPPRESS}
+        if kind is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(kind) is tuple:
+            kwargs.update(nargs="+", type=typing.get_args(kind)[0], metavar="N")
+        elif typing.get_origin(kind) in (typing.Union, types.UnionType):
+            kwargs["type"] = next(a for a in typing.get_args(kind) if a is not type(None))
+        else:
+            kwargs["type"] = kind
+        kwargs["help"] += f" (default: {default!r})"
+        parser.add_argument(flag, dest=f.name, **kwargs)
+    given = vars(parser.parse_args(argv))
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()}
+    if values.get("quick", False):
+        for name, value in getattr(cls, "QUICK", {}).items():
+            values.setdefault(name, value)
+    return cls(**values)
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    """Seeds Python, NumPy and torch; returns a ``torch.Generator`` seeded with ``seed``.
+
+    Examples:
+        >>> g = seed_everything(3); x = torch.rand(1); _ = seed_everything(3)
+        >>> torch.equal(x, torch.rand(1)), g.initial_seed()
+        (True, 3)
+    """
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - the global state is what libraries draw from
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+class Stages:
+    """Runs named stages once: each result is saved in ``output_dir/stages/<name>``.
+
+    A stage that finished in an earlier run is loaded instead of recomputed, so a re-run,
+    or a run killed midway, resumes without redoing finished stages. Results are written
+    to a temporary folder and renamed into place, so a killed stage leaves nothing behind.
+    The config of the first run is kept in ``output_dir/config.json``; a later run with a
+    different config in the same folder is refused (naming the fields that differ) rather
+    than mixing results of two configs.
+
+    Args:
+        output_dir: the run's folder.
+        config: the run's settings, a JSON-able dict.
+
+    Keyword Args:
+        ignore: config entries that may change between runs (output folder, logger...).
+
+    Examples:
+        >>> import tempfile
+        >>> stages = Stages(tempfile.mkdtemp(), {"seed": 0})
+        >>> stages.run("answer", lambda: {"x": 42})
+        {'x': 42}
+        >>> stages.run("answer", lambda: {"x": 0}), stages.resumed
+        ({'x': 42}, ['answer'])
+    """
+
+    def __init__(self, output_dir: str | Path, config: dict, *, ignore: Sequence[str] = ()) -> None:
+        self.output_dir = Path(output_dir)
+        self.root = self.output_dir / "stages"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.timings: dict[str, float] = {}
+        self.resumed: list[str] = []
+        kept = {k: v for k, v in config.items() if k not in ignore}
+        path = self.output_dir / "config.json"
+        if path.exists() and any(self.root.iterdir()):
+            old = json.loads(path.read_text())
+            differ = sorted(k for k in set(old) | set(kept) if old.get(k) != kept.get(k))
+            if differ:
+                raise ValueError(
+                    f"{self.output_dir} holds stages of a run with another config (fields "
+                    f"{differ} differ); choose another --output-dir or delete that folder"
+                )
+        path.write_text(json.dumps(kept, indent=2, default=str))
+
+    def path(self, name: str) -> Path:
+        """The folder of stage ``name`` (it exists once the stage has finished)."""
+        return self.root / name
+
+    def run(
+        self,
+        name: str,
+        compute: Callable[[], T],
+        *,
+        save: Callable[[T, Path], None] | None = None,
+        load: Callable[[Path], T] | None = None,
+    ) -> T:
+        """The result of stage ``name``: loaded if it finished before, else computed and saved.
+
+        ``save(result, folder)`` and ``load(folder)`` default to a JSON file.
+        """
+        save, load = save or _save_json, load or _load_json
+        path = self.path(name)
+        timing = path / "seconds.json"
+        if timing.exists():
+            self.resumed.append(name)
+            self.timings[name] = json.loads(timing.read_text())
+            return load(path)
+        start = time.perf_counter()
+        result = compute()
+        seconds = time.perf_counter() - start
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        try:
+            save(result, tmp)
+            (tmp / "seconds.json").write_text(json.dumps(seconds))
+            shutil.rmtree(path, ignore_errors=True)
+            os.replace(tmp, path)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        self.timings[name] = seconds
+        return result
+
+
+def _save_json(result: Any, folder: Path) -> None:
+    (folder / "result.json").write_text(json.dumps(result, indent=2))
+
+
+def _load_json(folder: Path) -> Any:
+    return json.loads((folder / "result.json").read_text())
+
+
+def versions() -> dict[str, str]:
+    """Versions of Python, the platform and the libraries a result depends on."""
+    import tensordict
+    import torchrl
+
+    import torchrl_edas
+
+    out = {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "torchrl_edas": torchrl_edas.__version__,
+    }
+    for name in ("dm_control", "mujoco"):
+        try:
+            out[name] = __import__(name).__version__
+        except (ImportError, AttributeError):
+            out[name] = "unavailable"
+    return out
+
+
+def results_document(
+    *,
+    variants: dict[str, dict[str, dict[str, float]]],
+    bounds: dict,
+    timings: dict[str, float],
+    config: dict,
+    seed: int,
+    **extra: Any,
+) -> dict:
+    """The ``results.json`` layout every example writes (a stable format scripts can read).
+
+    ``{"variants": {name: {"train": {"success", "normalized_return"}, "test": {...}}},
+    "bounds": {"low": {key: [...]}, "high": {key: [...]}}, "timings": {stage: seconds,
+    "total": seconds}, "config": {...}, "seed": int, "versions": {...}, "format": 1}``, plus
+    the script's own ``extra`` entries (e.g. ``"claims"``). ``timings`` are the seconds each
+    stage took when it ran (``"resumed"`` lists the stages loaded from an earlier run).
+
+    Examples:
+        >>> doc = results_document(
+        ...     variants={"none": {"train": {"success": 1.0, "normalized_return": 0.9},
+        ...                        "test": {"success": 0.0, "normalized_return": 0.0}}},
+        ...     bounds={"low": {}, "high": {}}, timings={"dataset": 1.0}, config={}, seed=0)
+        >>> sorted(doc)
+        ['bounds', 'config', 'format', 'seed', 'timings', 'variants', 'versions']
+    """
+    for name, splits in variants.items():
+        for split in ("train", "test"):
+            missing = {"success", "normalized_return"} - set(splits.get(split, {}))
+            if missing:
+                raise ValueError(f"variant {name!r} lacks {split} metrics {sorted(missing)}")
+    if set(bounds) != {"low", "high"}:
+        raise ValueError(f"bounds must have exactly 'low' and 'high', got {sorted(bounds)}")
+    timings = {**timings, "total": timings.get("total", sum(timings.values()))}
+    return {
+        "format": 1,
+        "variants": variants,
+        "bounds": bounds,
+        "timings": timings,
+        "config": config,
+        "seed": seed,
+        "versions": versions(),
+        **extra,
+    }
+
+
+def format_table(variants: dict[str, dict[str, dict[str, float]]]) -> str:
+    """The variants' train and test metrics as a fixed-width table.
+
+    Examples:
+        >>> print(format_table({"none": {"train": {"success": 1.0, "normalized_return": 0.93},
+        ...                              "test": {"success": 0.0, "normalized_return": 0.01}}}))
+        variant  train success  train return  test success  test return
+        none              1.00          0.93          0.00         0.01
+    """
+    columns = [
+        (split, metric, f"{split} {title}")
+        for split in ("train", "test")
+        for metric, title in (("success", "success"), ("normalized_return", "return"))
+    ]
+    width = max([len("variant"), *map(len, variants)])
+    lines = [f"{'variant':<{width}}  " + "  ".join(title for _, _, title in columns)]
+    for name, splits in variants.items():
+        cells = [f"{splits[s][m]:>{len(title)}.2f}" for s, m, title in columns]
+        lines.append(f"{name:<{width}}  " + "  ".join(cells))
+    return "\n".join(lines)

@@ -1,0 +1,232 @@
+"""Offline goal-conditioned training as the examples run it: networks, buffer, loop.
+
+Networks read the raw state and the goal, concatenated (never ``goal - position``: that
+input would make the policy translation-invariant by construction and hide what the
+augmentation does). The buffer relabels goals in hindsight first and translates second,
+so relabelled goals move with the state they came from.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import LossModule, SoftUpdate
+from torchrl.record.loggers import Logger
+from tqdm.auto import tqdm
+
+from torchrl_edas.augment import EquivariantAugment
+from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.relabel import HindsightRelabel
+
+__all__ = ["goal_conditioned_actor", "goal_conditioned_qvalue", "offline_buffer", "train_offline"]
+
+
+def _features(data: TensorDictBase, keys: Sequence[NestedKey]) -> int:
+    return sum(data.get(k).shape[-1] for k in keys)
+
+
+def goal_conditioned_actor(
+    data: TensorDictBase,
+    *,
+    in_keys: Sequence[NestedKey],
+    action_key: NestedKey = "action",
+    num_cells: Sequence[int] = (256, 256),
+) -> ProbabilisticActor:
+    """A TanhNormal policy on ``[-1, 1]^a`` reading ``in_keys``, sized from ``data``.
+
+    Args:
+        data: a batch with ``in_keys`` and ``action_key`` (their last dimensions set the
+            network's sizes).
+
+    Keyword Args:
+        in_keys: the observation entries, concatenated in this order.
+        action_key: where the action goes.
+        num_cells: hidden layer sizes of TorchRL's MLP.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"x": torch.zeros(3, 2), "goal": torch.ones(3, 2),
+        ...                  "action": torch.zeros(3, 1)}, [3])
+        >>> actor = goal_conditioned_actor(td, in_keys=["x", "goal"], num_cells=(8,))
+        >>> actor(td)["action"].shape
+        torch.Size([3, 1])
+    """
+    action_dim = data.get(action_key).shape[-1]
+    mlp = MLP(
+        in_features=_features(data, in_keys), out_features=2 * action_dim, num_cells=num_cells
+    )
+    # TorchRL's MLP concatenates its inputs; the extractor splits its output into loc/scale.
+    module = TensorDictSequential(
+        TensorDictModule(mlp, in_keys=list(in_keys), out_keys=["params"]),
+        TensorDictModule(NormalParamExtractor(), in_keys=["params"], out_keys=["loc", "scale"]),
+    )
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        out_keys=[action_key],
+        distribution_class=TanhNormal,
+        return_log_prob=False,
+    )
+
+
+def goal_conditioned_qvalue(
+    data: TensorDictBase,
+    *,
+    in_keys: Sequence[NestedKey],
+    action_key: NestedKey = "action",
+    num_cells: Sequence[int] = (256, 256),
+) -> ValueOperator:
+    """Q(observation, action) as a ValueOperator writing ``"state_action_value"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"x": torch.zeros(3, 2), "action": torch.zeros(3, 1)}, [3])
+        >>> goal_conditioned_qvalue(td, in_keys=["x"], num_cells=(8,))(td)[
+        ...     "state_action_value"].shape
+        torch.Size([3, 1])
+    """
+    keys = [*in_keys, action_key]
+    mlp = MLP(in_features=_features(data, keys), out_features=1, num_cells=num_cells)
+    return ValueOperator(mlp, in_keys=keys)
+
+
+def offline_buffer(
+    data: TensorDictBase,
+    *,
+    batch_size: int,
+    bounds: TranslationBounds | None = None,
+    goal_keys: Mapping[NestedKey, NestedKey] | None = None,
+    reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    relabel_ratio: float = 0.0,
+    achieved_key: NestedKey = "position",
+    goal_key: NestedKey = "goal",
+    generator: torch.Generator | None = None,
+) -> TensorDictReplayBuffer:
+    """A replay buffer over ``data``: hindsight relabelling, then EDAS translation.
+
+    Args:
+        data: transitions ``[N]``, the offline dataset (float64 is fine: the losses cast
+            batches to their networks' dtype).
+
+    Keyword Args:
+        batch_size: transitions per ``sample()``.
+        bounds: translate every sample by an offset drawn from these bounds
+            (:class:`EquivariantAugment`); ``None``: no augmentation.
+        goal_keys: ``{goal_key: state_key}`` for the augmentation.
+        reward_fn: the task's reward, needed when ``relabel_ratio > 0``.
+        relabel_ratio: the share of samples whose goal is relabelled (``"future"``).
+        achieved_key, goal_key: the relabelling's entries.
+        generator: seeds sampling, relabelling and translation.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_edas import TranslationBounds
+        >>> from torchrl_edas.tasks import PointMassTask, point_mass_dataset
+        >>> data = point_mass_dataset(2, steps=20)
+        >>> rb = offline_buffer(data, batch_size=8, bounds=TranslationBounds(
+        ...     {"position": ([-0.2, -0.2], [0.2, 0.2])}), goal_keys={"goal": "position"},
+        ...     reward_fn=PointMassTask().reward, relabel_ratio=0.5,
+        ...     generator=torch.Generator().manual_seed(0))
+        >>> [type(t).__name__ for t in rb.transform]
+        ['HindsightRelabel', 'EquivariantAugment']
+        >>> rb.sample()["goal"].abs().max() > 0
+        tensor(True)
+    """
+    sampler_seed = None if generator is None else int(torch.randint(2**62, (), generator=generator))
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(len(data)),
+        batch_size=batch_size,
+        generator=None if sampler_seed is None else torch.Generator().manual_seed(sampler_seed),
+    )
+    rb.extend(data)
+    if relabel_ratio > 0:
+        if reward_fn is None:
+            raise ValueError("relabel_ratio > 0 needs the task's reward_fn")
+        rb.append_transform(
+            HindsightRelabel(
+                data,
+                reward_fn=reward_fn,
+                ratio=relabel_ratio,
+                achieved_key=achieved_key,
+                goal_key=goal_key,
+                generator=generator,
+            )
+        )
+    if bounds is not None:
+        rb.append_transform(EquivariantAugment(bounds, goal_keys=goal_keys, generator=generator))
+    return rb
+
+
+def train_offline(
+    loss: LossModule,
+    buffer: TensorDictReplayBuffer,
+    *,
+    steps: int,
+    lr: float = 3e-4,
+    tau: float = 0.005,
+    logger: Logger | None = None,
+    prefix: str = "train",
+    log_interval: int = 100,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Adam on ``loss_*`` of ``loss`` over ``steps`` buffer samples, Polyak targets.
+
+    Every ``log_interval`` steps the batch-averaged outputs of the loss are logged as
+    ``<prefix>/<name>``.
+
+    Args:
+        loss: a TorchRL loss (``CRRLoss``, ``IQLLoss``, ...).
+        buffer: where batches come from (augmented on the fly, if it has the transform).
+
+    Keyword Args:
+        steps: gradient steps. lr: Adam's learning rate. tau: ``SoftUpdate``'s rate.
+        logger: a TorchRL logger. prefix: the metrics' namespace.
+        progress: show a tqdm progress bar.
+
+    Returns:
+        the loss outputs of the last logged interval, averaged, plus ``"steps"``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_edas import CRRLoss
+        >>> from torchrl_edas.tasks import point_mass_dataset
+        >>> _ = torch.manual_seed(0)
+        >>> data = point_mass_dataset(1, steps=20)
+        >>> keys = ["position", "velocity", "goal"]
+        >>> loss = CRRLoss(goal_conditioned_actor(data, in_keys=keys, num_cells=(8,)),
+        ...                goal_conditioned_qvalue(data, in_keys=keys, num_cells=(8,)))
+        >>> out = train_offline(loss, offline_buffer(data, batch_size=4), steps=3,
+        ...                     progress=False)
+        >>> out["steps"], "loss_actor" in out
+        (3, True)
+    """
+    if steps < 1 or log_interval < 1:
+        raise ValueError(f"steps and log_interval must be >= 1, got {steps}, {log_interval}")
+    optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
+    updater = SoftUpdate(loss, tau=tau)
+    sums, count, metrics = None, 0, {}
+    bar = tqdm(range(1, steps + 1), desc=prefix, disable=not progress)
+    for step in bar:
+        out = loss(buffer.sample())
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        updater.step()
+        out = out.detach()
+        sums, count = (out if sums is None else sums + out), count + 1
+        if step % log_interval == 0 or step == steps:
+            metrics = {k: v.item() for k, v in (sums / count).items()}
+            bar.set_postfix({k: f"{v:.3g}" for k, v in metrics.items() if k.startswith("loss_")})
+            if logger is not None:
+                for name, value in metrics.items():
+                    logger.log_scalar(f"{prefix}/{name}", value, step=step)
+            sums, count = None, 0
+    return {**metrics, "steps": steps}
