@@ -1,0 +1,76 @@
+site_name: torchrl_edas
+site_description: EDAS (Equivariant Data Augmentation from State inputs) for offline goal-conditioned RL, as TorchRL replay-buffer transforms
+repo_name: torchrl_edas
+docs_dir: docs
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.indexes
+    - content.code.copy
+  palette:
+    - scheme: default
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Concepts: concepts.md
+  - "Tutorial: augment your own replay buffer": tutorial.md
+  - How-to:
+      - Use with IQL, CQL, TD3+BC: how-to/offline-losses.md
+      - Hindsight relabelling: how-to/hindsight-relabelling.md
+      - Per-trajectory offsets with SliceSampler: how-to/per-trajectory-offsets.md
+      - A custom dynamics model: how-to/custom-dynamics-model.md
+      - Save and load bounds: how-to/save-load-bounds.md
+      - TorchRL dataset classes (Minari, D4RL): how-to/torchrl-datasets.md
+  - Design notes: design-notes.md
+  - API reference:
+      - api/index.md
+      - TranslationBounds: api/bounds.md
+      - EquivariantAugment, augment: api/augment.md
+      - DynamicsModel: api/dynamics.md
+      - BoundLearner, symmetry_report: api/learner.md
+      - HindsightRelabel: api/relabel.md
+      - CRRLoss: api/objectives.md
+      - Tasks and datasets: api/tasks.md
+      - Evaluation: api/evaluation.md
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - md_in_html
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+  - pymdownx.arithmatex:
+      generic: true
+
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: ["."]
+          options:
+            docstring_style: google
+            docstring_options:
+              # Several docstrings document related arguments together ("kp, kd: ...");
+              # griffe cannot match such a row to one annotated parameter.
+              warn_missing_types: false
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: false
+            members_order: source
+            heading_level: 2
+            merge_init_into_class: true
+            show_signature_annotations: true
+            separate_signature: true
+            filters: ["!^_"]
