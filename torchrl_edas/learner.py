@@ -1,0 +1,382 @@
+"""Step 2 of EDAS: learn the largest set of translations under which the dynamics model is
+equivariant, and report it."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data import ReplayBuffer
+from torchrl.record.loggers import Logger
+from tqdm.auto import tqdm
+
+from torchrl_edas._data import check_positive, make_generator, transitions
+from torchrl_edas.bounds import TranslationBounds, key_str
+
+__all__ = ["BoundLearner", "symmetry_report"]
+
+OBJECTIVES = ("equivariance", "relative", "entropy")
+
+
+class BoundLearner(nn.Module):
+    r"""Learns the bounds of the uniform distribution of translations ``U[low, high]`` (step 2).
+
+    Offsets are reparameterized, ``u = low + (high - low) * eps`` with ``eps ~ U[0, 1]``
+    per dimension, so the equivariance error of the dynamics model under ``u`` is
+    differentiable in the bounds. The terms, for a batch of transitions ``(s, a, s')``:
+
+    - ``loss_eq``: ``mean((f(s + u, a) - (s' + u))^2)``, the equivariance error (Eq. 2);
+    - ``loss_dyn``: ``mean((f(s, a) - s')^2)``, the model's own one-step error;
+    - ``entropy``: :math:`H(U) = \sum_d \log(\mathrm{relu}(w_d) + \delta)` over every
+      state dimension ``d``, with widths ``w = high - low``;
+    - ``validity``: :math:`\sum_d \mathrm{relu}(low_d - high_d)`.
+
+    and the objectives (``objective=``):
+
+    - ``"equivariance"`` (paper Eq. 2): ``loss_eq - lambda_e * entropy + lambda_v * validity``;
+    - ``"relative"`` (paper Eq. 4, made sign-safe): with the gap
+      ``g = loss_eq - loss_dyn``, ``g + sg(g - lambda_e) * entropy + lambda_v * validity``
+      where ``sg`` stops the gradient. The entropy is pushed up while translated
+      predictions are at most ``lambda_e`` worse than untranslated ones, and pulled down
+      once they are worse by more; ``g`` itself is always minimized. Eq. 4 as written,
+      ``entropy * (g - lambda_e)``, also differentiates ``entropy`` times ``g``: the entropy
+      of a uniform distribution is negative whenever widths are below one unit, and then
+      that term *maximizes* the error and the bounds diverge. See ``docs/design-notes.md``;
+    - ``"entropy"``: ``-entropy + lambda_v * validity``, the paper's ablation (Fig. 3a):
+      nothing stops the bounds, they grow for as long as one trains.
+
+    **No units to know.** Everything is measured in units of the data itself: the bounds
+    are learned in units of each state dimension's standard deviation, and errors in units
+    of the standard deviation of that dimension's delta ``s' - s``. An error of 1 is
+    the size of a typical one-step change; ``lambda_e`` is a dimensionless trade-off and
+    multiplying a state dimension by ``c`` multiplies its learned bounds by about ``c``.
+
+    **Zero widths.** The guard ``delta`` (``entropy_floor``, in units of the state's
+    standard deviation) keeps the entropy and its gradient finite where a width reaches
+    zero; a width below zero contributes ``log(delta)`` and only the validity term acts on
+    it. A dimension whose bounds have crossed (``low > high``) at the end of the fit is
+    returned as a zero-width interval at its midpoint: it is not translatable.
+
+    Keyword Args:
+        state_keys: the state entries to translate, e.g. ``["position", "velocity"]``.
+        objective: ``"equivariance"`` (default), ``"relative"`` or ``"entropy"``.
+        lambda_e: the entropy weight (``"equivariance"``), or the tolerated excess error of
+            translated predictions (``"relative"``), both in the dimensionless units above.
+        lambda_v: the weight of the validity term.
+        init_width: the initial width of every dimension, in standard deviations of the
+            data, centred on zero.
+        entropy_floor: the guard ``delta`` above.
+        next_key: where next states live: ``(next_key, k)``. Default ``"next"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_edas import BoundLearner, DynamicsModel
+        >>> g = torch.Generator().manual_seed(0)
+        >>> x, v, a = (torch.rand(1000, 1, generator=g) * 2 - 1 for _ in range(3))
+        >>> data = TensorDict({"x": x, "v": v, "action": a,
+        ...                    "next": {"x": x + 0.1 * v, "v": 0.9 * v + 0.1 * a}}, [1000])
+        >>> model = DynamicsModel(state_keys=["x", "v"], num_cells=(32,))
+        >>> _ = model.fit(data, steps=300, seed=0, progress=False)
+        >>> learner = BoundLearner(state_keys=["x", "v"])
+        >>> bounds = learner.fit(data, model, steps=200, seed=0, progress=False)
+        >>> bool(bounds.width["x"] > 10 * bounds.width["v"])
+        True
+    """
+
+    def __init__(
+        self,
+        *,
+        state_keys: Sequence[NestedKey],
+        objective: str = "equivariance",
+        lambda_e: float = 3e-3,
+        lambda_v: float = 1.0,
+        init_width: float = 0.1,
+        entropy_floor: float = 1e-6,
+        next_key: str = "next",
+    ) -> None:
+        super().__init__()
+        if isinstance(state_keys, (str, tuple)) or not state_keys:
+            raise ValueError(f"state_keys must be a non-empty list of keys, got {state_keys!r}")
+        self.state_keys = [unravel_key(k) for k in state_keys]
+        if len(set(self.state_keys)) != len(self.state_keys):
+            raise ValueError(f"state_keys has duplicates: {[key_str(k) for k in state_keys]}")
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+        check_positive(lambda_e=lambda_e, init_width=init_width, entropy_floor=entropy_floor)
+        if not lambda_v >= 0:
+            raise ValueError(f"lambda_v must be >= 0, got {lambda_v}")
+        self.objective = objective
+        self.lambda_e, self.lambda_v = float(lambda_e), float(lambda_v)
+        self.init_width, self.entropy_floor = float(init_width), float(entropy_floor)
+        self.next_keys = [unravel_key((next_key, k)) for k in self.state_keys]
+        self.shapes: list[torch.Size] | None = None
+        self.history: list[dict] = []
+
+    def reset(self, data: TensorDictBase | ReplayBuffer) -> None:
+        """Measures the data's scales and sets the bounds to their initial width.
+
+        :meth:`fit` calls it; call it yourself to use :meth:`loss` in your own loop.
+        """
+        data = transitions(data, [*self.state_keys, *self.next_keys])
+        n = data.batch_size[0]
+        if n < 2:
+            raise ValueError(f"need at least 2 transitions to measure the data's spread, got {n}")
+        self.shapes = [data.get(k).shape[1:] for k in self.state_keys]
+        s = self._flat(data, self.state_keys).double()
+        delta = self._flat(data, self.next_keys).double() - s
+        # Relative floors: a constant dimension gets a tiny scale in the data's own units.
+        typical = s.abs().mean().clamp_min(torch.finfo(torch.float64).tiny)
+        self.register_buffer("state_scale", s.std(0).clamp_min(1e-6 * typical).float())
+        self.register_buffer("delta_scale", delta.std(0).clamp_min(1e-6 * typical).float())
+        half = torch.full_like(self.state_scale, self.init_width / 2)
+        self.low = nn.Parameter(-half)
+        self.high = nn.Parameter(half.clone())
+        self.history = []
+
+    def _flat(self, data: TensorDictBase, keys: Sequence[NestedKey]) -> torch.Tensor:
+        n = data.batch_size[0]
+        return torch.cat([data.get(k).reshape(n, -1) for k in keys], dim=-1)
+
+    def _split(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        sizes = [math.prod(s) for s in self.shapes]
+        batch = flat.shape[:-1]
+        return [
+            part.reshape(*batch, *shape)
+            for part, shape in zip(flat.split(sizes, dim=-1), self.shapes, strict=True)
+        ]
+
+    def _require_reset(self) -> None:
+        if self.shapes is None:
+            raise RuntimeError(
+                "BoundLearner has no bounds yet: call fit(data, model) or reset(data)"
+            )
+
+    def _errors(self, batch: TensorDictBase, model: TensorDictModuleBase, u: torch.Tensor | None):
+        """Squared one-step errors per element and dimension, in units of the delta's spread."""
+        inputs = batch.select(*model.in_keys, strict=False)
+        targets = self._flat(batch, self.next_keys)
+        if u is not None:
+            for key, offset in zip(self.state_keys, self._split(u), strict=True):
+                inputs.set(key, batch.get(key) + offset.to(batch.get(key).dtype))
+            targets = targets + u.to(targets.dtype)
+        pred = self._flat(model(inputs), self.next_keys)
+        return ((pred - targets).to(torch.float32) / self.delta_scale).pow(2)
+
+    def loss(
+        self,
+        batch: TensorDictBase,
+        model: TensorDictModuleBase,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> TensorDictBase:
+        """The terms of the objective on one batch, with one offset drawn per element.
+
+        Args:
+            batch: transitions ``[B]`` with the state keys and their ``("next", k)``.
+            model: the dynamics model, a TensorDictModule writing ``("next", k)``.
+
+        Keyword Args:
+            generator: a ``torch.Generator`` for the offsets.
+
+        Returns:
+            a TensorDict with ``loss`` (to minimize), ``loss_eq``, ``loss_dyn``, ``entropy``
+            (dimensionless, see the class docstring) and ``validity``.
+        """
+        self._require_reset()
+        _check_model(model, self.next_keys)
+        width = self.high - self.low
+        eps = torch.rand(len(batch), width.numel(), generator=generator)
+        u = (self.low + width * eps) * self.state_scale
+        loss_eq = self._errors(batch, model, u).mean()
+        with torch.no_grad():
+            loss_dyn = self._errors(batch, model, None).mean()
+        entropy = (width.relu() + self.entropy_floor).log().sum()
+        validity = (self.low - self.high).relu().sum()
+        if self.objective == "equivariance":
+            loss = loss_eq - self.lambda_e * entropy
+        elif self.objective == "relative":
+            gap = loss_eq - loss_dyn
+            loss = gap + (gap - self.lambda_e).detach() * entropy
+        else:
+            loss = -entropy
+        return TensorDict(
+            {
+                "loss": loss + self.lambda_v * validity,
+                "loss_eq": loss_eq,
+                "loss_dyn": loss_dyn,
+                "entropy": entropy,
+                "validity": validity,
+            },
+            batch_size=[],
+        )
+
+    def bounds(self) -> TranslationBounds:
+        """The current bounds in the data's units; crossed bounds become zero-width."""
+        self._require_reset()
+        low, high = self.low.detach(), self.high.detach()
+        mid = (low + high) / 2
+        crossed = low > high
+        low, high = torch.where(crossed, mid, low), torch.where(crossed, mid, high)
+        scale = self.state_scale
+        return TranslationBounds(
+            low=dict(zip(self.state_keys, self._split(low * scale), strict=True)),
+            high=dict(zip(self.state_keys, self._split(high * scale), strict=True)),
+        )
+
+    def fit(
+        self,
+        data: TensorDictBase | ReplayBuffer,
+        model: TensorDictModuleBase,
+        *,
+        steps: int = 1500,
+        batch_size: int = 256,
+        lr: float = 3e-2,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+        logger: Logger | None = None,
+        log_interval: int = 25,
+        progress: bool = True,
+    ) -> TranslationBounds:
+        """Learns the bounds with Adam; the model's parameters are left untouched.
+
+        Args:
+            data: transitions, a TensorDict with batch ``[N]`` or a TorchRL replay buffer
+                (read from its storage, untransformed).
+            model: the fitted dynamics model (:class:`DynamicsModel` or any TensorDictModule
+                writing ``("next", k)`` for every state key).
+
+        Keyword Args:
+            steps: Adam steps. batch_size: transitions per step. lr: Adam's learning rate,
+                in standard deviations of the data per step.
+            generator: a ``torch.Generator`` for minibatches and offsets, or ``seed`` to
+                make one; either gives bit-for-bit repeatable fits.
+            logger: a TorchRL logger: the loss terms (``bounds/loss``, ...) and each
+                dimension's ``bounds/low/<key>[i]`` and ``bounds/high/<key>[i]``.
+            log_interval: steps between log entries and :attr:`history` entries.
+            progress: show a tqdm progress bar.
+
+        Returns:
+            the learned :class:`TranslationBounds`. :attr:`history` holds, for step 0 and
+            every ``log_interval`` steps, ``{"step", "bounds", "loss", "loss_eq",
+            "loss_dyn", "entropy", "validity"}`` (the terms averaged since the last entry).
+        """
+        check_positive(steps=steps, batch_size=batch_size, lr=lr, log_interval=log_interval)
+        _check_model(model, self.next_keys)
+        data = transitions(
+            data, list(dict.fromkeys([*model.in_keys, *self.state_keys, *self.next_keys]))
+        )
+        self.reset(data)
+        gen = make_generator(generator, seed)
+        optim = torch.optim.Adam([self.low, self.high], lr=lr)
+        frozen = [p for p in model.parameters() if p.requires_grad]
+        for p in frozen:
+            p.requires_grad_(False)
+        try:
+            self._record(0, None, logger)
+            sums, count = None, 0
+            bar = tqdm(range(1, steps + 1), desc=f"bounds ({self.objective})", disable=not progress)
+            for step in bar:
+                idx = torch.randint(len(data), (batch_size,), generator=gen)
+                terms = self.loss(data[idx], model, generator=gen)
+                optim.zero_grad(set_to_none=True)
+                terms["loss"].backward()
+                optim.step()
+                terms = terms.detach()
+                sums, count = (terms if sums is None else sums + terms), count + 1
+                if step % log_interval == 0 or step == steps:
+                    self._record(step, sums / count, logger)
+                    bar.set_postfix(loss=f"{self.history[-1]['loss']:.3e}")
+                    sums, count = None, 0
+        finally:
+            for p in frozen:
+                p.requires_grad_(True)
+        return self.bounds()
+
+    def _record(self, step: int, terms: TensorDictBase | None, logger: Logger | None) -> None:
+        bounds = self.bounds()
+        entry = {"step": step, "bounds": bounds}
+        if terms is not None:
+            entry.update({k: v.item() for k, v in terms.items()})
+        self.history.append(entry)
+        if logger is None:
+            return
+        for name, value in entry.items():
+            if name not in ("step", "bounds"):
+                logger.log_scalar(f"bounds/{name}", value, step=step)
+        for which, td in (("low", bounds.low), ("high", bounds.high)):
+            for key in bounds.keys:
+                for i, v in enumerate(td.get(key).flatten().tolist()):
+                    logger.log_scalar(f"bounds/{which}/{key_str(key)}[{i}]", v, step=step)
+
+
+def _check_model(model: TensorDictModuleBase, next_keys: list[NestedKey]) -> None:
+    if not isinstance(model, TensorDictModuleBase):
+        raise TypeError(f"model must be a TensorDictModule, got {type(model)}")
+    out_keys = {unravel_key(k) for k in model.out_keys}
+    missing = [key_str(k) for k in next_keys if k not in out_keys]
+    if missing:
+        raise ValueError(
+            f"the model's out_keys {sorted(map(key_str, out_keys))} lack {missing}: a dynamics "
+            "model must predict the next value of every state key"
+        )
+
+
+def symmetry_report(
+    bounds: TranslationBounds,
+    data: TensorDictBase | ReplayBuffer,
+    *,
+    min_fraction: float = 0.05,
+) -> str:
+    """Per state dimension, the learned width of the bounds against the data's range.
+
+    Args:
+        bounds: learned (or hand-set) bounds.
+        data: the transitions the bounds were learned from.
+
+    Keyword Args:
+        min_fraction: a dimension whose width is below this fraction of the data's range is
+            reported as not translatable.
+
+    Returns:
+        one line per dimension, e.g. ``position[0]: translatable over 0.62 (data spans
+        0.58)`` or ``velocity[1]: not translatable (width 0.002, data spans 0.91)``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_edas import TranslationBounds, symmetry_report
+        >>> data = TensorDict({"p": torch.linspace(-0.29, 0.29, 10)[:, None].repeat(1, 2),
+        ...                    "v": torch.linspace(-1, 1, 10)[:, None]}, [10])
+        >>> bounds = TranslationBounds({"p": ([-0.31, -0.3], [0.31, 0.3]),
+        ...                             "v": ([-0.001], [0.001])})
+        >>> print(symmetry_report(bounds, data))
+        p[0]: translatable over 0.62 in [-0.31, 0.31] (data spans 0.58)
+        p[1]: translatable over 0.6 in [-0.3, 0.3] (data spans 0.58)
+        v[0]: not translatable (width 0.002, data spans 2)
+    """
+    check_positive(min_fraction=min_fraction)
+    data = transitions(data, bounds.keys)
+    lines = []
+    for key in bounds.keys:
+        values = data.get(key)
+        span = (values.amax(0) - values.amin(0)).flatten().tolist()
+        low, high = (b.flatten().tolist() for b in bounds[key])
+        if len(span) != len(low):
+            raise ValueError(
+                f"bounds of {key_str(key)!r} have {len(low)} dimensions, data has {len(span)}"
+            )
+        for i, (lo, hi, sp) in enumerate(zip(low, high, span, strict=True)):
+            name, width = f"{key_str(key)}[{i}]", hi - lo
+            if width >= min_fraction * sp and width > 0:
+                lines.append(
+                    f"{name}: translatable over {width:.3g} in [{lo:.3g}, {hi:.3g}] "
+                    f"(data spans {sp:.3g})"
+                )
+            else:
+                lines.append(f"{name}: not translatable (width {width:.3g}, data spans {sp:.3g})")
+    return "\n".join(lines)
