@@ -186,6 +186,20 @@ def test_exp_weight_is_clipped_exponential_of_known_advantage(beta):
     torch.testing.assert_close(out["weight_clip_fraction"], clipped)
 
 
+def test_normalized_advantage_weight_is_scale_free():
+    data = _batch(7)
+    data["action"][:, 0] = torch.linspace(-0.9, 0.9, 7)
+    weights = []
+    for slope in (5.0, 0.05):
+        torch.manual_seed(0)
+        _, meta = _constructed_loss(slope, normalize_advantage=True).actor_loss(data)
+        a = meta["advantage"]
+        torch.testing.assert_close(meta["weight"], torch.exp(a / a.std()).clamp_max(20.0))
+        weights.append(meta["weight"])
+    # A hundredfold smaller reward scale leaves the normalized weights unchanged.
+    torch.testing.assert_close(weights[0], weights[1], rtol=1e-3, atol=0)
+
+
 def test_binary_weight_is_indicator_and_actor_loss_uses_it():
     torch.manual_seed(0)
     loss = _constructed_loss(5.0, weight_type="binary", reduction="none", scale=0.3)

@@ -80,6 +80,10 @@ class CRRLoss(LossModule):
         advantage_type (str): ``"mean"`` or ``"max"`` baseline. Defaults to ``"mean"``.
         weight_type (str): ``"exp"`` or ``"binary"``. Defaults to ``"exp"``.
         max_weight (float): clip of the exp weight. Defaults to ``20.0``.
+        normalize_advantage (bool): divide A by its standard deviation over the batch
+            before the exp weight, so that ``beta`` is in units of the advantage's spread
+            instead of the reward's. Not in the paper; see the class notes. Defaults to
+            ``False``.
         loss_function (str): critic distance, ``"l2"``, ``"l1"`` or ``"smooth_l1"``.
             Defaults to ``"l2"`` (d3rlpy's mean-squared TD error).
         delay_actor (bool): draw next actions from a target copy of the policy. Defaults
@@ -187,6 +191,7 @@ class CRRLoss(LossModule):
         advantage_type: str = "mean",
         weight_type: str = "exp",
         max_weight: float = 20.0,
+        normalize_advantage: bool = False,
         loss_function: str = "l2",
         delay_actor: bool = True,
         action_eps: float = 1e-6,
@@ -218,6 +223,7 @@ class CRRLoss(LossModule):
         self.advantage_type = advantage_type
         self.weight_type = weight_type
         self.max_weight = max_weight
+        self.normalize_advantage = normalize_advantage
         self.loss_function = loss_function
         self.delay_actor = delay_actor
         self.action_eps = action_eps
@@ -314,33 +320,43 @@ class CRRLoss(LossModule):
             tensordict (TensorDictBase): a batch with the keys in ``in_keys``.
 
         Returns:
-            The advantage, shape ``tensordict.batch_size``.
+            The advantage, shape ``tensordict.batch_size``, before any normalization.
         """
         td = self._inputs(tensordict)
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             return self._advantage(td, self.actor_network.get_dist(td))
 
-    def _advantage(self, td: TensorDictBase, dist) -> torch.Tensor:
+    def _advantage(self, td: TensorDictBase, dist, q_data: torch.Tensor | None = None):
+        """``q_data``: the ensemble-mean Q of the dataset actions, when already computed."""
         with torch.no_grad():
-            sampled = dist.sample((self.n_action_samples,))
-            # The dataset action and the n policy actions go through the critics in one call.
-            actions = torch.cat([td.get(self.tensor_keys.action).unsqueeze(0), sampled], 0)
+            actions = dist.sample((self.n_action_samples,))
+            if q_data is None:
+                # The dataset action goes through the critics with the policy's actions.
+                actions = torch.cat([td.get(self.tensor_keys.action).unsqueeze(0), actions], 0)
             td_q = td.select(*self.qvalue_network.in_keys, strict=False)
-            td_q = td_q.expand(self.n_action_samples + 1, *td.batch_size).clone(False)
+            td_q = td_q.expand(actions.shape[0], *td.batch_size).clone(False)
             td_q.set(self.tensor_keys.action, actions)
             q = self._qvalues(td_q, self._cached_detach_qvalue_network_params).mean(0)
-            baseline = q[1:].mean(0) if self.advantage_type == "mean" else q[1:].amax(0)
-            return q[0] - baseline
+            if q_data is None:
+                q_data, q = q[0], q[1:]
+            baseline = q.mean(0) if self.advantage_type == "mean" else q.amax(0)
+            return q_data - baseline
 
     def _weight(self, advantage: torch.Tensor) -> torch.Tensor:
         if self.weight_type == "binary":
             return (advantage > 0).to(advantage.dtype)
-        return torch.exp(advantage / self.beta).clamp_max(self.max_weight)
+        return torch.exp(self._scaled(advantage)).clamp_max(self.max_weight)
+
+    def _scaled(self, advantage: torch.Tensor) -> torch.Tensor:
+        """A / beta, or A / (beta * std(A)) with ``normalize_advantage``."""
+        if self.normalize_advantage:
+            advantage = advantage / advantage.std().clamp_min(1e-6)
+        return advantage / self.beta
 
     def _clipped(self, advantage: torch.Tensor) -> torch.Tensor:
         if self.weight_type == "binary":
             return torch.zeros_like(advantage, dtype=torch.bool)
-        return advantage / self.beta >= math.log(self.max_weight)
+        return self._scaled(advantage) >= math.log(self.max_weight)
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Advantage-weighted log-likelihood of the dataset actions.
@@ -352,10 +368,12 @@ class CRRLoss(LossModule):
             The loss and detached per-element metadata: ``advantage``, ``weight`` and
             ``log_prob`` of the dataset actions.
         """
-        td = self._inputs(tensordict)
+        return self._actor_loss(self._inputs(tensordict), tensordict)
+
+    def _actor_loss(self, td, tensordict, q_data=None) -> tuple[torch.Tensor, dict]:
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             dist = self.actor_network.get_dist(td)
-        advantage = self._advantage(td, dist)
+        advantage = self._advantage(td, dist, q_data)
         weight = self._weight(advantage)
         log_prob = dist.log_prob(self._scored_action(dist, td.get(self.tensor_keys.action)))
         if log_prob.shape != weight.shape:
@@ -382,7 +400,9 @@ class CRRLoss(LossModule):
             shape [num_qvalue_nets, *batch]), ``pred_value`` (same shape) and ``target_value``
             (shape of the batch), all detached.
         """
-        td = self._inputs(tensordict)
+        return self._qvalue_loss(self._inputs(tensordict), tensordict)
+
+    def _qvalue_loss(self, td, tensordict) -> tuple[torch.Tensor, dict]:
         with torch.no_grad():
             next_td = td.get("next").select(*self.actor_network.in_keys, strict=False)
             with self.target_actor_network_params.to_module(
@@ -408,6 +428,9 @@ class CRRLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Both losses; writes the max-over-critics TD error at the ``priority`` key.
 
+        The critic's Q of the dataset actions is reused for the advantage, so ``forward``
+        costs one critic pass less than ``qvalue_loss()`` + ``actor_loss()``.
+
         Args:
             tensordict (TensorDictBase): a batch with the keys in ``in_keys``.
 
@@ -416,8 +439,10 @@ class CRRLoss(LossModule):
             batch means of ``advantage``, ``log_prob``, ``pred_value`` and ``target_value``,
             and ``weight_mean``, ``weight_max``, ``weight_clip_fraction``.
         """
-        loss_actor, actor = self.actor_loss(tensordict)
-        loss_qvalue, critic = self.qvalue_loss(tensordict)
+        td = self._inputs(tensordict)
+        loss_qvalue, critic = self._qvalue_loss(td, tensordict)
+        q_data = critic["pred_value"].mean(0)
+        loss_actor, actor = self._actor_loss(td, tensordict, q_data)
         tensordict.set(self.tensor_keys.priority, critic["td_error"].amax(0))
         weight = actor["weight"]
         out = TensorDict(
