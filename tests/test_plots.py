@@ -7,8 +7,19 @@ import pytest
 import torch
 
 from torchrl_edas import TranslationBounds, augment
-from torchrl_edas.plots import coverage, plot_point_mass_augmentation
-from torchrl_edas.tasks import PointMassTask, point_mass_dataset
+from torchrl_edas.plots import (
+    coverage,
+    plot_noisy_point_mass,
+    plot_point_mass_augmentation,
+    plot_reacher_goals,
+)
+from torchrl_edas.tasks import (
+    PointMassTask,
+    ReacherTask,
+    noisy_point_mass_dataset,
+    point_mass_dataset,
+    reacher_dataset,
+)
 
 ARENA = PointMassTask.arena
 
@@ -72,3 +83,25 @@ def test_fig2_png_and_json(tmp_path, data, bounds):
 def test_coverage_rejects_bad_shape():
     with pytest.raises(ValueError, match="points"):
         coverage(torch.zeros(3, 3), 0.0, 1.0)
+
+
+def test_reacher_test_goals_unseen_until_shoulder_translation(tmp_path):
+    task = ReacherTask()
+    test = task.sample_goals(100, split="test", generator=torch.Generator().manual_seed(0))
+    bounds = TranslationBounds({"position": ([-math.pi, 0.0], [math.pi, 0.0])})
+    numbers = plot_reacher_goals(
+        reacher_dataset(100, seed=0), bounds, test, tmp_path / "reacher",
+        success_radius=task.success_radius, generator=torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    assert numbers["test_goals_seen"]["data"] <= 0.02
+    assert numbers["test_goals_seen"]["translated"] >= 0.5
+    assert json.loads((tmp_path / "reacher.json").read_text()) == numbers
+    assert (tmp_path / "reacher.png").stat().st_size > 10_000
+
+
+def test_noisy_point_mass_plot(tmp_path, data):
+    numbers = plot_noisy_point_mass(data, noisy_point_mass_dataset(100, seed=0), tmp_path / "n")
+    right = (data["position"][:, 0] > 0).double().mean().item()
+    assert numbers["noisy_fraction"] == numbers["x_positive_fraction"] == right
+    assert 0 < numbers["noise_norm_max"] <= 0.01 * math.sqrt(2)
+    assert (tmp_path / "n.png").exists() and (tmp_path / "n.json").exists()

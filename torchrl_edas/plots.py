@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -16,7 +17,9 @@ from torchrl_edas.bounds import TranslationBounds, key_str
 __all__ = [
     "coverage",
     "plot_bounds_history",
+    "plot_noisy_point_mass",
     "plot_point_mass_augmentation",
+    "plot_reacher_goals",
     "plot_returns",
     "save_figure",
 ]
@@ -281,5 +284,114 @@ def plot_returns(variants: dict[str, dict[str, dict[str, float]]], path: str | P
     ax.set_ylim(0, 1.1)
     ax.set_ylabel("normalized return")
     ax.legend(fontsize=8)
+    save_figure(fig, path, numbers)
+    return numbers
+
+
+def _wrap(angle: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+
+
+def plot_reacher_goals(
+    data: TensorDictBase,
+    bounds: TranslationBounds,
+    test_goals: torch.Tensor,
+    path: str | Path,
+    *,
+    success_radius: float,
+    copies: int = 10,
+    position_key: NestedKey = "position",
+    goal_key: NestedKey = "goal",
+    done_key: NestedKey = ("next", "done"),
+    generator: torch.Generator | None = None,
+) -> dict:
+    """Planar Reacher goals in joint space: train data, unseen test goals, after translation.
+
+    Panels: (a) the dataset's terminal states (shoulder wrapped to ``[-pi, pi)``) with the
+    test goals, (b) the terminal states of ``copies`` translated copies
+    (:func:`~torchrl_edas.augment`) with the test goals. The JSON holds, per panel, the
+    fraction of test goals with a terminal state within ``success_radius`` (wrapped
+    shoulder distance): how many test goals the (augmented) data has seen.
+
+    Examples:
+        >>> import math, tempfile, torch
+        >>> from torchrl_edas.tasks import ReacherTask, reacher_dataset
+        >>> task = ReacherTask()
+        >>> test = task.sample_goals(50, split="test", generator=torch.Generator().manual_seed(0))
+        >>> bounds = TranslationBounds({"position": ([-math.pi, 0.0], [math.pi, 0.0])})
+        >>> out = plot_reacher_goals(
+        ...     reacher_dataset(20, steps=60), bounds, test, Path(tempfile.mkdtemp()) / "r",
+        ...     success_radius=task.success_radius, generator=torch.Generator().manual_seed(0))
+        >>> out["test_goals_seen"]["data"] < out["test_goals_seen"]["translated"]
+        True
+    """
+    terminal = data[data.get(done_key).reshape(-1)]
+    shifted = augment(
+        terminal, bounds, copies=copies, goal_keys={goal_key: position_key}, generator=generator
+    )
+    next_position = ("next", position_key)
+    ends = {"data": terminal.get(next_position), "translated": shifted.get(next_position)}
+    fig = Figure(figsize=(11, 4.8))
+    seen = {}
+    for ax, (name, points) in zip(fig.subplots(1, 2), ends.items()):
+        points = torch.stack([_wrap(points[:, 0]), points[:, 1]], -1)
+        diff = test_goals[:, None] - points[None]
+        diff[..., 0] = _wrap(diff[..., 0])
+        seen[name] = (diff.norm(dim=-1).min(-1).values < success_radius).double().mean().item()
+        ax.scatter(points[:, 0], points[:, 1], s=6, alpha=0.6, label=f"terminal states ({name})")
+        ax.scatter(test_goals[:, 0], test_goals[:, 1], s=14, marker="x", c="C3", label="test goals")
+        ax.set_title(f"{name}: {100 * seen[name]:.0f}% of test goals within the success radius")
+        ax.set_xlim(-math.pi, math.pi)
+        ax.set_xlabel("shoulder angle (rad)")
+        ax.set_ylabel("wrist angle (rad)")
+        ax.legend(loc="lower right", fontsize=8)
+    numbers = {
+        "terminal_states": {name: len(p) for name, p in ends.items()},
+        "test_goals": len(test_goals),
+        "success_radius": success_radius,
+        "test_goals_seen": seen,
+        "bounds": bounds.to_dict(),
+    }
+    save_figure(fig, path, numbers)
+    return numbers
+
+
+def plot_noisy_point_mass(
+    clean: TensorDictBase,
+    noisy: TensorDictBase,
+    path: str | Path,
+    *,
+    position_key: NestedKey = "position",
+    arena: float = 0.3,
+) -> dict:
+    """Fig. 6a: the noisy Point Mass data, next positions coloured by their added noise.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_edas.tasks import noisy_point_mass_dataset, point_mass_dataset
+        >>> clean, noisy = point_mass_dataset(3, steps=50), noisy_point_mass_dataset(3, steps=50)
+        >>> out = plot_noisy_point_mass(clean, noisy, Path(tempfile.mkdtemp()) / "noisy")
+        >>> out["noisy_fraction"] == out["x_positive_fraction"]
+        True
+    """
+    next_position = ("next", position_key)
+    noise = (noisy.get(next_position) - clean.get(next_position)).norm(dim=-1)
+    points = noisy.get(next_position)
+    fig = Figure(figsize=(6, 5.2))
+    ax = fig.subplots()
+    art = ax.scatter(points[:, 0], points[:, 1], c=noise, s=2, cmap="viridis")
+    fig.colorbar(art, ax=ax, label="|noise| on the next position")
+    ax.axvline(0.0, ls=":", c="0.4")
+    ax.set_xlim(-arena, arena)
+    ax.set_ylim(-arena, arena)
+    ax.set_aspect("equal")
+    ax.set_title("noisy Point Mass: noise on transitions with x > 0")
+    numbers = {
+        "transitions": len(noise),
+        "noisy_fraction": (noise > 0).double().mean().item(),
+        "x_positive_fraction": (clean.get(position_key)[:, 0] > 0).double().mean().item(),
+        "noise_norm_max": noise.max().item(),
+        "noise_norm_mean_where_noisy": noise[noise > 0].mean().item() if (noise > 0).any() else 0.0,
+    }
     save_figure(fig, path, numbers)
     return numbers

@@ -9,7 +9,7 @@ from tensordict import NestedKey, TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_edas.tasks.base import GoalTask
+from torchrl_edas.tasks.base import GoalTask, seeded_generator
 
 __all__ = ["GoalConditioning"]
 
@@ -65,11 +65,7 @@ class GoalConditioning(Transform):
         self.goal_sampler = goal_sampler or task.sample_goals
         self.position_key, self.goal_key = position_key, goal_key
         self.success_key, self.reward_key = success_key, reward_key
-        self.rng = torch.Generator()
-        if seed is None:
-            self.rng.seed()
-        else:
-            self.rng.manual_seed(seed)
+        self.rng = seeded_generator(seed)
 
     def _score(self, td: TensorDictBase, goal: torch.Tensor) -> torch.Tensor:
         position = td.get(self.position_key)

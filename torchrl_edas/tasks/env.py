@@ -9,7 +9,7 @@ from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_edas.tasks.base import GoalTask
+from torchrl_edas.tasks.base import GoalTask, seeded_generator
 from torchrl_edas.tasks.physics import BatchedPhysics
 
 __all__ = ["GoalEnv"]
@@ -111,11 +111,7 @@ class GoalEnv(EnvBase):
         )
 
     def _set_seed(self, seed: int | None) -> None:
-        self.rng = torch.Generator()
-        if seed is None:
-            self.rng.seed()
-        else:
-            self.rng.manual_seed(seed)
+        self.rng = seeded_generator(seed)
 
     def _flat(self, td: TensorDictBase, key: NestedKey, width: int) -> torch.Tensor:
         value = td.get(key).to(torch.float64).reshape(self.physics.batch, -1)
