@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import hashlib
 import inspect
 import json
 import os
@@ -29,12 +30,17 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch
+from tensordict import TensorDict
+
+from torchrl_edas.bounds import TranslationBounds
 
 __all__ = [
     "ExperimentConfig",
     "Stages",
     "field_docs",
     "format_table",
+    "history_from_json",
+    "history_to_json",
     "parse_config",
     "results_document",
     "seed_everything",
@@ -165,11 +171,18 @@ class Stages:
     different config in the same folder is refused (naming the fields that differ) rather
     than mixing results of two configs.
 
+    Seeding happens here: before a stage computes, torch's global generator is seeded from
+    ``seed`` and the stage's ``seed_key`` (its name by default), so a stage draws the same
+    numbers whether the stages before it were computed or loaded. Stages that must start
+    from the same initialization (variants trained on the same data and seed) share a
+    ``seed_key``.
+
     Args:
         output_dir: the run's folder.
         config: the run's settings, a JSON-able dict.
 
     Keyword Args:
+        seed: the run's seed.
         ignore: config entries that may change between runs (output folder, logger...).
 
     Examples:
@@ -181,13 +194,24 @@ class Stages:
         ({'x': 42}, ['answer'])
     """
 
-    def __init__(self, output_dir: str | Path, config: dict, *, ignore: Sequence[str] = ()) -> None:
+    KINDS = ("json", "torch", "tensordict")
+
+    def __init__(
+        self,
+        output_dir: str | Path,
+        config: dict,
+        *,
+        seed: int = 0,
+        ignore: Sequence[str] = (),
+    ) -> None:
         self.output_dir = Path(output_dir)
         self.root = self.output_dir / "stages"
         self.root.mkdir(parents=True, exist_ok=True)
+        self.seed = seed
         self.timings: dict[str, float] = {}
         self.resumed: list[str] = []
-        kept = {k: v for k, v in config.items() if k not in ignore}
+        # Through JSON and back, so tuples compare equal to the lists a file gives back.
+        kept = json.loads(json.dumps({k: v for k, v in config.items() if k not in ignore}))
         path = self.output_dir / "config.json"
         if path.exists() and any(self.root.iterdir()):
             old = json.loads(path.read_text())
@@ -197,53 +221,92 @@ class Stages:
                     f"{self.output_dir} holds stages of a run with another config (fields "
                     f"{differ} differ); choose another --output-dir or delete that folder"
                 )
-        path.write_text(json.dumps(kept, indent=2, default=str))
+        path.write_text(json.dumps(kept, indent=2))
 
-    def path(self, name: str) -> Path:
-        """The folder of stage ``name`` (it exists once the stage has finished)."""
-        return self.root / name
+    def seed_of(self, key: str) -> int:
+        """The seed of stages with ``seed_key=key``: a hash of the run's seed and ``key``."""
+        digest = hashlib.sha256(f"{self.seed}/{key}".encode()).hexdigest()
+        return int(digest[:15], 16)
 
     def run(
         self,
         name: str,
         compute: Callable[[], T],
         *,
-        save: Callable[[T, Path], None] | None = None,
-        load: Callable[[Path], T] | None = None,
+        kind: str = "json",
+        seed_key: str | None = None,
     ) -> T:
         """The result of stage ``name``: loaded if it finished before, else computed and saved.
 
-        ``save(result, folder)`` and ``load(folder)`` default to a JSON file.
+        Args:
+            name: the stage's name (and folder).
+            compute: makes the result.
+
+        Keyword Args:
+            kind: how the result is stored: ``"json"`` (JSON-able values), ``"torch"``
+                (anything ``torch.save`` pickles, e.g. a trained module) or
+                ``"tensordict"`` (a TensorDict, memory-mapped).
+            seed_key: seeds torch's global generator before ``compute`` (default ``name``).
         """
-        save, load = save or _save_json, load or _load_json
-        path = self.path(name)
+        if kind not in self.KINDS:
+            raise ValueError(f"kind must be one of {self.KINDS}, got {kind!r}")
+        path = self.root / name
         timing = path / "seconds.json"
         if timing.exists():
             self.resumed.append(name)
             self.timings[name] = json.loads(timing.read_text())
-            return load(path)
+            return _load(path, kind)
+        torch.manual_seed(self.seed_of(seed_key or name))
         start = time.perf_counter()
         result = compute()
         seconds = time.perf_counter() - start
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=self.root))
         try:
-            save(result, tmp)
+            _save(result, tmp, kind)
             (tmp / "seconds.json").write_text(json.dumps(seconds))
-            shutil.rmtree(path, ignore_errors=True)
             os.replace(tmp, path)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         self.timings[name] = seconds
-        return result
+        return _load(path, kind) if kind == "tensordict" else result
 
 
-def _save_json(result: Any, folder: Path) -> None:
-    (folder / "result.json").write_text(json.dumps(result, indent=2))
+def _save(result: Any, folder: Path, kind: str) -> None:
+    if kind == "json":
+        (folder / "result.json").write_text(json.dumps(result, indent=2))
+    elif kind == "torch":
+        torch.save(result, folder / "result.pt")
+    else:
+        result.memmap(folder / "result")
 
 
-def _load_json(folder: Path) -> Any:
-    return json.loads((folder / "result.json").read_text())
+def _load(folder: Path, kind: str) -> Any:
+    if kind == "json":
+        return json.loads((folder / "result.json").read_text())
+    if kind == "torch":
+        # Our own files, written by _save: full unpickling is what restores a module.
+        return torch.load(folder / "result.pt", weights_only=False)
+    return TensorDict.load_memmap(folder / "result")
+
+
+def history_to_json(history: list[dict]) -> list[dict]:
+    """A :attr:`BoundLearner.history` with its bounds as ``to_dict()``, for JSON."""
+    return [{**h, "bounds": h["bounds"].to_dict()} for h in history]
+
+
+def history_from_json(history: list[dict]) -> list[dict]:
+    """The inverse of :func:`history_to_json`.
+
+    Examples:
+        >>> from torchrl_edas import TranslationBounds
+        >>> h = [{"step": 0, "bounds": TranslationBounds({"x": ([-1.0], [1.0])})}]
+        >>> history_from_json(history_to_json(h))[0]["bounds"] == h[0]["bounds"]
+        True
+    """
+    return [
+        {**h, "bounds": TranslationBounds(low=h["bounds"]["low"], high=h["bounds"]["high"])}
+        for h in history
+    ]
 
 
 def versions() -> dict[str, str]:

@@ -21,9 +21,17 @@ from tqdm.auto import tqdm
 
 from torchrl_edas.augment import EquivariantAugment
 from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
 
-__all__ = ["goal_conditioned_actor", "goal_conditioned_qvalue", "offline_buffer", "train_offline"]
+__all__ = [
+    "evaluate_splits",
+    "goal_conditioned_actor",
+    "goal_conditioned_qvalue",
+    "offline_buffer",
+    "train_crr",
+    "train_offline",
+]
 
 
 def _features(data: TensorDictBase, keys: Sequence[NestedKey]) -> int:
@@ -230,3 +238,83 @@ def train_offline(
                     logger.log_scalar(f"{prefix}/{name}", value, step=step)
             sums, count = None, 0
     return {**metrics, "steps": steps}
+
+
+def train_crr(
+    data: TensorDictBase,
+    *,
+    in_keys: Sequence[NestedKey],
+    steps: int,
+    bounds: TranslationBounds | None = None,
+    goal_keys: Mapping[NestedKey, NestedKey] | None = None,
+    reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    relabel_ratio: float = 0.5,
+    num_cells: Sequence[int] = (256, 256),
+    beta: float = 1.0,
+    gamma: float = 0.99,
+    batch_size: int = 256,
+    lr: float = 3e-4,
+    generator: torch.Generator | None = None,
+    logger: Logger | None = None,
+    prefix: str = "crr",
+    progress: bool = True,
+) -> ProbabilisticActor:
+    """Goal-conditioned CRR on ``data``, with or without EDAS; returns the trained policy.
+
+    Networks from :func:`goal_conditioned_actor` / :func:`goal_conditioned_qvalue` on
+    ``in_keys``; :class:`~torchrl_edas.CRRLoss` with temperature ``beta`` (``float("inf")``
+    makes every weight 1: behaviour cloning, the critic then trains but has no effect);
+    batches from :func:`offline_buffer` (hindsight relabelling, then translation by
+    ``bounds`` when given); the loop is :func:`train_offline`. Initialization draws from
+    torch's global generator: seed it first.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_edas.tasks import PointMassTask, point_mass_dataset
+        >>> _ = torch.manual_seed(0)
+        >>> actor = train_crr(point_mass_dataset(2, steps=20), steps=2, batch_size=4,
+        ...                   in_keys=["position", "velocity", "goal"], num_cells=(8,),
+        ...                   reward_fn=PointMassTask().reward, progress=False)
+        >>> type(actor).__name__
+        'ProbabilisticActor'
+    """
+    actor = goal_conditioned_actor(data, in_keys=in_keys, num_cells=num_cells)
+    qvalue = goal_conditioned_qvalue(data, in_keys=in_keys, num_cells=num_cells)
+    loss = CRRLoss(actor, qvalue, beta=beta)
+    loss.make_value_estimator(gamma=gamma)
+    buffer = offline_buffer(
+        data,
+        batch_size=batch_size,
+        bounds=bounds,
+        goal_keys=goal_keys,
+        reward_fn=reward_fn,
+        relabel_ratio=relabel_ratio,
+        generator=generator,
+    )
+    train_offline(loss, buffer, steps=steps, lr=lr, logger=logger, prefix=prefix, progress=progress)
+    return actor
+
+
+def evaluate_splits(policy, evaluators: Mapping[str, Callable]) -> dict[str, dict[str, float]]:
+    """``{split: {"success", "normalized_return"}}`` of ``policy`` under each evaluator.
+
+    Args:
+        policy: a TensorDictModule writing the action.
+        evaluators: ``{split: Evaluator}`` (see :class:`~torchrl_edas.tasks.Evaluator`).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_edas.tasks import Evaluator, PointMassTask, scripted_policy
+        >>> task = PointMassTask()
+        >>> evaluate_splits(scripted_policy(task), {"train": Evaluator(task, task.sample_goals(2),
+        ...                 steps=200)})
+        {'train': {'success': 1.0, 'normalized_return': 1.0}}
+    """
+    out = {}
+    for split, evaluator in evaluators.items():
+        result = evaluator(policy)
+        out[split] = {
+            "success": result["success_rate"],
+            "normalized_return": result["normalized_return"],
+        }
+    return out

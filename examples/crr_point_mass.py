@@ -1,0 +1,269 @@
+"""EDAS on goal-conditioned Point Mass, end to end: the paper's main result in minutes on a CPU.
+
+    python examples/crr_point_mass.py            # the full run (a few minutes on 2 cores)
+    python examples/crr_point_mass.py --help     # every setting, from the config below
+
+Dataset (100 noisy scripted trajectories, all ending at rest at (0, 0)) -> dynamics model ->
+learned translation bounds -> offline goal-conditioned CRR trained four ways on the same data
+and seed -> evaluation on train goals (the centre) and test goals (elsewhere in the arena) ->
+figures and ``results.json`` (layout: ``torchrl_edas.experiment.results_document``). Every
+stage is cached in ``--output-dir``: a re-run, or a run killed midway, resumes.
+
+Variants: ``none`` (no augmentation), ``edas`` (translations from the learned bounds,
+on the fly, after hindsight relabelling), ``oracle`` (translations over the known arena,
+positions only), ``bc_edas`` (behaviour cloning on the EDAS batches: does the critic matter?).
+Networks read the raw state and goal, never ``goal - position``, which would make the task
+translation-invariant by construction and hide what EDAS does. Results: docs/results.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import ClassVar
+
+import torch
+from torchrl.record.loggers import get_logger
+
+from torchrl_edas import TranslationBounds
+from torchrl_edas.dynamics import DynamicsModel
+from torchrl_edas.experiment import (
+    ExperimentConfig,
+    Stages,
+    format_table,
+    history_from_json,
+    history_to_json,
+    parse_config,
+    results_document,
+    seed_everything,
+)
+from torchrl_edas.learner import BoundLearner, symmetry_report
+from torchrl_edas.plots import plot_bounds_history, plot_point_mass_augmentation, plot_returns
+from torchrl_edas.tasks import Evaluator, PointMassTask, point_mass_dataset
+from torchrl_edas.training import evaluate_splits, train_crr
+
+STATE_KEYS = ["position", "velocity"]
+GOAL_KEYS = {"goal": "position"}
+OBS_KEYS = ["position", "velocity", "goal"]  # raw state and goal
+VARIANTS = ("none", "edas", "oracle", "bc_edas")
+
+
+@dataclasses.dataclass
+class Config(ExperimentConfig):
+    """EDAS + offline CRR on goal-conditioned Point Mass (docs/results.md)."""
+
+    output_dir: str = "runs/crr_point_mass"
+    """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
+    num_trajectories: int = 100
+    """Trajectories in the dataset (300 steps each, all ending at rest at (0, 0))."""
+    dynamics_steps: int = 3000
+    """Gradient steps of the dynamics model (step 1)."""
+    bound_steps: int = 1500
+    """Adam steps of the bound learner (step 2), also for the entropy-only ablation."""
+    lambda_e: float = 1e-3
+    """Entropy weight of the bound objective (Eq. 2), dimensionless."""
+    crr_steps: int = 3000
+    """Gradient steps of each offline policy."""
+    batch_size: int = 256
+    """Transitions per gradient step (policy and critic)."""
+    num_cells: tuple[int, ...] = (128, 128)
+    """Hidden layers of the policy and of each critic."""
+    beta: float = 1.0
+    """CRR temperature (the paper uses 1)."""
+    gamma: float = 0.99
+    """Discount."""
+    lr: float = 3e-4
+    """Adam learning rate of policy and critics."""
+    relabel_ratio: float = 0.5
+    """Share of sampled transitions whose goal is relabelled in hindsight (all variants)."""
+    eval_episodes: int = 100
+    """Episodes per split (train goals, test goals), one goal each."""
+    eval_steps: int = 300
+    """Steps per evaluation episode."""
+    variants: tuple[str, ...] = VARIANTS
+    """Which of none, edas, oracle, bc_edas to train."""
+
+    QUICK: ClassVar[dict] = {
+        "num_trajectories": 4,
+        "dynamics_steps": 20,
+        "bound_steps": 10,
+        "crr_steps": 5,
+        "batch_size": 32,
+        "num_cells": (16,),
+        "eval_episodes": 4,
+        "eval_steps": 200,
+    }
+
+
+def main(cfg: Config) -> dict:
+    torch.set_num_threads(cfg.num_threads)
+    seed_everything(cfg.seed)
+    if unknown := set(cfg.variants) - set(VARIANTS):
+        raise ValueError(f"unknown variants {sorted(unknown)}; choose from {VARIANTS}")
+    out = Path(cfg.output_dir)
+    config = dataclasses.asdict(cfg)
+    stages = Stages(out, config, seed=cfg.seed, ignore=("output_dir", "logger", "progress"))
+    logger = get_logger(cfg.logger, logger_name=str(out / "logs"), experiment_name="crr_point_mass")
+    task = PointMassTask()
+    start = time.perf_counter()
+
+    # The offline dataset: every trajectory ends at rest at (0, 0), the only train goal.
+    data = stages.run(
+        "dataset",
+        lambda: point_mass_dataset(cfg.num_trajectories, seed=cfg.seed, progress=cfg.progress),
+        kind="tensordict",
+    )
+
+    # Step 1: a one-step dynamics model f(s, a) -> s'.
+    def fit_dynamics():
+        model = DynamicsModel(state_keys=STATE_KEYS)
+        model.fit(data, steps=cfg.dynamics_steps, seed=cfg.seed, logger=logger,
+                  progress=cfg.progress)  # fmt: skip
+        return model
+
+    model = stages.run("dynamics", fit_dynamics, kind="torch")
+
+    # Step 2: the largest translations under which the model stays equivariant (Eq. 2), and
+    # the paper's ablation without the equivariance term (Fig. 3a: the bounds just grow).
+    def fit_bounds(objective: str):
+        learner = BoundLearner(state_keys=STATE_KEYS, objective=objective, lambda_e=cfg.lambda_e)
+        bounds = learner.fit(data, model, steps=cfg.bound_steps, seed=cfg.seed,
+                             logger=logger if objective == "equivariance" else None,
+                             progress=cfg.progress)  # fmt: skip
+        return {"bounds": bounds.to_dict(), "history": history_to_json(learner.history)}
+
+    learned = stages.run("bounds", lambda: fit_bounds("equivariance"))
+    ablation = stages.run("bounds_entropy_only", lambda: fit_bounds("entropy"))
+    bounds = TranslationBounds(**learned["bounds"])
+    print(bounds)
+    report = symmetry_report(bounds, data)
+    print(report)
+    # The oracle knows the arena: positions shift anywhere within it, velocities never.
+    oracle = TranslationBounds(
+        {"position": ([-task.arena] * 2, [task.arena] * 2), "velocity": ([0.0] * 2, [0.0] * 2)}
+    )
+
+    # Step 3: offline goal-conditioned CRR, same data and seed, four ways.
+    settings = {  # variant: (translation bounds, CRR temperature; inf = behaviour cloning)
+        "none": (None, cfg.beta),
+        "edas": (bounds, cfg.beta),
+        "oracle": (oracle, cfg.beta),
+        "bc_edas": (bounds, float("inf")),
+    }
+    g = torch.Generator().manual_seed(cfg.seed)
+    evaluators = {
+        "train": Evaluator(task, task.sample_goals(cfg.eval_episodes, split="train"),
+                           steps=cfg.eval_steps, seed=cfg.seed + 1),
+        "test": Evaluator(task, task.sample_goals(cfg.eval_episodes, split="test", generator=g),
+                          steps=cfg.eval_steps, seed=cfg.seed + 2),
+    }  # fmt: skip
+    variants = {}
+    for name in cfg.variants:
+        translations, beta = settings[name]
+
+        def train(translations=translations, beta=beta, name=name):
+            return train_crr(
+                data,
+                in_keys=OBS_KEYS,
+                steps=cfg.crr_steps,
+                bounds=translations,
+                goal_keys=GOAL_KEYS,
+                reward_fn=task.reward,
+                relabel_ratio=cfg.relabel_ratio,
+                num_cells=cfg.num_cells,
+                beta=beta,
+                gamma=cfg.gamma,
+                batch_size=cfg.batch_size,
+                lr=cfg.lr,
+                generator=torch.Generator().manual_seed(cfg.seed),
+                logger=logger,
+                prefix=f"{name}",
+                progress=cfg.progress,
+            )
+
+        # One seed_key: every variant starts from the same networks and batch indices.
+        policy = stages.run(f"train_{name}", train, kind="torch", seed_key="train")
+        variants[name] = stages.run(f"eval_{name}", lambda p=policy: evaluate_splits(p, evaluators))
+        for split, metrics in variants[name].items():
+            for metric, value in metrics.items():
+                if logger is not None:
+                    logger.log_scalar(f"eval/{name}/{split}_{metric}", value, step=cfg.crr_steps)
+
+    # Figures: Fig. 2 (augmentation), Fig. 3 (bounds over iterations), Fig. 5c (returns).
+    plot_point_mass_augmentation(data, bounds, out / "fig2_augmentation",
+                                 generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
+    plot_bounds_history(
+        {
+            "equivariance objective (Eq. 2)": history_from_json(learned["history"]),
+            "entropy only (ablation, Fig. 3a)": history_from_json(ablation["history"]),
+        },
+        out / "fig3_bounds",
+    )
+    plot_returns(variants, out / "fig5c_returns")
+
+    claims = point_mass_claims(variants, bounds, data, task)
+    results = results_document(
+        variants=variants,
+        bounds=bounds.to_dict(),
+        timings={**stages.timings, "total": time.perf_counter() - start},
+        config=config,
+        seed=cfg.seed,
+        resumed=stages.resumed,
+        entropy_only_bounds=ablation["bounds"],
+        symmetry_report=report.splitlines(),
+        claims=claims,
+    )
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    print(format_table(variants))
+    for claim in claims.values():
+        print(f"[{'holds' if claim['holds'] else 'FAILS'}] {claim['claim']}: {claim['value']}")
+    print(f"results: {out / 'results.json'}; figures: {out}/fig*.png")
+    return results
+
+
+def point_mass_claims(variants, bounds, data, task) -> dict:
+    """The paper's claims for Point Mass, checked on this run's numbers (docs/results.md)."""
+    low, high = (b.tolist() for b in bounds["position"])
+    vel_width = (bounds.width["velocity"]).tolist()
+    vel_span = (data["velocity"].amax(0) - data["velocity"].amin(0)).tolist()
+    claims = {
+        "position_bounds_cover_test_goals": {
+            # The data's only goal is (0, 0): offsets must reach every test goal coordinate.
+            "claim": f"position bounds reach +-{task.goal_range} (the test goals) per axis",
+            "value": {"low": low, "high": high},
+            "holds": all(lo <= -task.goal_range and hi >= task.goal_range
+                         for lo, hi in zip(low, high)),
+        },
+        "velocity_bounds_collapse": {
+            "claim": "velocity widths below 5% of the data's velocity range",
+            "value": {"width": vel_width, "data_span": vel_span},
+            "holds": all(w < 0.05 * s for w, s in zip(vel_width, vel_span)),
+        },
+    }  # fmt: skip
+    ret = {n: {s: v[s]["normalized_return"] for s in v} for n, v in variants.items()}
+    if "none" in ret:
+        claims["none_fails_on_test"] = {
+            "claim": "test normalized return without augmentation <= 0.1",
+            "value": ret["none"]["test"],
+            "holds": ret["none"]["test"] <= 0.1,
+        }
+    if "edas" in ret:
+        claims["edas_generalizes"] = {
+            "claim": "EDAS test return >= 0.9 x its train return",
+            "value": {"test": ret["edas"]["test"], "train": ret["edas"]["train"]},
+            "holds": ret["edas"]["test"] >= 0.9 * ret["edas"]["train"],
+        }
+    if "edas" in ret and "oracle" in ret:
+        gap = ret["edas"]["test"] - ret["oracle"]["test"]
+        claims["edas_matches_oracle"] = {
+            "claim": "EDAS test return within 0.05 of the oracle's",
+            "value": {"edas": ret["edas"]["test"], "oracle": ret["oracle"]["test"], "gap": gap},
+            "holds": abs(gap) <= 0.05,
+        }
+    return claims
+
+
+if __name__ == "__main__":
+    main(parse_config(Config))
