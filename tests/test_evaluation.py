@@ -92,3 +92,19 @@ def test_unreachable_goal_is_an_error():
 def test_bad_goal_shape_is_an_error():
     with pytest.raises(ValueError, match="goals must be"):
         Evaluator(PointMassTask(), torch.zeros(3, 4))
+
+
+def test_float32_network_policy_runs():
+    """A float32 network sees float32 observations: the evaluator casts at the edge."""
+    task = PointMassTask()
+    evaluator = Evaluator(task, _goals(task, "test", n=4), steps=300)
+    torch.manual_seed(0)
+    net = TensorDictModule(
+        lambda p, v, g: torch.tanh(linear(torch.cat([p, v, g], -1))),
+        in_keys=["position", "velocity", "goal"],
+        out_keys=["action"],
+    )
+    linear = nn.Linear(6, 2)
+    result = evaluator(net)
+    assert 0 <= result["normalized_return"] <= 1
+    assert evaluator.env.reset()["position"].dtype == torch.float32

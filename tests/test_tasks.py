@@ -66,6 +66,14 @@ def test_env_reset_honours_given_start_and_goal():
     torch.testing.assert_close(td["next", "goal"], given["goal"])
 
 
+def test_env_rejects_bad_goal_sampler():
+    env = GoalEnv(
+        PointMassTask(), batch_size=(2,), goal_sampler=lambda n, generator: torch.zeros(n, 3)
+    )
+    with pytest.raises(ValueError, match="goals must be"):
+        env.reset()
+
+
 def test_env_rejects_bad_action_shape():
     env = GoalEnv(PointMassTask(), batch_size=(2,), seed=0)
     td = env.reset().set("action", torch.zeros(2, 3, dtype=torch.float64))

@@ -135,6 +135,11 @@ class GoalEnv(EnvBase):
                 velocity = self._flat(given, self.velocity_key, self.physics.nv)[index]
             if self.goal_key in given.keys(True):
                 goal = self._flat(given, self.goal_key, self.task.position_dim)[index]
+        if goal.shape != (n, self.task.position_dim):
+            raise ValueError(
+                f"goals must be [{n}, {self.task.position_dim}], got {tuple(goal.shape)} "
+                "(from goal_sampler or the reset tensordict)"
+            )
         self.physics.set_state(position.numpy(), velocity.numpy(), index=index.tolist())
         self._goal[index] = goal.to(torch.float64)
         self._steps[index] = 0
