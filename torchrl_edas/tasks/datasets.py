@@ -90,7 +90,12 @@ def _cached(name: str, cache_dir: str | Path | None, build: Callable[[], TensorD
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=path.parent))
     try:
         build().memmap_(tmp)
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError:
+            # Another process cached the same data first: keep theirs.
+            if not path.exists():
+                raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return TensorDict.load_memmap(path)
