@@ -191,3 +191,18 @@ def test_goal_conditioning_over_dmcontrol_env(task):
     distance = task.distance(rollout["next", "position"], rollout["goal"])
     assert torch.equal(rollout["next", "success"].squeeze(-1), distance < task.success_radius)
     assert rollout["next", "success"][-1].all() and not rollout["success"][0].all()
+
+
+def test_point_mass_physics_as_documented():
+    """Full push: top speed gear / damping = 0.1 m/s, stopped by the joint limit at 0.29 m."""
+    physics = BatchedPhysics("point_mass", "easy", batch=1)
+    physics.set_state(np.zeros((1, 2)), np.zeros((1, 2)))
+    speeds = []
+    for _ in range(150):
+        qpos, qvel = physics.step(np.array([[1.0, 0.0]]))
+        speeds.append(qvel[0, 0])
+    assert abs(max(speeds) - 0.1) < 0.005 and abs(qvel[0, 1]) < 1e-12
+    for _ in range(300):
+        qpos, qvel = physics.step(np.array([[1.0, 0.0]]))
+    assert 0.28 < qpos[0, 0] < 0.30 and abs(qvel[0, 0]) < 0.01
+    assert physics.control_timestep == 0.02
