@@ -19,7 +19,6 @@ translation-invariant by construction and hide what EDAS does. Results: docs/res
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import ClassVar
@@ -28,21 +27,19 @@ import torch
 from torchrl.record.loggers import get_logger
 
 from torchrl_edas import TranslationBounds
-from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.experiment import (
     ExperimentConfig,
     Stages,
-    format_table,
-    history_from_json,
-    history_to_json,
+    claim,
     parse_config,
     results_document,
     seed_everything,
+    write_results,
 )
-from torchrl_edas.learner import BoundLearner, symmetry_report
+from torchrl_edas.learner import symmetry_report
+from torchrl_edas.pipeline import learn_bounds, train_variants
 from torchrl_edas.plots import plot_bounds_history, plot_point_mass_augmentation, plot_returns
 from torchrl_edas.tasks import Evaluator, PointMassTask, point_mass_dataset
-from torchrl_edas.training import evaluate_splits, train_crr
 
 STATE_KEYS = ["position", "velocity"]
 GOAL_KEYS = {"goal": "position"}
@@ -116,27 +113,14 @@ def main(cfg: Config) -> dict:
         kind="tensordict",
     )
 
-    # Step 1: a one-step dynamics model f(s, a) -> s'.
-    def fit_dynamics():
-        model = DynamicsModel(state_keys=STATE_KEYS)
-        model.fit(data, steps=cfg.dynamics_steps, seed=cfg.seed, logger=logger,
-                  progress=cfg.progress)  # fmt: skip
-        return model
-
-    model = stages.run("dynamics", fit_dynamics, kind="torch")
-
-    # Step 2: the largest translations under which the model stays equivariant (Eq. 2), and
-    # the paper's ablation without the equivariance term (Fig. 3a: the bounds just grow).
-    def fit_bounds(objective: str):
-        learner = BoundLearner(state_keys=STATE_KEYS, objective=objective, lambda_e=cfg.lambda_e)
-        bounds = learner.fit(data, model, steps=cfg.bound_steps, seed=cfg.seed,
-                             logger=logger if objective == "equivariance" else None,
-                             progress=cfg.progress)  # fmt: skip
-        return {"bounds": bounds.to_dict(), "history": history_to_json(learner.history)}
-
-    learned = stages.run("bounds", lambda: fit_bounds("equivariance"))
-    ablation = stages.run("bounds_entropy_only", lambda: fit_bounds("entropy"))
-    bounds = TranslationBounds(**learned["bounds"])
+    # Steps 1 and 2: a dynamics model f(s, a) -> s', then the largest translations under
+    # which it stays equivariant (Eq. 2), and the entropy-only ablation (Fig. 3a).
+    edas = learn_bounds(
+        stages, data, state_keys=STATE_KEYS, dynamics_steps=cfg.dynamics_steps,
+        bound_steps=cfg.bound_steps, lambda_e=cfg.lambda_e, seed=cfg.seed, logger=logger,
+        progress=cfg.progress,
+    )  # fmt: skip
+    bounds = edas["bounds"]
     print(bounds)
     report = symmetry_report(bounds, data)
     print(report)
@@ -145,7 +129,7 @@ def main(cfg: Config) -> dict:
         {"position": ([-task.arena] * 2, [task.arena] * 2), "velocity": ([0.0] * 2, [0.0] * 2)}
     )
 
-    # Step 3: offline goal-conditioned CRR, same data and seed, four ways.
+    # Step 3: offline goal-conditioned CRR on the same data and seed, four ways:
     settings = {  # variant: (translation bounds, CRR temperature; inf = behaviour cloning)
         "none": (None, cfg.beta),
         "edas": (bounds, cfg.beta),
@@ -159,51 +143,26 @@ def main(cfg: Config) -> dict:
         "test": Evaluator(task, task.sample_goals(cfg.eval_episodes, split="test", generator=g),
                           steps=cfg.eval_steps, seed=cfg.seed + 2),
     }  # fmt: skip
-    variants = {}
-    for name in cfg.variants:
-        translations, beta = settings[name]
-
-        def train(translations=translations, beta=beta, name=name):
-            return train_crr(
-                data,
-                in_keys=OBS_KEYS,
-                steps=cfg.crr_steps,
-                bounds=translations,
-                goal_keys=GOAL_KEYS,
-                reward_fn=task.reward,
-                relabel_ratio=cfg.relabel_ratio,
-                num_cells=cfg.num_cells,
-                beta=beta,
-                gamma=cfg.gamma,
-                batch_size=cfg.batch_size,
-                lr=cfg.lr,
-                generator=torch.Generator().manual_seed(cfg.seed),
-                logger=logger,
-                prefix=f"{name}",
-                progress=cfg.progress,
-            )
-
-        # One seed_key: every variant starts from the same networks and batch indices.
-        policy = stages.run(f"train_{name}", train, kind="torch", seed_key="train")
-        variants[name] = stages.run(f"eval_{name}", lambda p=policy: evaluate_splits(p, evaluators))
-        for split, metrics in variants[name].items():
-            for metric, value in metrics.items():
-                if logger is not None:
-                    logger.log_scalar(f"eval/{name}/{split}_{metric}", value, step=cfg.crr_steps)
+    variants = train_variants(
+        stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
+        seed=cfg.seed, logger=logger, in_keys=OBS_KEYS, steps=cfg.crr_steps,
+        goal_keys=GOAL_KEYS, reward_fn=task.reward, relabel_ratio=cfg.relabel_ratio,
+        num_cells=cfg.num_cells, gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr,
+        progress=cfg.progress,
+    )  # fmt: skip
 
     # Figures: Fig. 2 (augmentation), Fig. 3 (bounds over iterations), Fig. 5c (returns).
     plot_point_mass_augmentation(data, bounds, out / "fig2_augmentation",
                                  generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
     plot_bounds_history(
         {
-            "equivariance objective (Eq. 2)": history_from_json(learned["history"]),
-            "entropy only (ablation, Fig. 3a)": history_from_json(ablation["history"]),
+            "equivariance objective (Eq. 2)": edas["history"],
+            "entropy only (ablation, Fig. 3a)": edas["ablation_history"],
         },
         out / "fig3_bounds",
     )
     plot_returns(variants, out / "fig5c_returns")
 
-    claims = point_mass_claims(variants, bounds, data, task)
     results = results_document(
         variants=variants,
         bounds=bounds.to_dict(),
@@ -211,15 +170,11 @@ def main(cfg: Config) -> dict:
         config=config,
         seed=cfg.seed,
         resumed=stages.resumed,
-        entropy_only_bounds=ablation["bounds"],
+        entropy_only_bounds=edas["ablation_bounds"].to_dict(),
         symmetry_report=report.splitlines(),
-        claims=claims,
+        claims=point_mass_claims(variants, bounds, data, task),
     )
-    (out / "results.json").write_text(json.dumps(results, indent=2))
-    print(format_table(variants))
-    for claim in claims.values():
-        print(f"[{'holds' if claim['holds'] else 'FAILS'}] {claim['claim']}: {claim['value']}")
-    print(f"results: {out / 'results.json'}; figures: {out}/fig*.png")
+    write_results(out, results)
     return results
 
 
@@ -228,40 +183,40 @@ def point_mass_claims(variants, bounds, data, task) -> dict:
     low, high = (b.tolist() for b in bounds["position"])
     vel_width = (bounds.width["velocity"]).tolist()
     vel_span = (data["velocity"].amax(0) - data["velocity"].amin(0)).tolist()
+    g = task.goal_range
     claims = {
-        "position_bounds_cover_test_goals": {
-            # The data's only goal is (0, 0): offsets must reach every test goal coordinate.
-            "claim": f"position bounds reach +-{task.goal_range} (the test goals) per axis",
-            "value": {"low": low, "high": high},
-            "holds": all(lo <= -task.goal_range and hi >= task.goal_range
-                         for lo, hi in zip(low, high)),
-        },
-        "velocity_bounds_collapse": {
-            "claim": "velocity widths below 5% of the data's velocity range",
-            "value": {"width": vel_width, "data_span": vel_span},
-            "holds": all(w < 0.05 * s for w, s in zip(vel_width, vel_span)),
-        },
-    }  # fmt: skip
+        # The data's only goal is (0, 0): offsets must reach every test goal coordinate.
+        "position_bounds_cover_test_goals": claim(
+            f"position bounds reach +-{g} (the test goals' range) on both axes",
+            {"low": low, "high": high},
+            all(lo <= -g and hi >= g for lo, hi in zip(low, high)),
+        ),
+        "velocity_bounds_collapse": claim(
+            "velocity widths below 5% of the data's velocity range",
+            {"width": vel_width, "data_span": vel_span},
+            all(w < 0.05 * s for w, s in zip(vel_width, vel_span)),
+        ),
+    }
     ret = {n: {s: v[s]["normalized_return"] for s in v} for n, v in variants.items()}
     if "none" in ret:
-        claims["none_fails_on_test"] = {
-            "claim": "test normalized return without augmentation <= 0.1",
-            "value": ret["none"]["test"],
-            "holds": ret["none"]["test"] <= 0.1,
-        }
+        claims["none_fails_on_test"] = claim(
+            "test normalized return without augmentation <= 0.1",
+            ret["none"]["test"],
+            ret["none"]["test"] <= 0.1,
+        )
     if "edas" in ret:
-        claims["edas_generalizes"] = {
-            "claim": "EDAS test return >= 0.9 x its train return",
-            "value": {"test": ret["edas"]["test"], "train": ret["edas"]["train"]},
-            "holds": ret["edas"]["test"] >= 0.9 * ret["edas"]["train"],
-        }
+        claims["edas_generalizes"] = claim(
+            "EDAS test return >= 0.9 x its train return",
+            ret["edas"],
+            ret["edas"]["test"] >= 0.9 * ret["edas"]["train"],
+        )
     if "edas" in ret and "oracle" in ret:
         gap = ret["edas"]["test"] - ret["oracle"]["test"]
-        claims["edas_matches_oracle"] = {
-            "claim": "EDAS test return within 0.05 of the oracle's",
-            "value": {"edas": ret["edas"]["test"], "oracle": ret["oracle"]["test"], "gap": gap},
-            "holds": abs(gap) <= 0.05,
-        }
+        claims["edas_matches_oracle"] = claim(
+            "EDAS test return within 0.05 of the oracle's",
+            {"edas": ret["edas"]["test"], "oracle": ret["oracle"]["test"], "gap": gap},
+            abs(gap) <= 0.05,
+        )
     return claims
 
 

@@ -37,6 +37,7 @@ from torchrl_edas.bounds import TranslationBounds
 __all__ = [
     "ExperimentConfig",
     "Stages",
+    "claim",
     "field_docs",
     "format_table",
     "history_from_json",
@@ -45,6 +46,7 @@ __all__ = [
     "results_document",
     "seed_everything",
     "versions",
+    "write_results",
 ]
 
 C = TypeVar("C")
@@ -397,3 +399,36 @@ def format_table(variants: dict[str, dict[str, dict[str, float]]]) -> str:
         cells = [f"{splits[s][m]:>{len(title)}.2f}" for s, m, title in columns]
         lines.append(f"{name:<{width}}  " + "  ".join(cells))
     return "\n".join(lines)
+
+
+def claim(statement: str, value: Any, holds: bool) -> dict:
+    """One checked claim of ``results.json``: what is claimed, the measured value, the verdict.
+
+    Examples:
+        >>> claim("test return <= 0.1", 0.02, 0.02 <= 0.1)
+        {'claim': 'test return <= 0.1', 'value': 0.02, 'holds': True}
+    """
+    return {"claim": statement, "value": value, "holds": bool(holds)}
+
+
+def write_results(output_dir: str | Path, document: dict) -> Path:
+    """Writes ``document`` to ``output_dir/results.json``; prints the table and the claims.
+
+    Examples:
+        >>> import tempfile
+        >>> doc = {"variants": {"none": {"train": {"success": 1.0, "normalized_return": 0.9},
+        ...                              "test": {"success": 0.0, "normalized_return": 0.0}}},
+        ...        "claims": {"c": claim("test return <= 0.1", 0.0, True)}}
+        >>> path = write_results(tempfile.mkdtemp(), doc)  # doctest: +ELLIPSIS
+        variant  train success  train return  test success  test return
+        none              1.00          0.90          0.00         0.00
+        [holds] test return <= 0.1: 0.0
+        results: .../results.json
+    """
+    path = Path(output_dir) / "results.json"
+    path.write_text(json.dumps(document, indent=2))
+    print(format_table(document["variants"]))
+    for item in document.get("claims", {}).values():
+        print(f"[{'holds' if item['holds'] else 'FAILS'}] {item['claim']}: {item['value']}")
+    print(f"results: {path}")
+    return path

@@ -1,0 +1,144 @@
+"""The stages of an EDAS experiment as the examples run them, each cached by :class:`Stages`.
+
+Steps 1 and 2 (:func:`learn_bounds`: dynamics model, then bounds, plus the entropy-only
+ablation of Fig. 3a) and step 3 with evaluation (:func:`train_variants`: one offline policy
+per variant, on the same data and seed, evaluated on train and test goals).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from torchrl.record.loggers import Logger
+
+from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.dynamics import DynamicsModel
+from torchrl_edas.experiment import Stages, history_from_json, history_to_json
+from torchrl_edas.learner import BoundLearner
+from torchrl_edas.training import evaluate_splits, train_crr
+
+__all__ = ["learn_bounds", "train_variants"]
+
+
+def learn_bounds(
+    stages: Stages,
+    data: TensorDictBase,
+    *,
+    state_keys: Sequence[NestedKey],
+    dynamics_steps: int,
+    bound_steps: int,
+    objective: str = "equivariance",
+    lambda_e: float = 1e-3,
+    ablation: bool = True,
+    seed: int = 0,
+    logger: Logger | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """EDAS steps 1 and 2 as the stages ``dynamics``, ``bounds`` (and ``bounds_entropy_only``).
+
+    Args:
+        stages: where the results are cached.
+        data: the offline transitions.
+
+    Keyword Args:
+        state_keys: the state entries (model inputs and translated keys).
+        dynamics_steps, bound_steps: the fits' budgets.
+        objective, lambda_e: the :class:`BoundLearner` objective and its weight.
+        ablation: also fit the entropy-only ablation (paper Fig. 3a).
+        seed: seeds both fits. logger: a TorchRL logger. progress: tqdm bars.
+
+    Returns:
+        ``{"model", "bounds" (TranslationBounds), "history"}`` and, with ``ablation``,
+        ``"ablation_bounds"`` and ``"ablation_history"`` (histories as
+        :attr:`BoundLearner.history`).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_edas.tasks import point_mass_dataset
+        >>> stages = Stages(tempfile.mkdtemp(), {})
+        >>> out = learn_bounds(stages, point_mass_dataset(2, steps=30),
+        ...                    state_keys=["position", "velocity"], dynamics_steps=5,
+        ...                    bound_steps=3, progress=False)
+        >>> sorted(stages.timings), out["bounds"].keys
+        (['bounds', 'bounds_entropy_only', 'dynamics'], ['position', 'velocity'])
+    """
+
+    def fit_dynamics() -> DynamicsModel:
+        model = DynamicsModel(state_keys=list(state_keys))
+        model.fit(data, steps=dynamics_steps, seed=seed, logger=logger, progress=progress)
+        return model
+
+    model = stages.run("dynamics", fit_dynamics, kind="torch")
+
+    def fit_bounds(objective: str, logger: Logger | None) -> dict:
+        learner = BoundLearner(state_keys=list(state_keys), objective=objective, lambda_e=lambda_e)
+        bounds = learner.fit(
+            data, model, steps=bound_steps, seed=seed, logger=logger, progress=progress
+        )
+        return {"bounds": bounds.to_dict(), "history": history_to_json(learner.history)}
+
+    learned = stages.run("bounds", lambda: fit_bounds(objective, logger))
+    out = {
+        "model": model,
+        "bounds": TranslationBounds(**learned["bounds"]),
+        "history": history_from_json(learned["history"]),
+    }
+    if ablation:
+        # Only the entropy term: nothing holds the bounds back (the paper's Fig. 3a).
+        entropy = stages.run("bounds_entropy_only", lambda: fit_bounds("entropy", None))
+        out["ablation_bounds"] = TranslationBounds(**entropy["bounds"])
+        out["ablation_history"] = history_from_json(entropy["history"])
+    return out
+
+
+def train_variants(
+    stages: Stages,
+    data: TensorDictBase,
+    settings: Mapping[str, tuple[TranslationBounds | None, float]],
+    evaluators: Mapping[str, Callable],
+    *,
+    seed: int = 0,
+    logger: Logger | None = None,
+    **crr: Any,
+) -> dict[str, dict[str, dict[str, float]]]:
+    """EDAS step 3: one CRR policy per variant (stage ``train_<name>``), then its evaluation.
+
+    Every variant starts from the same networks and batch draws (one ``seed_key``), so the
+    translations (and the CRR temperature) are the only differences.
+
+    Args:
+        stages: where the policies and their metrics are cached.
+        data: the offline transitions.
+        settings: ``{name: (bounds or None, beta)}``; ``beta = inf`` is behaviour cloning.
+        evaluators: ``{split: Evaluator}``.
+
+    Keyword Args:
+        seed: seeds the buffers' sampling, relabelling and translations.
+        logger: a TorchRL logger (training metrics under ``<name>/``, evaluation under
+            ``eval/<name>/``).
+        crr: the rest of :func:`~torchrl_edas.training.train_crr`'s arguments (``in_keys``,
+            ``steps``, ``goal_keys``, ``reward_fn``, ...).
+
+    Returns:
+        ``{name: {split: {"success", "normalized_return"}}}``.
+    """
+    variants = {}
+    for name, (bounds, beta) in settings.items():
+
+        def train(bounds=bounds, beta=beta, name=name):
+            generator = torch.Generator().manual_seed(seed)
+            return train_crr(
+                data, bounds=bounds, beta=beta, generator=generator, logger=logger,
+                prefix=name, **crr,
+            )  # fmt: skip
+
+        policy = stages.run(f"train_{name}", train, kind="torch", seed_key="train")
+        variants[name] = stages.run(f"eval_{name}", lambda p=policy: evaluate_splits(p, evaluators))
+        if logger is not None:
+            for split, metrics in variants[name].items():
+                for metric, value in metrics.items():
+                    logger.log_scalar(f"eval/{name}/{split}_{metric}", value, step=crr["steps"])
+    return variants
