@@ -1,4 +1,9 @@
+import os
+
+# dm_control picks a rendering backend at import; nothing here renders, and there is no display.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 import torch
 
-# Doctests of the package run in the same process as the tests: keep them single-threaded too.
+# Small MLPs on a shared 2-core machine: one thread is as fast as two and far faster under load.
 torch.set_num_threads(1)
