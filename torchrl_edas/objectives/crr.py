@@ -239,6 +239,7 @@ class CRRLoss(LossModule):
             compare_against=shared,
         )
         self._make_vmap()
+        self._set_in_keys()
 
     def _make_vmap(self) -> None:
         # One input for every critic, a stack of parameters: vmap over the parameters only.

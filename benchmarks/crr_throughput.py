@@ -1,0 +1,230 @@
+"""Updates per second of a full CRRLoss step, side by side with TD3+BC, IQL and plain PyTorch.
+
+One update = ``rb.sample()`` + loss + backward + optimizer step + SoftUpdate of the targets,
+at batch 256 with 256x256 MLPs on goal-conditioned inputs (position, velocity, goal: 6 dims;
+2-D actions). TorchRL's TD3BCLoss and IQLLoss get the same networks (copies of the same
+initialisation) and the same buffer; a plain-PyTorch CRR step of the same size (the
+prototype's kind of code) is the reference. Each TorchRL loss runs eagerly with vmap over its
+critic ensemble (TorchRL's default), eagerly with a Python loop instead (``deactivate_vmap``;
+faster on CPU), and, with ``--compile``, with its update under ``torch.compile``. Configurations are
+interleaved repeat after repeat and medians reported, so background load hits all alike.
+
+    python benchmarks/crr_throughput.py [--threads 2 1] [--repeats 5] [--steps 40] [--compile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import IQLLoss, SoftUpdate, TD3BCLoss
+
+from torchrl_edas import CRRLoss
+
+OBS_KEYS = ["position", "velocity", "goal"]
+OBS, ACT, CELLS, BATCH, N = 6, 2, [256, 256], 256, 100_000
+
+
+def dataset() -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+
+    def rand(*shape):
+        return torch.rand(*shape, generator=g) * 2 - 1
+
+    false = torch.zeros(N, 1, dtype=torch.bool)
+    state = {k: rand(N, 2) for k in OBS_KEYS}
+    nxt = {k: v + 0.01 * rand(N, 2) for k, v in state.items()}
+    nxt.update(reward=-rand(N, 1).abs(), done=false, terminated=false)
+    return TensorDict({**state, "action": rand(N, ACT), "next": nxt}, [N])
+
+
+def networks() -> dict[str, nn.Module]:
+    """The networks every loss shares (each loss gets deep copies of this initialisation)."""
+    torch.manual_seed(0)
+    trunk = TensorDictModule(MLP(OBS, 2 * ACT, num_cells=CELLS), OBS_KEYS, ["params"])
+    split = TensorDictModule(NormalParamExtractor(), ["params"], ["loc", "scale"])
+    actor = ProbabilisticActor(
+        TensorDictSequential(trunk, split), in_keys=["loc", "scale"], distribution_class=TanhNormal
+    )
+    det = TensorDictSequential(
+        TensorDictModule(MLP(OBS, ACT, num_cells=CELLS), OBS_KEYS, ["param"]),
+        TensorDictModule(nn.Tanh(), ["param"], ["action"]),
+    )
+    qvalue = ValueOperator(MLP(OBS + ACT, 1, num_cells=CELLS), in_keys=[*OBS_KEYS, "action"])
+    value = ValueOperator(MLP(OBS, 1, num_cells=CELLS), in_keys=OBS_KEYS)
+    return {"actor": actor, "det_actor": det, "qvalue": qvalue, "value": value}
+
+
+def make_loss(name: str, nets: dict[str, nn.Module], loop: bool):
+    """``loop``: TorchRL's ``deactivate_vmap``, a Python loop over the critic ensemble."""
+    nets = copy.deepcopy(nets)
+    if name == "CRRLoss":
+        return CRRLoss(nets["actor"], nets["qvalue"], deactivate_vmap=loop)
+    if name == "TD3BCLoss":
+        spec = Bounded(-torch.ones(ACT), torch.ones(ACT), (ACT,))
+        return TD3BCLoss(nets["det_actor"], nets["qvalue"], action_spec=spec, deactivate_vmap=loop)
+    return IQLLoss(nets["actor"], nets["qvalue"], nets["value"], deactivate_vmap=loop)
+
+
+class TorchRLStep:
+    """rb.sample() + loss + backward + Adam + SoftUpdate for one TorchRL loss."""
+
+    def __init__(self, name, nets, rb, compiled: bool, loop: bool = False):
+        self.loss = make_loss(name, nets, loop)
+        self.loss.make_value_estimator(gamma=0.99)
+        self.updater = SoftUpdate(self.loss, tau=0.005)
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=3e-4)
+        self.rb = rb
+        self.update = torch.compile(self._update) if compiled else self._update
+
+    def _update(self, batch):
+        out = self.loss(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        self.optim.zero_grad(set_to_none=True)
+        total.backward()
+        self.optim.step()
+        return total.detach()
+
+    def __call__(self):
+        self.update(self.rb.sample())
+        self.updater.step()
+
+
+class PlainCRRStep:
+    """The same CRR update written in plain PyTorch: the reference for CRRLoss's overhead."""
+
+    def __init__(self, rb, compiled: bool):
+        torch.manual_seed(0)
+
+        def mlp(i, o):
+            return nn.Sequential(
+                nn.Linear(i, 256), nn.Tanh(), nn.Linear(256, 256), nn.Tanh(), nn.Linear(256, o)
+            )
+
+        self.actor = mlp(OBS, 2 * ACT)
+        self.critics = nn.ModuleList([mlp(OBS + ACT, 1) for _ in range(2)])
+        self.target_actor, self.target_critics = map(copy.deepcopy, (self.actor, self.critics))
+        params = [*self.actor.parameters(), *self.critics.parameters()]
+        self.optim = torch.optim.Adam(params, lr=3e-4)
+        self.rb = rb
+        self.update = torch.compile(self._update) if compiled else self._update
+
+    @staticmethod
+    def _dist(actor, obs):
+        loc, scale = actor(obs).chunk(2, -1)
+        base = torch.distributions.Normal(loc, nn.functional.softplus(scale) + 1e-4)
+        return torch.distributions.TransformedDistribution(
+            base, [torch.distributions.TanhTransform(cache_size=1)]
+        )
+
+    @staticmethod
+    def _q(critics, obs, act):
+        x = torch.cat([obs, act], -1)
+        return torch.stack([c(x).squeeze(-1) for c in critics])
+
+    def _update(self, obs, act, next_obs, reward, alive):
+        with torch.no_grad():
+            next_act = self._dist(self.target_actor, next_obs).sample()
+            target = reward + 0.99 * alive * self._q(self.target_critics, next_obs, next_act).amin(
+                0
+            )
+        loss_q = ((self._q(self.critics, obs, act) - target) ** 2).mean(-1).sum()
+        dist = self._dist(self.actor, obs)
+        with torch.no_grad():
+            sampled = dist.sample((4,))
+            q_data = self._q(self.critics, obs, act).mean(0)
+            q_pi = self._q(self.critics, obs.expand(4, *obs.shape), sampled).mean(0)
+            weight = torch.exp(q_data - q_pi.mean(0)).clamp_max(20.0)
+        log_prob = dist.log_prob(act.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1)
+        loss = loss_q - (weight * log_prob).mean()
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optim.step()
+        return loss.detach()
+
+    def __call__(self):
+        b = self.rb.sample()
+        obs = torch.cat([b[k] for k in OBS_KEYS], -1)
+        next_obs = torch.cat([b["next", k] for k in OBS_KEYS], -1)
+        alive = (~b["next", "terminated"]).float().squeeze(-1)
+        self.update(obs, b["action"], next_obs, b["next", "reward"].squeeze(-1), alive)
+        with torch.no_grad():
+            for online, target in (
+                (self.actor, self.target_actor),
+                (self.critics, self.target_critics),
+            ):
+                torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), 0.005)
+
+
+def updates_per_second(step, steps: int) -> float:
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return steps / (time.perf_counter() - start)
+
+
+def configurations(compile_too: bool) -> list[tuple[str, str]]:
+    """(loss, mode) pairs; modes: eager (vmap over critics), loop (no vmap), compiled."""
+    losses = ("CRRLoss", "TD3BCLoss", "IQLLoss")
+    configs = [(n, "eager") for n in (*losses, "plain CRR")] + [(n, "loop") for n in losses]
+    if compile_too:
+        configs += [(n, "compiled") for n in (*losses, "plain CRR")]
+    return configs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, nargs="+", default=[2, 1])
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved rounds; medians")
+    parser.add_argument("--steps", type=int, default=40, help="updates timed per round")
+    parser.add_argument("--warmup", type=int, default=5, help="untimed updates (compilation)")
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile'd steps")
+    args = parser.parse_args()
+
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), batch_size=BATCH)
+    rb.extend(dataset())
+    nets = networks()
+    steps = {}
+    for name, mode in configurations(args.compile):
+        if name == "plain CRR":
+            steps[name, mode] = PlainCRRStep(rb, mode == "compiled")
+        else:
+            steps[name, mode] = TorchRLStep(name, nets, rb, mode == "compiled", mode == "loop")
+    print(f"load average at start (1, 5, 15 min): {os.getloadavg()} on {os.cpu_count()} CPUs")
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for step in steps.values():
+            updates_per_second(step, args.warmup)
+        rates = {key: [] for key in steps}
+        for _ in range(args.repeats):
+            for key, step in steps.items():
+                rates[key].append(updates_per_second(step, args.steps))
+        med = {key: statistics.median(r) for key, r in rates.items()}
+        print(
+            f"\n{threads} thread(s), batch {BATCH}, MLPs {CELLS}, median of {args.repeats}"
+            f" interleaved rounds x {args.steps} updates: updates/s (min-max)"
+        )
+        for (name, mode), value in med.items():
+            r = rates[name, mode]
+            print(f"  {name:10s} {mode:8s} {value:7.1f}  ({min(r):.1f}-{max(r):.1f})")
+        for mode in sorted({m for _, m in steps}):
+            crr = med["CRRLoss", mode]
+            others = [n for n, m in steps if m == mode and n != "CRRLoss"]
+            ratios = ", ".join(f"{crr / med[o, mode]:.2f}x {o}" for o in others)
+            print(f"  CRRLoss {mode}: {ratios}")
+        plain = med["plain CRR", "eager"]
+        print(f"  CRRLoss loop / plain CRR eager: {med['CRRLoss', 'loop'] / plain:.2f}x")
+    print(f"load average at end: {os.getloadavg()} (other engineers share this machine)")
+
+
+if __name__ == "__main__":
+    main()
