@@ -24,22 +24,19 @@ from pathlib import Path
 from typing import ClassVar
 
 import torch
-from torchrl.record.loggers import get_logger
 
-from torchrl_edas import TranslationBounds
+from torchrl_edas import TranslationBounds, symmetry_report
 from torchrl_edas.experiment import (
     ExperimentConfig,
-    Stages,
     claim,
     parse_config,
     results_document,
-    seed_everything,
+    start_run,
     write_results,
 )
-from torchrl_edas.learner import symmetry_report
-from torchrl_edas.pipeline import learn_bounds, train_variants
+from torchrl_edas.pipeline import learn_bounds, split_evaluators, train_variants
 from torchrl_edas.plots import plot_bounds_history, plot_point_mass_augmentation, plot_returns
-from torchrl_edas.tasks import Evaluator, PointMassTask, point_mass_dataset
+from torchrl_edas.tasks import PointMassTask, point_mass_dataset
 
 STATE_KEYS = ["position", "velocity"]
 GOAL_KEYS = {"goal": "position"}
@@ -95,14 +92,10 @@ class Config(ExperimentConfig):
 
 
 def main(cfg: Config) -> dict:
-    torch.set_num_threads(cfg.num_threads)
-    seed_everything(cfg.seed)
     if unknown := set(cfg.variants) - set(VARIANTS):
         raise ValueError(f"unknown variants {sorted(unknown)}; choose from {VARIANTS}")
+    stages, logger = start_run(cfg, "crr_point_mass")  # threads, seeds, cache, logger
     out = Path(cfg.output_dir)
-    config = dataclasses.asdict(cfg)
-    stages = Stages(out, config, seed=cfg.seed, ignore=("output_dir", "logger", "progress"))
-    logger = get_logger(cfg.logger, logger_name=str(out / "logs"), experiment_name="crr_point_mass")
     task = PointMassTask()
     start = time.perf_counter()
 
@@ -136,13 +129,9 @@ def main(cfg: Config) -> dict:
         "oracle": (oracle, cfg.beta),
         "bc_edas": (bounds, float("inf")),
     }
-    g = torch.Generator().manual_seed(cfg.seed)
-    evaluators = {
-        "train": Evaluator(task, task.sample_goals(cfg.eval_episodes, split="train"),
-                           steps=cfg.eval_steps, seed=cfg.seed + 1),
-        "test": Evaluator(task, task.sample_goals(cfg.eval_episodes, split="test", generator=g),
-                          steps=cfg.eval_steps, seed=cfg.seed + 2),
-    }  # fmt: skip
+    evaluators = split_evaluators(
+        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
+    )
     variants = train_variants(
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, in_keys=OBS_KEYS, steps=cfg.crr_steps,
@@ -167,7 +156,7 @@ def main(cfg: Config) -> dict:
         variants=variants,
         bounds=bounds.to_dict(),
         timings={**stages.timings, "total": time.perf_counter() - start},
-        config=config,
+        config=dataclasses.asdict(cfg),
         seed=cfg.seed,
         resumed=stages.resumed,
         entropy_only_bounds=edas["ablation_bounds"].to_dict(),

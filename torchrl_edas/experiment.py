@@ -31,6 +31,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torchrl.record.loggers import Logger, get_logger
 
 from torchrl_edas.bounds import TranslationBounds
 
@@ -45,6 +46,7 @@ __all__ = [
     "parse_config",
     "results_document",
     "seed_everything",
+    "start_run",
     "versions",
     "write_results",
 ]
@@ -71,6 +73,27 @@ class ExperimentConfig:
     """Show tqdm progress bars."""
 
     QUICK: ClassVar[dict[str, Any]] = {}
+
+
+def start_run(cfg: ExperimentConfig, name: str) -> tuple[Stages, Logger | None]:
+    """Threads, seeds, the cached stages of ``cfg.output_dir`` and the TorchRL logger.
+
+    Examples:
+        >>> import tempfile
+        >>> stages, logger = start_run(ExperimentConfig(output_dir=tempfile.mkdtemp()), "demo")
+        >>> type(logger).__name__, stages.seed
+        ('CSVLogger', 0)
+    """
+    torch.set_num_threads(cfg.num_threads)
+    seed_everything(cfg.seed)
+    stages = Stages(
+        cfg.output_dir,
+        dataclasses.asdict(cfg),
+        seed=cfg.seed,
+        ignore=("output_dir", "logger", "progress", "num_threads"),
+    )
+    logdir = str(Path(cfg.output_dir) / "logs")
+    return stages, get_logger(cfg.logger, logger_name=logdir, experiment_name=name)
 
 
 def field_docs(cls: type) -> dict[str, str]:

@@ -18,9 +18,10 @@ from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.experiment import Stages, history_from_json, history_to_json
 from torchrl_edas.learner import BoundLearner
+from torchrl_edas.tasks import Evaluator, GoalTask
 from torchrl_edas.training import evaluate_splits, train_crr
 
-__all__ = ["learn_bounds", "train_variants"]
+__all__ = ["learn_bounds", "split_evaluators", "train_variants"]
 
 
 def learn_bounds(
@@ -142,3 +143,23 @@ def train_variants(
                 for metric, value in metrics.items():
                     logger.log_scalar(f"eval/{name}/{split}_{metric}", value, step=crr["steps"])
     return variants
+
+
+def split_evaluators(
+    task: GoalTask, *, episodes: int, steps: int, seed: int = 0
+) -> dict[str, Evaluator]:
+    """``{"train": Evaluator, "test": Evaluator}``: ``episodes`` seeded goals of each split.
+
+    Examples:
+        >>> from torchrl_edas.tasks import PointMassTask
+        >>> evaluators = split_evaluators(PointMassTask(), episodes=3, steps=200)
+        >>> [len(e.reference_return) for e in evaluators.values()]
+        [3, 3]
+    """
+    out = {}
+    for i, split in enumerate(("train", "test")):
+        goals = task.sample_goals(
+            episodes, split=split, generator=torch.Generator().manual_seed(seed + i)
+        )
+        out[split] = Evaluator(task, goals, steps=steps, seed=seed + 10 + i)
+    return out

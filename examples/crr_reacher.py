@@ -1,0 +1,184 @@
+"""EDAS on goal-conditioned Planar Reacher (hard): only the shoulder angle is translatable.
+
+    python examples/crr_reacher.py               # the full run
+    python examples/crr_reacher.py --help        # every setting
+
+The arm has no gravity, so rotating the shoulder rotates the whole arm and its goal alike:
+the dynamics are equivariant to shoulder offsets, and not to wrist offsets (the wrist angle
+sets the arm's inertia and has joint limits) nor to velocity offsets. Data: 100 noisy
+scripted trajectories, each to its own train goal (shoulder in the half circle
+[-pi/2, pi/2)); test goals have the shoulder in the other half (paper Fig. 4, Fig. 5d).
+Same stages, caching and ``results.json`` layout as ``crr_point_mass.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import ClassVar
+
+from torchrl_edas import TranslationBounds, symmetry_report
+from torchrl_edas.experiment import (
+    ExperimentConfig,
+    claim,
+    parse_config,
+    results_document,
+    start_run,
+    write_results,
+)
+from torchrl_edas.pipeline import learn_bounds, split_evaluators, train_variants
+from torchrl_edas.plots import plot_bounds_history, plot_returns
+from torchrl_edas.tasks import ReacherTask, reacher_dataset
+
+STATE_KEYS = ["position", "velocity"]  # position = (shoulder, wrist) angles
+GOAL_KEYS = {"goal": "position"}
+OBS_KEYS = ["position", "velocity", "goal"]
+VARIANTS = ("none", "edas", "oracle")
+
+
+@dataclasses.dataclass
+class Config(ExperimentConfig):
+    """EDAS + offline CRR on goal-conditioned Planar Reacher (hard) (docs/results.md)."""
+
+    output_dir: str = "runs/crr_reacher"
+    """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
+    num_trajectories: int = 100
+    """Trajectories in the dataset (100 steps each, one train goal each)."""
+    dynamics_steps: int = 3000
+    """Gradient steps of the dynamics model (step 1)."""
+    bound_steps: int = 1500
+    """Adam steps of the bound learner (step 2), also for the entropy-only ablation."""
+    lambda_e: float = 1e-3
+    """Entropy weight of the bound objective (Eq. 2), dimensionless."""
+    crr_steps: int = 3000
+    """Gradient steps of each offline policy."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    num_cells: tuple[int, ...] = (256, 256)
+    """Hidden layers of the policy and of each critic."""
+    beta: float = 1.0
+    """CRR temperature."""
+    gamma: float = 0.99
+    """Discount."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    relabel_ratio: float = 0.5
+    """Share of sampled transitions whose goal is relabelled in hindsight (all variants)."""
+    eval_episodes: int = 100
+    """Episodes per split (train goals, test goals)."""
+    eval_steps: int = 100
+    """Steps per evaluation episode (the scripted controller settles within 60)."""
+    variants: tuple[str, ...] = VARIANTS
+    """Which of none, edas, oracle to train."""
+
+    QUICK: ClassVar[dict] = {
+        "num_trajectories": 4,
+        "dynamics_steps": 20,
+        "bound_steps": 10,
+        "crr_steps": 5,
+        "batch_size": 32,
+        "num_cells": (16,),
+        "eval_episodes": 4,
+    }
+
+
+def main(cfg: Config) -> dict:
+    if unknown := set(cfg.variants) - set(VARIANTS):
+        raise ValueError(f"unknown variants {sorted(unknown)}; choose from {VARIANTS}")
+    stages, logger = start_run(cfg, "crr_reacher")  # threads, seeds, cache, logger
+    out = Path(cfg.output_dir)
+    task = ReacherTask()
+    start = time.perf_counter()
+
+    data = stages.run(
+        "dataset",
+        lambda: reacher_dataset(cfg.num_trajectories, seed=cfg.seed, progress=cfg.progress),
+        kind="tensordict",
+    )
+
+    # Steps 1 and 2: dynamics model, then bounds (Eq. 2) and the entropy-only ablation.
+    edas = learn_bounds(
+        stages, data, state_keys=STATE_KEYS, dynamics_steps=cfg.dynamics_steps,
+        bound_steps=cfg.bound_steps, lambda_e=cfg.lambda_e, seed=cfg.seed, logger=logger,
+        progress=cfg.progress,
+    )  # fmt: skip
+    bounds = edas["bounds"]
+    print(bounds)
+    report = symmetry_report(bounds, data)
+    print(report)
+    # The oracle knows the symmetry: any shoulder rotation, nothing else.
+    oracle = TranslationBounds(
+        {"position": ([-math.pi, 0.0], [math.pi, 0.0]), "velocity": ([0.0] * 2, [0.0] * 2)}
+    )
+
+    # Step 3: offline goal-conditioned CRR, same data and seed, per variant.
+    settings = {"none": (None, cfg.beta), "edas": (bounds, cfg.beta), "oracle": (oracle, cfg.beta)}
+    evaluators = split_evaluators(
+        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
+    )
+    variants = train_variants(
+        stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
+        seed=cfg.seed, logger=logger, in_keys=OBS_KEYS, steps=cfg.crr_steps,
+        goal_keys=GOAL_KEYS, reward_fn=task.reward, relabel_ratio=cfg.relabel_ratio,
+        num_cells=cfg.num_cells, gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr,
+        progress=cfg.progress,
+    )  # fmt: skip
+
+    # Figures: Fig. 4 (bounds over iterations), Fig. 5d (returns).
+    plot_bounds_history(
+        {
+            "equivariance objective (Eq. 2)": edas["history"],
+            "entropy only (ablation)": edas["ablation_history"],
+        },
+        out / "fig4_bounds",
+    )
+    plot_returns(variants, out / "fig5d_returns")
+
+    results = results_document(
+        variants=variants,
+        bounds=bounds.to_dict(),
+        timings={**stages.timings, "total": time.perf_counter() - start},
+        config=dataclasses.asdict(cfg),
+        seed=cfg.seed,
+        resumed=stages.resumed,
+        entropy_only_bounds=edas["ablation_bounds"].to_dict(),
+        symmetry_report=report.splitlines(),
+        claims=reacher_claims(variants, bounds, data),
+    )
+    write_results(out, results)
+    return results
+
+
+def reacher_claims(variants, bounds, data) -> dict:
+    """The paper's claims for Planar Reacher, checked on this run's numbers."""
+    width = {k: bounds.width[k].tolist() for k in STATE_KEYS}
+    span = {k: (data[k].amax(0) - data[k].amin(0)).tolist() for k in STATE_KEYS}
+    narrow = [(k, i) for k in STATE_KEYS for i in range(2) if (k, i) != ("position", 0)]
+    claims = {
+        # Train goals fill a half circle: offsets of half a circle move them anywhere.
+        "shoulder_bound_wide": claim(
+            "shoulder width >= pi (train goals, a half circle, then reach every angle)",
+            width["position"][0],
+            width["position"][0] >= math.pi,
+        ),
+        "others_narrow": claim(
+            "wrist and velocity widths below 5% of the data's range",
+            {"width": width, "data_span": span},
+            all(width[k][i] < 0.05 * span[k][i] for k, i in narrow),
+        ),
+    }
+    ret = {n: {s: v[s]["normalized_return"] for s in v} for n, v in variants.items()}
+    if "none" in ret and "edas" in ret:
+        gain = ret["edas"]["test"] - ret["none"]["test"]
+        claims["edas_above_none_on_test"] = claim(
+            "EDAS test return clearly above no augmentation's (by >= 0.2)",
+            {"edas": ret["edas"]["test"], "none": ret["none"]["test"], "gain": gain},
+            gain >= 0.2,
+        )
+    return claims
+
+
+if __name__ == "__main__":
+    main(parse_config(Config))
