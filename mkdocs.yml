@@ -3,6 +3,10 @@ site_description: EDAS (Equivariant Data Augmentation from State inputs) for off
 repo_name: torchrl_edas
 docs_dir: docs
 strict: true
+exclude_docs: |
+  _hooks/
+hooks:
+  - docs/_hooks/sphinx_markup.py
 
 theme:
   name: material
