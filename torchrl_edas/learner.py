@@ -176,6 +176,9 @@ class BoundLearner(nn.Module):
     ) -> TensorDictBase:
         """The terms of the objective on one batch, with one offset drawn per element.
 
+        Gradients reach the model's parameters too unless they are frozen (:meth:`fit`
+        freezes them for its duration).
+
         Args:
             batch: transitions ``[B]`` with the state keys and their ``("next", k)``.
             model: the dynamics model, a TensorDictModule writing ``("next", k)``.
@@ -330,7 +333,7 @@ def symmetry_report(
     bounds: TranslationBounds,
     data: TensorDictBase | ReplayBuffer,
     *,
-    min_fraction: float = 0.05,
+    min_fraction: float = 0.1,
 ) -> str:
     """Per state dimension, the learned width of the bounds against the data's range.
 

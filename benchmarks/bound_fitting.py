@@ -1,0 +1,168 @@
+"""Steps 1 + 2 of EDAS on the paper's Point Mass dataset, with the defaults: time and bounds.
+
+Fits a DynamicsModel and a BoundLearner (Eq. 2) with their default settings, times both,
+prints the learned bounds and the symmetry report, and checks them against the paper's
+Fig. 3b (position bounds cover the arena, about +-0.3; velocity widths under 5% of the
+position widths). Then the ablation of Fig. 3a (entropy only: the bounds explode) with the
+same budget. With ``--noisy`` also the noisy Point Mass of Fig. 6 (noise on s' where x > 0)
+under the relative objective (Eq. 4) and, for comparison, Eq. 2.
+
+Writes ``bounds.json`` (every run's bounds per logged step, its loss terms, the timings)
+and ``bounds.png`` (bounds over iterations, Fig. 3a/3b style) to ``--out``.
+
+    python benchmarks/bound_fitting.py [--num-trajectories 100] [--seed 0] [--threads 1]
+        [--cache-dir DIR] [--out outputs/bound_fitting] [--noisy]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_edas import BoundLearner, DynamicsModel, symmetry_report
+from torchrl_edas.bounds import key_str
+from torchrl_edas.tasks import noisy_point_mass_dataset, point_mass_dataset
+
+KEYS = ["position", "velocity"]
+
+
+def fit_steps_1_and_2(data, *, seed: int, objectives: list[str]) -> dict:
+    """Step 1 once, then step 2 for each objective; timings in seconds."""
+    start = time.perf_counter()
+    model = DynamicsModel(state_keys=KEYS)
+    metrics = model.fit(data, seed=seed)
+    runs = {"dynamics": {**metrics, "seconds": time.perf_counter() - start}}
+    for objective in objectives:
+        start = time.perf_counter()
+        learner = BoundLearner(state_keys=KEYS, objective=objective)
+        bounds = learner.fit(data, model, seed=seed)
+        runs[objective] = {
+            "seconds": time.perf_counter() - start,
+            "bounds": bounds,
+            "history": learner.history,
+        }
+    return runs
+
+
+def history_json(history: list[dict]) -> dict:
+    """Column form: ``step``, each term, and ``low``/``high`` per ``key[i]``, for plotting."""
+    out = {"step": [h["step"] for h in history], "low": {}, "high": {}}
+    for name in ("loss", "loss_eq", "loss_dyn", "entropy", "validity"):
+        out[name] = [h.get(name) for h in history]
+    for which in ("low", "high"):
+        for h in history:
+            td = getattr(h["bounds"], which)
+            for key in h["bounds"].keys:
+                for i, v in enumerate(td.get(key).flatten().tolist()):
+                    out[which].setdefault(f"{key_str(key)}[{i}]", []).append(v)
+    return out
+
+
+def check(bounds) -> dict:
+    position, velocity = bounds.width["position"], bounds.width["velocity"]
+    low, high = bounds["position"]
+    return {
+        "position_low": low.tolist(),
+        "position_high": high.tolist(),
+        "velocity_width_over_position_width": (velocity / position).tolist(),
+        "positions_cover_arena": bool((low <= -0.28).all() and (high >= 0.28).all()),
+        "velocities_collapse": bool((velocity < 0.05 * position).all()),
+    }
+
+
+def plot(panels: dict[str, dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    for ax, (title, hist) in zip(axes[0], panels.items(), strict=True):
+        for n, name in enumerate(hist["low"]):
+            color = f"C{n}"
+            ax.plot(hist["step"], hist["high"][name], color=color, label=name)
+            ax.plot(hist["step"], hist["low"][name], color=color)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("iteration")
+        ax.axhline(0.0, color="k", lw=0.5)
+    axes[0][0].set_ylabel("bounds (state units)")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--num-trajectories", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--cache-dir", default=None)
+    parser.add_argument("--out", default="outputs/bound_fitting")
+    parser.add_argument("--noisy", action="store_true", help="also the noisy Point Mass")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    start = time.perf_counter()
+    data = point_mass_dataset(args.num_trajectories, seed=args.seed, cache_dir=args.cache_dir)
+    collect_s = time.perf_counter() - start
+    runs = fit_steps_1_and_2(data, seed=args.seed, objectives=["equivariance", "entropy"])
+    fit_s = runs["dynamics"]["seconds"] + runs["equivariance"]["seconds"]
+    result = {
+        "command": vars(args),
+        "transitions": len(data),
+        "collect_seconds": collect_s,
+        "dynamics": runs["dynamics"],
+        "steps_1_and_2_seconds": fit_s,
+    }
+    print(f"Point Mass, {len(data)} transitions (collected/loaded in {collect_s:.1f} s)")
+    print(
+        f"step 1: {runs['dynamics']['seconds']:.1f} s, val MSE "
+        f"{runs['dynamics']['val_mse']:.2e} (units of the spread of s' - s)"
+    )
+    print(f"step 2: {runs['equivariance']['seconds']:.1f} s; steps 1 + 2: {fit_s:.1f} s")
+    panels = {}
+    for name, title in (("equivariance", "Eq. 2 (Fig. 3b)"), ("entropy", "entropy only (Fig. 3a)")):
+        bounds = runs[name]["bounds"]
+        print(f"\n{title}:\n{bounds}\n{symmetry_report(bounds, data)}")
+        result[name] = {
+            "seconds": runs[name]["seconds"],
+            "bounds": bounds.to_dict(),
+            "check": check(bounds),
+            "history": history_json(runs[name]["history"]),
+        }
+        panels[title] = result[name]["history"]
+    print("\nFig. 3b checks:", json.dumps(result["equivariance"]["check"], indent=1))
+
+    if args.noisy:
+        noisy = noisy_point_mass_dataset(
+            args.num_trajectories, seed=args.seed, cache_dir=args.cache_dir
+        )
+        noisy_runs = fit_steps_1_and_2(
+            noisy, seed=args.seed, objectives=["relative", "equivariance"]
+        )
+        result["noisy"] = {"dynamics": noisy_runs["dynamics"]}
+        for name in ("relative", "equivariance"):
+            bounds = noisy_runs[name]["bounds"]
+            x, y = bounds.width["position"].tolist()
+            print(f"\nnoisy Point Mass, {name}: x width {x:.3f}, y width {y:.3f}\n{bounds}")
+            result["noisy"][name] = {
+                "seconds": noisy_runs[name]["seconds"],
+                "bounds": bounds.to_dict(),
+                "x_over_y_width": x / y,
+                "history": history_json(noisy_runs[name]["history"]),
+            }
+            panels[f"noisy Point Mass, {name}"] = result["noisy"][name]["history"]
+
+    (out / "bounds.json").write_text(json.dumps(result, indent=1))
+    plot(panels, out / "bounds.png")
+    print(f"\nwrote {out / 'bounds.json'} and {out / 'bounds.png'}")
+
+
+if __name__ == "__main__":
+    main()
