@@ -33,12 +33,12 @@ def learn_bounds(
     bound_steps: int,
     objective: str = "equivariance",
     lambda_e: float = 1e-3,
-    ablation: bool = True,
+    ablation: str | None = "entropy",
     seed: int = 0,
     logger: Logger | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """EDAS steps 1 and 2 as the stages ``dynamics``, ``bounds`` (and ``bounds_entropy_only``).
+    """EDAS steps 1 and 2 as the stages ``dynamics`` and ``bounds`` (and an ablation).
 
     Args:
         stages: where the results are cached.
@@ -48,11 +48,13 @@ def learn_bounds(
         state_keys: the state entries (model inputs and translated keys).
         dynamics_steps, bound_steps: the fits' budgets.
         objective, lambda_e: the :class:`BoundLearner` objective and its weight.
-        ablation: also fit the entropy-only ablation (paper Fig. 3a).
+        ablation: also fit bounds with this other objective, as a comparison (stage
+            ``bounds_<ablation>``): ``"entropy"`` is the paper's Fig. 3a ablation; ``None``
+            skips it.
         seed: seeds both fits. logger: a TorchRL logger. progress: tqdm bars.
 
     Returns:
-        ``{"model", "bounds" (TranslationBounds), "history"}`` and, with ``ablation``,
+        ``{"model", "bounds" (TranslationBounds), "history"}`` and, with an ``ablation``,
         ``"ablation_bounds"`` and ``"ablation_history"`` (histories as
         :attr:`BoundLearner.history`).
 
@@ -64,7 +66,7 @@ def learn_bounds(
         ...                    state_keys=["position", "velocity"], dynamics_steps=5,
         ...                    bound_steps=3, progress=False)
         >>> sorted(stages.timings), out["bounds"].keys
-        (['bounds', 'bounds_entropy_only', 'dynamics'], ['position', 'velocity'])
+        (['bounds', 'bounds_entropy', 'dynamics'], ['position', 'velocity'])
     """
 
     def fit_dynamics() -> DynamicsModel:
@@ -87,11 +89,10 @@ def learn_bounds(
         "bounds": TranslationBounds(**learned["bounds"]),
         "history": history_from_json(learned["history"]),
     }
-    if ablation:
-        # Only the entropy term: nothing holds the bounds back (the paper's Fig. 3a).
-        entropy = stages.run("bounds_entropy_only", lambda: fit_bounds("entropy", None))
-        out["ablation_bounds"] = TranslationBounds(**entropy["bounds"])
-        out["ablation_history"] = history_from_json(entropy["history"])
+    if ablation is not None:
+        other = stages.run(f"bounds_{ablation}", lambda: fit_bounds(ablation, None))
+        out["ablation_bounds"] = TranslationBounds(**other["bounds"])
+        out["ablation_history"] = history_from_json(other["history"])
     return out
 
 

@@ -1,0 +1,170 @@
+"""EDAS on Point Mass with noisy data where x > 0: the relative objective (Eq. 4) at work.
+
+    python examples/noisy_point_mass.py          # the full run
+    python examples/noisy_point_mass.py --help   # every setting
+
+Every transition whose x > 0 has uniform noise on its next state (paper Fig. 6a), so the
+dynamics model is worse there, and a translation along x moves states into (or out of) the
+region where it is worse. The relative objective (Eq. 4) compares the translated error with
+the model's own one-step error, and shrinks the x bounds while y stays free (Fig. 6b); the
+plain Eq. 2 fit on the same data is kept as the comparison. Then CRR without augmentation
+and with the relative-objective bounds, as in ``crr_point_mass.py``, and the same
+``results.json`` layout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import ClassVar
+
+from torchrl_edas import symmetry_report
+from torchrl_edas.experiment import (
+    ExperimentConfig,
+    claim,
+    parse_config,
+    results_document,
+    start_run,
+    write_results,
+)
+from torchrl_edas.pipeline import learn_bounds, split_evaluators, train_variants
+from torchrl_edas.plots import plot_bounds_history, plot_returns
+from torchrl_edas.tasks import PointMassTask, noisy_point_mass_dataset
+
+STATE_KEYS = ["position", "velocity"]
+GOAL_KEYS = {"goal": "position"}
+OBS_KEYS = ["position", "velocity", "goal"]
+VARIANTS = ("none", "edas")
+
+
+@dataclasses.dataclass
+class Config(ExperimentConfig):
+    """EDAS (relative objective) + offline CRR on noisy Point Mass (docs/results.md)."""
+
+    output_dir: str = "runs/noisy_point_mass"
+    """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
+    num_trajectories: int = 100
+    """Trajectories in the dataset (300 steps each, all ending at (0, 0))."""
+    noise_scale: float = 0.01
+    """Half-width of the uniform noise on the next state of transitions with x > 0."""
+    dynamics_steps: int = 3000
+    """Gradient steps of the dynamics model (step 1)."""
+    bound_steps: int = 1500
+    """Adam steps of the bound learner (step 2), for both objectives."""
+    lambda_e: float = 1e-3
+    """Tolerated excess error of translated predictions (Eq. 4), dimensionless."""
+    crr_steps: int = 3000
+    """Gradient steps of each offline policy."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    num_cells: tuple[int, ...] = (128, 128)
+    """Hidden layers of the policy and of each critic."""
+    beta: float = 1.0
+    """CRR temperature."""
+    gamma: float = 0.99
+    """Discount."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    relabel_ratio: float = 0.5
+    """Share of sampled transitions whose goal is relabelled in hindsight (all variants)."""
+    eval_episodes: int = 100
+    """Episodes per split (train goals, test goals)."""
+    eval_steps: int = 300
+    """Steps per evaluation episode."""
+    variants: tuple[str, ...] = VARIANTS
+    """Which of none, edas to train."""
+
+    QUICK: ClassVar[dict] = {
+        "num_trajectories": 4,
+        "dynamics_steps": 20,
+        "bound_steps": 10,
+        "crr_steps": 5,
+        "batch_size": 32,
+        "num_cells": (16,),
+        "eval_episodes": 4,
+        "eval_steps": 200,
+    }
+
+
+def main(cfg: Config) -> dict:
+    if unknown := set(cfg.variants) - set(VARIANTS):
+        raise ValueError(f"unknown variants {sorted(unknown)}; choose from {VARIANTS}")
+    stages, logger = start_run(cfg, "noisy_point_mass")  # threads, seeds, cache, logger
+    out = Path(cfg.output_dir)
+    task = PointMassTask()
+    start = time.perf_counter()
+
+    data = stages.run(
+        "dataset",
+        lambda: noisy_point_mass_dataset(
+            cfg.num_trajectories, seed=cfg.seed, noise_scale=cfg.noise_scale
+        ),
+        kind="tensordict",
+    )
+
+    # Steps 1 and 2 with the relative objective (Eq. 4); Eq. 2 on the same data to compare.
+    edas = learn_bounds(
+        stages, data, state_keys=STATE_KEYS, dynamics_steps=cfg.dynamics_steps,
+        bound_steps=cfg.bound_steps, objective="relative", lambda_e=cfg.lambda_e,
+        ablation="equivariance", seed=cfg.seed, logger=logger, progress=cfg.progress,
+    )  # fmt: skip
+    bounds = edas["bounds"]
+    print(bounds)
+    report = symmetry_report(bounds, data)
+    print(report)
+
+    settings = {"none": (None, cfg.beta), "edas": (bounds, cfg.beta)}
+    evaluators = split_evaluators(
+        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
+    )
+    variants = train_variants(
+        stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
+        seed=cfg.seed, logger=logger, in_keys=OBS_KEYS, steps=cfg.crr_steps,
+        goal_keys=GOAL_KEYS, reward_fn=task.reward, relabel_ratio=cfg.relabel_ratio,
+        num_cells=cfg.num_cells, gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr,
+        progress=cfg.progress,
+    )  # fmt: skip
+
+    # Figures: Fig. 6b (bounds over iterations, both objectives) and the returns.
+    plot_bounds_history(
+        {
+            "relative objective (Eq. 4)": edas["history"],
+            "equivariance objective (Eq. 2), same data": edas["ablation_history"],
+        },
+        out / "fig6b_bounds",
+    )
+    plot_returns(variants, out / "returns")
+
+    x, y = bounds.width["position"].tolist()
+    x2, y2 = edas["ablation_bounds"].width["position"].tolist()
+    claims = {
+        "x_suppressed": claim(
+            "relative objective: learned x width <= half the y width",
+            {"x_width": x, "y_width": y, "ratio": x / y if y > 0 else None},
+            x <= 0.5 * y,
+        ),
+        # Not a claim of the paper, a comparison: what Eq. 2 learns on the same data.
+        "equivariance_objective_widths": claim(
+            "for comparison, Eq. 2 on the same data: x width <= half the y width",
+            {"x_width": x2, "y_width": y2},
+            x2 <= 0.5 * y2,
+        ),
+    }
+    results = results_document(
+        variants=variants,
+        bounds=bounds.to_dict(),
+        timings={**stages.timings, "total": time.perf_counter() - start},
+        config=dataclasses.asdict(cfg),
+        seed=cfg.seed,
+        resumed=stages.resumed,
+        equivariance_objective_bounds=edas["ablation_bounds"].to_dict(),
+        symmetry_report=report.splitlines(),
+        claims=claims,
+    )
+    write_results(out, results)
+    return results
+
+
+if __name__ == "__main__":
+    main(parse_config(Config))
