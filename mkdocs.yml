@@ -40,6 +40,7 @@ nav:
       - CRRLoss: api/objectives.md
       - Tasks and datasets: api/tasks.md
       - Evaluation: api/evaluation.md
+      - Plots: api/plots.md
 
 markdown_extensions:
   - admonition
