@@ -289,6 +289,8 @@ class Stages:
         try:
             _save(result, tmp, kind)
             (tmp / "seconds.json").write_text(json.dumps(seconds))
+            # What a killed run left of this stage (no seconds.json) makes way for the result.
+            shutil.rmtree(path, ignore_errors=True)
             os.replace(tmp, path)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)

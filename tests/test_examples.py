@@ -1,0 +1,117 @@
+"""The example scripts run end to end (``--quick``) and write the documented results.json.
+
+The quick runs check plumbing (every stage, the layout, the resume), not learning: their
+budgets are seconds. The slow test runs the Point Mass default and checks the paper's
+claims on its numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = {  # script: (variants, figures)
+    "crr_point_mass.py": (
+        ("none", "edas", "oracle", "bc_edas"),
+        ["fig2_augmentation", "fig3_bounds", "fig5c_returns"],
+    ),
+    "crr_reacher.py": (("none", "edas", "oracle"), ["fig4_bounds", "fig5d_returns"]),
+    "noisy_point_mass.py": (("none", "edas"), ["fig6b_bounds", "returns"]),
+}
+STAGES = ["dataset", "dynamics", "bounds"]
+
+
+def run(script: str, out: Path, *args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
+    cmd = [sys.executable, str(ROOT / "examples" / script), "--output-dir", str(out), *args]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def check_layout(results: dict, variants: tuple[str, ...]) -> None:
+    assert results["format"] == 1
+    assert tuple(results["variants"]) == variants
+    for splits in results["variants"].values():
+        for split in ("train", "test"):
+            for metric in ("success", "normalized_return"):
+                assert 0.0 <= splits[split][metric] <= 1.0
+    assert set(results["bounds"]) == {"low", "high"}
+    for key, low in results["bounds"]["low"].items():
+        high = results["bounds"]["high"][key]
+        assert len(low) == len(high) and all(lo <= hi for lo, hi in zip(low, high))
+    for stage in [*STAGES, *(f"train_{v}" for v in variants), *(f"eval_{v}" for v in variants)]:
+        assert results["timings"][stage] >= 0, stage
+    assert results["timings"]["total"] > 0
+    assert {"torch", "torchrl", "tensordict", "torchrl_edas"} <= set(results["versions"])
+    assert results["config"]["seed"] == results["seed"]
+    for item in results["claims"].values():
+        assert set(item) == {"claim", "value", "holds"} and isinstance(item["holds"], bool)
+
+
+@pytest.mark.parametrize("script", sorted(EXAMPLES))
+def test_quick_run_writes_results_and_figures(script, tmp_path):
+    variants, figures = EXAMPLES[script]
+    proc = run(script, tmp_path, "--quick", "--no-progress", "--seed", "3")
+    results = json.loads((tmp_path / "results.json").read_text())
+    check_layout(results, variants)
+    assert results["seed"] == 3 and results["config"]["quick"] is True
+    assert results["resumed"] == []
+    for name in figures:
+        assert (tmp_path / f"{name}.png").stat().st_size > 0
+        json.loads((tmp_path / f"{name}.json").read_text())
+    assert "test return" in proc.stdout  # the final table
+    assert list((tmp_path / "logs").rglob("*.csv")), "no CSV metrics logged"
+
+
+def test_rerun_resumes_from_cached_stages(tmp_path):
+    run("crr_point_mass.py", tmp_path, "--quick", "--no-progress", "--variants", "none")
+    first = json.loads((tmp_path / "results.json").read_text())
+    # A run killed after training: its evaluation is redone, nothing before it.
+    (tmp_path / "stages" / "eval_none" / "seconds.json").unlink()
+    run("crr_point_mass.py", tmp_path, "--quick", "--no-progress", "--variants", "none")
+    second = json.loads((tmp_path / "results.json").read_text())
+    assert set(second["resumed"]) == {
+        "dataset",
+        "dynamics",
+        "bounds",
+        "bounds_entropy",
+        "train_none",
+    }
+    assert second["variants"] == first["variants"]
+    assert second["bounds"] == first["bounds"]
+
+
+def test_changed_config_is_refused_in_the_same_folder(tmp_path):
+    args = ["--quick", "--no-progress", "--variants", "none"]
+    run("crr_point_mass.py", tmp_path, *args)
+    script = str(ROOT / "examples" / "crr_point_mass.py")
+    cmd = [sys.executable, script, "--output-dir", str(tmp_path), *args, "--crr-steps", "7"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode != 0 and "crr_steps" in proc.stderr
+
+
+def test_help_comes_from_the_config_docstrings():
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "crr_point_mass.py"), "--help"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.returncode == 0
+    assert "Gradient steps of each offline policy" in proc.stdout
+    assert "--quick" in proc.stdout and "--output-dir" in proc.stdout
+
+
+@pytest.mark.slow
+def test_point_mass_default_run_shows_the_papers_claims(tmp_path):
+    """The README's main job with its defaults (seed 0): minutes on 2 CPU cores."""
+    run("crr_point_mass.py", tmp_path, "--no-progress", timeout=1800)
+    results = json.loads((tmp_path / "results.json").read_text())
+    check_layout(results, ("none", "edas", "oracle", "bc_edas"))
+    failed = {k: v for k, v in results["claims"].items() if not v["holds"]}
+    assert not failed, json.dumps(failed, indent=2)
