@@ -64,6 +64,23 @@ def test_predicts_the_delta(data):
     assert (shift - 0.5).abs().max() < 0.05
 
 
+def test_noise_head_finds_the_noisy_half_and_leaves_the_mean_alone():
+    noisy = double_integrator(1000, seed=0, noise=1.0)
+    plain = small_model()
+    with_noise = small_model(scale_key="next_scale")
+    assert with_noise.out_keys[2:] == [("next_scale", "position"), ("next_scale", "velocity")]
+    plain.fit(noisy, seed=0, **FAST)
+    with_noise.fit(noisy, seed=0, **FAST)
+    out = with_noise(noisy.exclude("next"))
+    assert torch.equal(out["next", "position"], plain(noisy.exclude("next"))["next", "position"])
+    right = noisy["position"][:, 0] > 0
+    for key in KEYS:
+        # The noise has the size of a typical one-step change where x > 0, none elsewhere.
+        std, step = out["next_scale", key], (noisy["next", key] - noisy[key]).std(0)
+        assert (std[right].median(0).values > 0.5 * step).all()
+        assert (std[~right].median(0).values < 0.25 * step).all()
+
+
 def test_seeded_fits_are_bit_for_bit_equal(data):
     fits = []
     for _ in range(2):
@@ -118,3 +135,5 @@ def test_errors_name_the_problem(data):
         DynamicsModel(state_keys="position")
     with pytest.raises(ValueError, match="action_key"):
         DynamicsModel(state_keys=KEYS, action_key="velocity")
+    with pytest.raises(ValueError, match="scale_key"):
+        DynamicsModel(state_keys=KEYS, scale_key="next")

@@ -22,8 +22,8 @@ N = 2000
 STEPS = 1000
 
 
-def fit_model(data: TensorDict) -> DynamicsModel:
-    model = DynamicsModel(state_keys=KEYS, num_cells=(64, 64))
+def fit_model(data: TensorDict, **kwargs) -> DynamicsModel:
+    model = DynamicsModel(state_keys=KEYS, num_cells=(64, 64), **kwargs)
     model.fit(data, steps=1500, seed=0, progress=False)
     return model
 
@@ -31,7 +31,8 @@ def fit_model(data: TensorDict) -> DynamicsModel:
 def fit_bounds(data, model, **kwargs) -> TranslationBounds:
     kwargs.setdefault("steps", STEPS)
     objective = kwargs.pop("objective", "equivariance")
-    learner = BoundLearner(state_keys=KEYS, objective=objective)
+    scale_key = kwargs.pop("scale_key", None)
+    learner = BoundLearner(state_keys=KEYS, objective=objective, scale_key=scale_key)
     return learner.fit(data, model, seed=0, progress=False, **kwargs)
 
 
@@ -83,6 +84,17 @@ def test_relative_objective_suppresses_the_disturbed_axis():
     change the dynamics, translations along y do not."""
     data = double_integrator(N, seed=0, disturbance=1.0)
     bounds = fit_bounds(data, fit_model(data), objective="relative")
+    x, y = bounds.width["position"].tolist()
+    assert x < 0.5 * y, bounds
+
+
+def test_noise_aware_relative_objective_suppresses_the_noisy_axis():
+    """Where x > 0, i.i.d. zero-mean noise (the size of a typical step) on s': the mean
+    dynamics stay equivariant, only the noise level changes along x. A model that predicts
+    its noise sees it."""
+    data = double_integrator(N, seed=0, noise=1.0)
+    model = fit_model(data, scale_key="next_scale")
+    bounds = fit_bounds(data, model, objective="relative", scale_key="next_scale")
     x, y = bounds.width["position"].tolist()
     assert x < 0.5 * y, bounds
 
@@ -222,6 +234,8 @@ def test_errors_name_the_problem(clean):
     )
     with pytest.raises(ValueError, match=r"lack \['next\.velocity'\]"):
         learner.fit(data, wrong, steps=1)
+    with pytest.raises(ValueError, match=r"lack \['next_scale\.position'"):
+        BoundLearner(state_keys=KEYS, scale_key="next_scale").fit(data, model, steps=1)
     with pytest.raises(TypeError, match="TensorDictModule"):
         learner.fit(data, nn.Linear(2, 2), steps=1)
     with pytest.raises(ValueError, match="objective"):

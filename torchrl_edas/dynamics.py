@@ -28,22 +28,32 @@ class _ResidualMLP(nn.Module):
     loss measures is the physics the network learned, not how well it copies s to s'.
     """
 
-    def __init__(self, *, num_cells: Sequence[int], activation_class: type[nn.Module]) -> None:
+    def __init__(
+        self, *, num_cells: Sequence[int], activation_class: type[nn.Module], noise: bool
+    ) -> None:
         super().__init__()
         self.num_cells = list(num_cells)
         self.activation_class = activation_class
+        self.noise = noise
         self.mlp: MLP | None = None
+        self.log_var: MLP | None = None
         self.state_shapes: list[torch.Size] = []
 
     def build(self, state_shapes: list[torch.Size], action_size: int, stats: dict) -> None:
         self.state_shapes = state_shapes
         n_state = sum(math.prod(s) for s in state_shapes)
-        self.mlp = MLP(
-            in_features=n_state + action_size,
-            out_features=n_state,
-            num_cells=self.num_cells,
-            activation_class=self.activation_class,
-        )
+
+        def mlp() -> MLP:
+            return MLP(
+                in_features=n_state + action_size,
+                out_features=n_state,
+                num_cells=self.num_cells,
+                activation_class=self.activation_class,
+            )
+
+        self.mlp = mlp()
+        # A separate network for the noise: the mean is then fitted exactly as without it.
+        self.log_var = mlp() if self.noise else None
         for name, value in stats.items():
             self.register_buffer(name, value.to(torch.float32))
 
@@ -57,13 +67,22 @@ class _ResidualMLP(nn.Module):
         if self.mlp is None:
             raise RuntimeError("DynamicsModel is not fitted yet: call model.fit(data) first")
         states, action = tensors[:-1], tensors[-1]
-        delta = self.mlp(self.normalized_input(states, action)) * self.out_scale + self.out_loc
+        x = self.normalized_input(states, action)
+        delta = self.mlp(x) * self.out_scale + self.out_loc
+        # The residual is added in the state's own dtype: float64 data keeps its precision.
+        out = [s + d.to(s.dtype) for s, d in zip(states, self._split(delta), strict=True)]
+        if self.log_var is not None:
+            std = (0.5 * self.log_var(x)).exp() * self.out_scale
+            out += [d.to(s.dtype) for s, d in zip(states, self._split(std), strict=True)]
+        return tuple(out)
+
+    def _split(self, flat: torch.Tensor) -> list[torch.Tensor]:
         sizes = [math.prod(s) for s in self.state_shapes]
-        return tuple(
-            # The residual is added in the state's own dtype: float64 data keeps its precision.
-            s + d.to(s.dtype).reshape(s.shape)
-            for s, d in zip(states, delta.split(sizes, dim=-1), strict=True)
-        )
+        batch = flat.shape[:-1]
+        return [
+            part.reshape(*batch, *shape)
+            for part, shape in zip(flat.split(sizes, dim=-1), self.state_shapes, strict=True)
+        ]
 
 
 class DynamicsModel(TensorDictModule):
@@ -86,6 +105,11 @@ class DynamicsModel(TensorDictModule):
         next_key: where next states live: ``(next_key, k)``. Default ``"next"``.
         num_cells: hidden layer sizes of the MLP. Default ``(128, 128)``.
         activation_class: the MLP's activation. Default :class:`torch.nn.SiLU`.
+        scale_key: if given, the model also predicts its own noise: a second MLP of the same
+            size writes ``(scale_key, k)``, the standard deviation of ``s'`` for each state
+            key, trained on the Gaussian negative log-likelihood of the mean's residuals
+            (the mean is fitted exactly as without it). :class:`BoundLearner` with the same
+            ``scale_key`` then tells noisy regions from clean ones (see its docstring).
 
     Examples:
         >>> import torch
@@ -110,32 +134,41 @@ class DynamicsModel(TensorDictModule):
         next_key: str = "next",
         num_cells: Sequence[int] = (128, 128),
         activation_class: type[nn.Module] = nn.SiLU,
+        scale_key: str | None = None,
     ) -> None:
         if isinstance(state_keys, (str, tuple)) or not state_keys:
             raise ValueError(f"state_keys must be a non-empty list of keys, got {state_keys!r}")
         state_keys = [unravel_key(k) for k in state_keys]
         if len(set(state_keys)) != len(state_keys):
             raise ValueError(f"state_keys has duplicates: {[key_str(k) for k in state_keys]}")
-        if not isinstance(next_key, str):
-            raise TypeError(f"next_key must be a string, got {next_key!r}")
+        for name, value in (("next_key", next_key), ("scale_key", scale_key)):
+            if value is not None and not isinstance(value, str):
+                raise TypeError(f"{name} must be a string, got {value!r}")
+        if scale_key == next_key:
+            raise ValueError(f"scale_key must differ from next_key, both are {next_key!r}")
         num_cells = list(num_cells)
         if any(not isinstance(n, int) or n < 1 for n in num_cells):
             raise ValueError(f"num_cells must be positive integers, got {num_cells}")
         action_key = unravel_key(action_key)
         if action_key in state_keys:
             raise ValueError(f"action_key {key_str(action_key)!r} is also a state key")
+        next_keys = [unravel_key((next_key, k)) for k in state_keys]
+        scale_keys = [unravel_key((scale_key, k)) for k in state_keys] if scale_key else []
         super().__init__(
-            _ResidualMLP(num_cells=num_cells, activation_class=activation_class),
+            _ResidualMLP(
+                num_cells=num_cells, activation_class=activation_class, noise=bool(scale_key)
+            ),
             in_keys=[*state_keys, action_key],
-            out_keys=[unravel_key((next_key, k)) for k in state_keys],
+            out_keys=[*next_keys, *scale_keys],
         )
         self.state_keys = state_keys
         self.action_key = action_key
+        self.next_keys = next_keys
 
     def _stats(self, data: TensorDictBase) -> dict[str, torch.Tensor]:
         n = data.batch_size[0]
         states = torch.cat([data.get(k).reshape(n, -1).double() for k in self.state_keys], -1)
-        nexts = torch.cat([data.get(k).reshape(n, -1).double() for k in self.out_keys], -1)
+        nexts = torch.cat([data.get(k).reshape(n, -1).double() for k in self.next_keys], -1)
         action = data.get(self.action_key).reshape(n, -1).double()
         inputs, delta = torch.cat([states, action], -1), nexts - states
         return {
@@ -188,7 +221,7 @@ class DynamicsModel(TensorDictModule):
         check_positive(steps=steps, batch_size=batch_size, lr=lr, log_interval=log_interval)
         if not 0 <= val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-        data = transitions(data, [*self.in_keys, *self.out_keys])
+        data = transitions(data, [*self.in_keys, *self.next_keys])
         n = data.batch_size[0]
         action = data.get(self.action_key)
         if action.ndim != 2:
@@ -206,22 +239,27 @@ class DynamicsModel(TensorDictModule):
         states = [data.get(k) for k in self.state_keys]
         x = net.normalized_input(states, action).detach()
         delta = torch.cat(
-            [(data.get(o) - s).reshape(n, -1) for o, s in zip(self.out_keys, states, strict=True)],
+            [(data.get(o) - s).reshape(n, -1) for o, s in zip(self.next_keys, states, strict=True)],
             -1,
         )
         y = ((delta.to(torch.float32) - net.out_loc) / net.out_scale).detach()
         train, val = split_indices(n, val_fraction, gen)
 
-        optim = torch.optim.Adam(net.mlp.parameters(), lr=lr)
+        optim = torch.optim.Adam(net.parameters(), lr=lr)
         schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=steps)
         metrics: dict[str, float] = {}
         running, count = 0.0, 0
         bar = tqdm(range(1, steps + 1), desc="dynamics", disable=not progress)
         for step in bar:
             idx = train[torch.randint(len(train), (batch_size,), generator=gen)]
-            loss = (net.mlp(x[idx]) - y[idx]).pow(2).mean()
+            error = (net.mlp(x[idx]) - y[idx]).pow(2)
+            loss = error.mean()
             optim.zero_grad(set_to_none=True)
-            loss.backward()
+            if net.log_var is not None:
+                log_var = net.log_var(x[idx])
+                (loss + (error.detach() * (-log_var).exp() + log_var).mean()).backward()
+            else:
+                loss.backward()
             optim.step()
             schedule.step()
             running, count = running + loss.item(), count + 1

@@ -49,6 +49,18 @@ class BoundLearner(nn.Module):
     - ``"entropy"``: ``-entropy + lambda_v * validity``, the paper's ablation (Fig. 3a):
       nothing stops the bounds, they grow for as long as one trains.
 
+    **Noise.** Zero-mean noise leaves the *mean* dynamics equivariant: a model of the mean
+    cannot tell a translation into a noisy region from one along it (the errors it makes
+    there are the same both ways, on average). A model that also predicts its noise can:
+    with ``scale_key`` (a :class:`DynamicsModel` built with the same ``scale_key``, or any
+    model writing ``(scale_key, k)``, the standard deviation of ``s'``), each error becomes
+    the Gaussian negative log-likelihood ``f * (r^2 / v + log(v / f))`` with
+    ``v = sigma^2 + f``, ``r`` and ``sigma`` in the same units as the errors and
+    ``f = scale_floor``. Where the predicted noise is far below ``f`` this is the squared
+    error again (``lambda_e`` keeps its meaning); moving a clean sample into a noisy region,
+    or a noisy one out of it, costs about ``f * log(sigma^2 / f)`` or ``sigma^2``. Use it
+    with ``objective="relative"`` on noisy data.
+
     **No units to know.** Everything is measured in units of the data itself: the bounds
     are learned in units of each state dimension's standard deviation, and errors in units
     of the standard deviation of that dimension's delta ``s' - s``. An error of 1 is
@@ -71,6 +83,10 @@ class BoundLearner(nn.Module):
             data, centred on zero.
         entropy_floor: the guard ``delta`` above.
         next_key: where next states live: ``(next_key, k)``. Default ``"next"``.
+        scale_key: where the model writes the standard deviation of its prediction,
+            ``(scale_key, k)``; ``None`` (default) measures squared errors.
+        scale_floor: ``f`` above: the noise level, in units of the delta's variance, below
+            which errors are judged as squared errors. Default ``1e-2``.
 
     Examples:
         >>> import torch
@@ -98,6 +114,8 @@ class BoundLearner(nn.Module):
         init_width: float = 0.1,
         entropy_floor: float = 1e-6,
         next_key: str = "next",
+        scale_key: str | None = None,
+        scale_floor: float = 1e-2,
     ) -> None:
         super().__init__()
         if isinstance(state_keys, (str, tuple)) or not state_keys:
@@ -107,13 +125,22 @@ class BoundLearner(nn.Module):
             raise ValueError(f"state_keys has duplicates: {[key_str(k) for k in state_keys]}")
         if objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
-        check_positive(lambda_e=lambda_e, init_width=init_width, entropy_floor=entropy_floor)
+        check_positive(
+            lambda_e=lambda_e,
+            init_width=init_width,
+            entropy_floor=entropy_floor,
+            scale_floor=scale_floor,
+        )
         if not lambda_v >= 0:
             raise ValueError(f"lambda_v must be >= 0, got {lambda_v}")
         self.objective = objective
         self.lambda_e, self.lambda_v = float(lambda_e), float(lambda_v)
         self.init_width, self.entropy_floor = float(init_width), float(entropy_floor)
         self.next_keys = [unravel_key((next_key, k)) for k in self.state_keys]
+        self.scale_keys = (
+            [unravel_key((scale_key, k)) for k in self.state_keys] if scale_key else []
+        )
+        self.scale_floor = float(scale_floor)
         self.shapes: list[torch.Size] | None = None
         self.history: list[dict] = []
 
@@ -157,15 +184,24 @@ class BoundLearner(nn.Module):
             )
 
     def _errors(self, batch: TensorDictBase, model: TensorDictModuleBase, u: torch.Tensor | None):
-        """Squared one-step errors per element and dimension, in units of the delta's spread."""
+        """One-step errors per element and dimension, in units of the delta's spread: squared
+        errors, or the scaled Gaussian negative log-likelihoods of the class docstring."""
         inputs = batch.select(*model.in_keys, strict=False)
         targets = self._flat(batch, self.next_keys)
         if u is not None:
             for key, offset in zip(self.state_keys, self._split(u), strict=True):
                 inputs.set(key, batch.get(key) + offset.to(batch.get(key).dtype))
             targets = targets + u.to(targets.dtype)
-        pred = self._flat(model(inputs), self.next_keys)
-        return ((pred - targets).to(torch.float32) / self.delta_scale).pow(2)
+        out = model(inputs)
+        pred = self._flat(out, self.next_keys)
+        error = ((pred - targets).to(torch.float32) / self.delta_scale).pow(2)
+        if not self.scale_keys:
+            return error
+        var = (self._flat(out, self.scale_keys).to(torch.float32) / self.delta_scale).pow(2)
+        var = var + self.scale_floor
+        # Scaled by the floor and shifted by log(floor), so that where the model's noise is
+        # far below the floor this is the squared error again, and lambda_e keeps its meaning.
+        return self.scale_floor * (error / var + (var / self.scale_floor).log())
 
     def loss(
         self,
@@ -191,7 +227,7 @@ class BoundLearner(nn.Module):
             (dimensionless, see the class docstring) and ``validity``.
         """
         self._require_reset()
-        _check_model(model, self.next_keys)
+        _check_model(model, [*self.next_keys, *self.scale_keys])
         width = self.high - self.low
         eps = torch.rand(len(batch), width.numel(), generator=generator)
         u = (self.low + width * eps) * self.state_scale
@@ -269,7 +305,7 @@ class BoundLearner(nn.Module):
             "loss_dyn", "entropy", "validity"}`` (the terms averaged since the last entry).
         """
         check_positive(steps=steps, batch_size=batch_size, lr=lr, log_interval=log_interval)
-        _check_model(model, self.next_keys)
+        _check_model(model, [*self.next_keys, *self.scale_keys])
         data = transitions(
             data, list(dict.fromkeys([*model.in_keys, *self.state_keys, *self.next_keys]))
         )
@@ -324,8 +360,9 @@ def _check_model(model: TensorDictModuleBase, next_keys: list[NestedKey]) -> Non
     missing = [key_str(k) for k in next_keys if k not in out_keys]
     if missing:
         raise ValueError(
-            f"the model's out_keys {sorted(map(key_str, out_keys))} lack {missing}: a dynamics "
-            "model must predict the next value of every state key"
+            f"the model's out_keys {sorted(map(key_str, out_keys))} lack {missing}: the "
+            "dynamics model must predict the next value (and, with scale_key, the noise) of "
+            "every state key"
         )
 
 
