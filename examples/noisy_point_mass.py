@@ -120,8 +120,9 @@ def main(cfg: Config) -> dict:
     )
     variants = train_variants(
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
-        seed=cfg.seed, logger=logger, in_keys=OBS_KEYS, steps=cfg.crr_steps,
-        goal_keys=GOAL_KEYS, reward_fn=task.reward, relabel_ratio=cfg.relabel_ratio,
+        seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,
+        steps=cfg.crr_steps, goal_keys=GOAL_KEYS, reward_fn=task.reward,
+        relabel_ratio=cfg.relabel_ratio,
         num_cells=cfg.num_cells, gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr,
         progress=cfg.progress,
     )  # fmt: skip

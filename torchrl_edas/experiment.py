@@ -19,6 +19,7 @@ import os
 import platform
 import random
 import shutil
+import subprocess
 import tempfile
 import textwrap
 import time
@@ -351,6 +352,15 @@ def versions() -> dict[str, str]:
         "tensordict": tensordict.__version__,
         "torchrl_edas": torchrl_edas.__version__,
     }
+    try:
+        # The commit of the code that ran, when it runs from a git checkout.
+        root = Path(torchrl_edas.__file__).resolve().parents[1]
+        proc = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True
+        )
+        out["git_commit"] = proc.stdout.strip() or "unavailable"
+    except OSError:
+        out["git_commit"] = "unavailable"
     for name in ("dm_control", "mujoco"):
         try:
             out[name] = __import__(name).__version__

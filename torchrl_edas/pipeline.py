@@ -104,6 +104,7 @@ def train_variants(
     *,
     seed: int = 0,
     logger: Logger | None = None,
+    distance_bins: Sequence[float] = (),
     **crr: Any,
 ) -> dict[str, dict[str, dict[str, float]]]:
     """EDAS step 3: one CRR policy per variant (stage ``train_<name>``), then its evaluation.
@@ -119,6 +120,7 @@ def train_variants(
 
     Keyword Args:
         seed: seeds the buffers' sampling, relabelling and translations.
+        distance_bins: passed to :func:`~torchrl_edas.training.evaluate_splits`.
         logger: a TorchRL logger (training metrics under ``<name>/``, evaluation under
             ``eval/<name>/``).
         crr: the rest of :func:`~torchrl_edas.training.train_crr`'s arguments (``in_keys``,
@@ -138,10 +140,14 @@ def train_variants(
             )  # fmt: skip
 
         policy = stages.run(f"train_{name}", train, kind="torch", seed_key="train")
-        variants[name] = stages.run(f"eval_{name}", lambda p=policy: evaluate_splits(p, evaluators))
+        variants[name] = stages.run(
+            f"eval_{name}",
+            lambda p=policy: evaluate_splits(p, evaluators, distance_bins=distance_bins),
+        )
         if logger is not None:
             for split, metrics in variants[name].items():
-                for metric, value in metrics.items():
+                for metric in ("success", "normalized_return"):
+                    value = metrics[metric]
                     logger.log_scalar(f"eval/{name}/{split}_{metric}", value, step=crr["steps"])
     return variants
 

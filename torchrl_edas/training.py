@@ -8,7 +8,9 @@ so relabelled goals move with the state they came from.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDictBase
@@ -295,21 +297,37 @@ def train_crr(
     return actor
 
 
-def evaluate_splits(policy, evaluators: Mapping[str, Callable]) -> dict[str, dict[str, float]]:
+def evaluate_splits(
+    policy, evaluators: Mapping[str, Callable], *, distance_bins: Sequence[float] = ()
+) -> dict[str, dict[str, Any]]:
     """``{split: {"success", "normalized_return"}}`` of ``policy`` under each evaluator.
+
+    With ``distance_bins`` (edges, in the task's distance units) each split also gets
+    ``"by_start_distance"``: the episodes grouped by the distance from their start to their
+    goal, with each group's count, success and normalized return, so train and test goals
+    can be compared at equal distances.
 
     Args:
         policy: a TensorDictModule writing the action.
         evaluators: ``{split: Evaluator}`` (see :class:`~torchrl_edas.tasks.Evaluator`).
 
+    Keyword Args:
+        distance_bins: inner bin edges, increasing.
+
     Examples:
         >>> import torch
         >>> from torchrl_edas.tasks import Evaluator, PointMassTask, scripted_policy
         >>> task = PointMassTask()
-        >>> evaluate_splits(scripted_policy(task), {"train": Evaluator(task, task.sample_goals(2),
-        ...                 steps=200)})
+        >>> evaluators = {"train": Evaluator(task, task.sample_goals(2), steps=200)}
+        >>> evaluate_splits(scripted_policy(task), evaluators)
         {'train': {'success': 1.0, 'normalized_return': 1.0}}
+        >>> out = evaluate_splits(scripted_policy(task), evaluators, distance_bins=[0.2])
+        >>> out["train"]["by_start_distance"]["bins"]
+        ['[0, 0.2)', '[0.2, inf)']
     """
+    edges = [0.0, *map(float, distance_bins), float("inf")]
+    if any(b <= a for a, b in itertools.pairwise(edges)):
+        raise ValueError(f"distance_bins must be increasing and > 0, got {list(distance_bins)}")
     out = {}
     for split, evaluator in evaluators.items():
         result = evaluator(policy)
@@ -317,4 +335,21 @@ def evaluate_splits(policy, evaluators: Mapping[str, Callable]) -> dict[str, dic
             "success": result["success_rate"],
             "normalized_return": result["normalized_return"],
         }
+        if len(edges) > 2:
+            episodes, start = result["episodes"], evaluator.initial
+            position, goal = evaluator.env.position_key, evaluator.env.goal_key
+            distance = evaluator.task.distance(
+                start[position].to(torch.float64), start[goal].to(torch.float64)
+            )
+            groups = [(distance >= lo) & (distance < hi) for lo, hi in itertools.pairwise(edges)]
+            out[split]["by_start_distance"] = {
+                "bins": [f"[{lo:g}, {hi:g})" for lo, hi in itertools.pairwise(edges)],
+                "count": [int(m.sum()) for m in groups],
+                "success": [_mean(episodes["success"], m) for m in groups],
+                "normalized_return": [_mean(episodes["normalized_return"], m) for m in groups],
+            }
     return out
+
+
+def _mean(values: torch.Tensor, mask: torch.Tensor) -> float | None:
+    return values[mask].double().mean().item() if mask.any() else None
