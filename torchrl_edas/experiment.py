@@ -13,6 +13,7 @@ import argparse
 import ast
 import dataclasses
 import hashlib
+import importlib.metadata
 import inspect
 import json
 import os
@@ -363,8 +364,8 @@ def versions() -> dict[str, str]:
         out["git_commit"] = "unavailable"
     for name in ("dm_control", "mujoco"):
         try:
-            out[name] = __import__(name).__version__
-        except (ImportError, AttributeError):
+            out[name] = importlib.metadata.version(name.replace("_", "-"))
+        except importlib.metadata.PackageNotFoundError:
             out[name] = "unavailable"
     return out
 
