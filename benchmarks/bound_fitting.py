@@ -5,7 +5,8 @@ prints the learned bounds and the symmetry report, and checks them against the p
 Fig. 3b (position bounds cover the arena, about +-0.3; velocity widths under 5% of the
 position widths). Then the ablation of Fig. 3a (entropy only: the bounds explode) with the
 same budget. With ``--noisy`` also the noisy Point Mass of Fig. 6 (noise on s' where x > 0)
-under the relative objective (Eq. 4) and, for comparison, Eq. 2.
+under the relative objective (Eq. 4) and, for comparison, Eq. 2, each with a model of the
+mean and with a model that also predicts its noise (``scale_key``).
 
 Writes ``bounds.json`` (every run's bounds per logged step, its loss terms, the timings)
 and ``bounds.png`` (bounds over iterations, Fig. 3a/3b style) to ``--out``.
@@ -30,15 +31,17 @@ from torchrl_edas.tasks import noisy_point_mass_dataset, point_mass_dataset
 KEYS = ["position", "velocity"]
 
 
-def fit_steps_1_and_2(data, *, seed: int, objectives: list[str]) -> dict:
+def fit_steps_1_and_2(
+    data, *, seed: int, objectives: list[str], scale_key: str | None = None
+) -> dict:
     """Step 1 once, then step 2 for each objective; timings in seconds."""
     start = time.perf_counter()
-    model = DynamicsModel(state_keys=KEYS)
+    model = DynamicsModel(state_keys=KEYS, scale_key=scale_key)
     metrics = model.fit(data, seed=seed)
     runs = {"dynamics": {**metrics, "seconds": time.perf_counter() - start}}
     for objective in objectives:
         start = time.perf_counter()
-        learner = BoundLearner(state_keys=KEYS, objective=objective)
+        learner = BoundLearner(state_keys=KEYS, objective=objective, scale_key=scale_key)
         bounds = learner.fit(data, model, seed=seed)
         runs[objective] = {
             "seconds": time.perf_counter() - start,
@@ -143,21 +146,27 @@ def main() -> None:
         noisy = noisy_point_mass_dataset(
             args.num_trajectories, seed=args.seed, cache_dir=args.cache_dir
         )
-        noisy_runs = fit_steps_1_and_2(
-            noisy, seed=args.seed, objectives=["relative", "equivariance"]
-        )
-        result["noisy"] = {"dynamics": noisy_runs["dynamics"]}
-        for name in ("relative", "equivariance"):
-            bounds = noisy_runs[name]["bounds"]
-            x, y = bounds.width["position"].tolist()
-            print(f"\nnoisy Point Mass, {name}: x width {x:.3f}, y width {y:.3f}\n{bounds}")
-            result["noisy"][name] = {
-                "seconds": noisy_runs[name]["seconds"],
-                "bounds": bounds.to_dict(),
-                "x_over_y_width": x / y,
-                "history": history_json(noisy_runs[name]["history"]),
-            }
-            panels[f"noisy Point Mass, {name}"] = result["noisy"][name]["history"]
+        result["noisy"] = {}
+        # A model of the mean only, then one that also predicts its noise (scale_key).
+        for scale_key in (None, "next_scale"):
+            runs = fit_steps_1_and_2(
+                noisy, seed=args.seed, objectives=["relative", "equivariance"], scale_key=scale_key
+            )
+            model = "noise-aware model" if scale_key else "mean model"
+            result["noisy"][model] = {"dynamics": runs["dynamics"]}
+            for name in ("relative", "equivariance"):
+                bounds = runs[name]["bounds"]
+                x, y = bounds.width["position"].tolist()
+                title = f"noisy Point Mass, {name}, {model}"
+                print(f"\n{title}: x width {x:.3f}, y width {y:.3f}\n{bounds}")
+                result["noisy"][model][name] = {
+                    "seconds": runs[name]["seconds"],
+                    "bounds": bounds.to_dict(),
+                    "x_over_y_width": x / y,
+                    "history": history_json(runs[name]["history"]),
+                }
+                if name == "relative":
+                    panels[title] = result["noisy"][model][name]["history"]
 
     (out / "bounds.json").write_text(json.dumps(result, indent=1))
     plot(panels, out / "bounds.png")

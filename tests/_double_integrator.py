@@ -35,10 +35,10 @@ def double_integrator(
     step_p, step_v = (p_next - p).std(0), (v_next - v).std(0)
     kick = noise * torch.randn(n, 4, generator=g, dtype=dtype)
     if disturbance:
-        # A few smooth waves (one to three half-periods over x in [0, 1]): a model can learn
-        # the force, so what is left to find is that it changes along x and not along y.
-        waves = 3
-        freq = torch.rand(waves, 4, generator=g, dtype=dtype) * 2 * torch.pi + torch.pi
+        # Two smooth waves (one to two half-periods over x in [0, 1]): a model can learn the
+        # force, so what is left to find is that it changes along x and not along y.
+        waves = 2
+        freq = torch.rand(waves, 4, generator=g, dtype=dtype) * torch.pi + torch.pi
         phase = torch.rand(waves, 4, generator=g, dtype=dtype) * 2 * torch.pi
         amp = torch.randn(waves, 4, generator=g, dtype=dtype) * (2 / waves) ** 0.5
         field = (amp * torch.sin(freq * p[:, :1, None] + phase)).sum(1)

@@ -51,15 +51,21 @@ class BoundLearner(nn.Module):
 
     **Noise.** Zero-mean noise leaves the *mean* dynamics equivariant: a model of the mean
     cannot tell a translation into a noisy region from one along it (the errors it makes
-    there are the same both ways, on average). A model that also predicts its noise can:
-    with ``scale_key`` (a :class:`DynamicsModel` built with the same ``scale_key``, or any
-    model writing ``(scale_key, k)``, the standard deviation of ``s'``), each error becomes
-    the Gaussian negative log-likelihood ``f * (r^2 / v + log(v / f))`` with
-    ``v = sigma^2 + f``, ``r`` and ``sigma`` in the same units as the errors and
-    ``f = scale_floor``. Where the predicted noise is far below ``f`` this is the squared
-    error again (``lambda_e`` keeps its meaning); moving a clean sample into a noisy region,
-    or a noisy one out of it, costs about ``f * log(sigma^2 / f)`` or ``sigma^2``. Use it
-    with ``objective="relative"`` on noisy data.
+    there are the same both ways, on average). A model that also predicts its noise can.
+    With ``scale_key`` (a :class:`DynamicsModel` built with the same ``scale_key``, or any
+    model writing ``(scale_key, k)``, the standard deviation of ``s'``), ``loss_eq`` compares
+    the model's Gaussian prediction for the translated input with its prediction for the
+    untranslated one, ``f * 2 KL(N(m, v) || N(m_u, v_u))`` per dimension, i.e.
+    ``f * ((m_u - m)^2 / v_u + v / v_u - 1 - log(v / v_u))`` with variances ``v = sigma^2 + f``
+    in the units above and ``f = scale_floor``; ``loss_dyn`` is then 0 (an untranslated
+    prediction does not differ from itself). Where the predicted noise is far below ``f``
+    this is the squared difference of the predictions (``lambda_e`` keeps its meaning);
+    moving a clean sample into a noisy region costs about ``f * log(sigma^2 / f)``, a noisy
+    one into a clean region about ``sigma^2``, a move along a region nothing. It is never
+    negative, so no translation can look better than none. Use it with
+    ``objective="relative"``: that objective compares the *level* of this cost with
+    ``lambda_e``, whereas Eq. 2 follows only its slope and happily moves every sample into a
+    noisy region, where the cost is high but flat.
 
     **No units to know.** Everything is measured in units of the data itself: the bounds
     are learned in units of each state dimension's standard deviation, and errors in units
@@ -86,7 +92,7 @@ class BoundLearner(nn.Module):
         scale_key: where the model writes the standard deviation of its prediction,
             ``(scale_key, k)``; ``None`` (default) measures squared errors.
         scale_floor: ``f`` above: the noise level, in units of the delta's variance, below
-            which errors are judged as squared errors. Default ``1e-2``.
+            which predictions are compared as squared differences. Default ``1e-2``.
 
     Examples:
         >>> import torch
@@ -183,25 +189,19 @@ class BoundLearner(nn.Module):
                 "BoundLearner has no bounds yet: call fit(data, model) or reset(data)"
             )
 
-    def _errors(self, batch: TensorDictBase, model: TensorDictModuleBase, u: torch.Tensor | None):
-        """One-step errors per element and dimension, in units of the delta's spread: squared
-        errors, or the scaled Gaussian negative log-likelihoods of the class docstring."""
+    def _predict(self, batch: TensorDictBase, model: TensorDictModuleBase, u: torch.Tensor):
+        """The predicted delta ``f(s + u, a) - (s + u)`` and, with ``scale_key``, its variance
+        plus the floor, both in units of the delta's spread."""
         inputs = batch.select(*model.in_keys, strict=False)
-        targets = self._flat(batch, self.next_keys)
-        if u is not None:
-            for key, offset in zip(self.state_keys, self._split(u), strict=True):
-                inputs.set(key, batch.get(key) + offset.to(batch.get(key).dtype))
-            targets = targets + u.to(targets.dtype)
+        for key, offset in zip(self.state_keys, self._split(u), strict=True):
+            inputs.set(key, batch.get(key) + offset.to(batch.get(key).dtype))
         out = model(inputs)
-        pred = self._flat(out, self.next_keys)
-        error = ((pred - targets).to(torch.float32) / self.delta_scale).pow(2)
+        moved = self._flat(inputs, self.state_keys)
+        delta = (self._flat(out, self.next_keys) - moved).to(torch.float32) / self.delta_scale
         if not self.scale_keys:
-            return error
-        var = (self._flat(out, self.scale_keys).to(torch.float32) / self.delta_scale).pow(2)
-        var = var + self.scale_floor
-        # Scaled by the floor and shifted by log(floor), so that where the model's noise is
-        # far below the floor this is the squared error again, and lambda_e keeps its meaning.
-        return self.scale_floor * (error / var + (var / self.scale_floor).log())
+            return delta, None
+        std = self._flat(out, self.scale_keys).to(torch.float32) / self.delta_scale
+        return delta, std.pow(2) + self.scale_floor
 
     def loss(
         self,
@@ -231,9 +231,21 @@ class BoundLearner(nn.Module):
         width = self.high - self.low
         eps = torch.rand(len(batch), width.numel(), generator=generator)
         u = (self.low + width * eps) * self.state_scale
-        loss_eq = self._errors(batch, model, u).mean()
+        target = (self._flat(batch, self.next_keys) - self._flat(batch, self.state_keys)).to(
+            torch.float32
+        ) / self.delta_scale
+        moved, var = self._predict(batch, model, u)
         with torch.no_grad():
-            loss_dyn = self._errors(batch, model, None).mean()
+            still, var_still = self._predict(batch, model, torch.zeros_like(u))
+        if var is None:
+            loss_eq = (moved - target).pow(2).mean()
+            loss_dyn = (still - target).pow(2).mean()
+        else:
+            # 2 f KL(untranslated || translated) between the Gaussian predictions.
+            ratio = var_still / var
+            kl = (moved - still).pow(2) / var + ratio - 1 - ratio.log()
+            loss_eq = self.scale_floor * kl.mean()
+            loss_dyn = torch.zeros_like(loss_eq)
         entropy = (width.relu() + self.entropy_floor).log().sum()
         validity = (self.low - self.high).relu().sum()
         if self.objective == "equivariance":
