@@ -72,6 +72,10 @@ class Config(ExperimentConfig):
     """Adam learning rate of policy and critics."""
     relabel_ratio: float = 0.5
     """Share of sampled transitions whose goal is relabelled in hindsight (all variants)."""
+    bc_relabel_ratio: float = 0.0
+    """Hindsight relabelling share of the behaviour-cloning control. 0: plain BC of the data's
+    actions toward the data's (translated) goals; relabelled goals would ask BC to imitate
+    full-speed actions at the goal itself, which a critic filters out and BC cannot."""
     eval_episodes: int = 100
     """Episodes per split (train goals, test goals), one goal each."""
     eval_steps: int = 300
@@ -123,11 +127,12 @@ def main(cfg: Config) -> dict:
     )
 
     # Step 3: offline goal-conditioned CRR on the same data and seed, four ways:
-    settings = {  # variant: (translation bounds, CRR temperature; inf = behaviour cloning)
-        "none": (None, cfg.beta),
-        "edas": (bounds, cfg.beta),
-        "oracle": (oracle, cfg.beta),
-        "bc_edas": (bounds, float("inf")),
+    settings = {  # what sets each variant apart
+        "none": {"bounds": None},
+        "edas": {"bounds": bounds},
+        "oracle": {"bounds": oracle},
+        # Behaviour cloning: CRR with every weight 1 (beta = inf), on the EDAS batches.
+        "bc_edas": {"bounds": bounds, "beta": float("inf"), "relabel_ratio": cfg.bc_relabel_ratio},
     }
     evaluators = split_evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
@@ -136,9 +141,8 @@ def main(cfg: Config) -> dict:
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,
         steps=cfg.crr_steps, goal_keys=GOAL_KEYS, reward_fn=task.reward,
-        relabel_ratio=cfg.relabel_ratio,
-        num_cells=cfg.num_cells, gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr,
-        progress=cfg.progress,
+        relabel_ratio=cfg.relabel_ratio, num_cells=cfg.num_cells, beta=cfg.beta,
+        gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr, progress=cfg.progress,
     )  # fmt: skip
 
     # Figures: Fig. 2 (augmentation), Fig. 3 (bounds over iterations), Fig. 5c (returns).

@@ -114,7 +114,7 @@ def main(cfg: Config) -> dict:
     report = symmetry_report(bounds, data)
     print(report)
 
-    settings = {"none": (None, cfg.beta), "edas": (bounds, cfg.beta)}
+    settings = {"none": {"bounds": None}, "edas": {"bounds": bounds}}
     evaluators = split_evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
     )
@@ -122,9 +122,8 @@ def main(cfg: Config) -> dict:
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,
         steps=cfg.crr_steps, goal_keys=GOAL_KEYS, reward_fn=task.reward,
-        relabel_ratio=cfg.relabel_ratio,
-        num_cells=cfg.num_cells, gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr,
-        progress=cfg.progress,
+        relabel_ratio=cfg.relabel_ratio, num_cells=cfg.num_cells, beta=cfg.beta,
+        gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr, progress=cfg.progress,
     )  # fmt: skip
 
     # Figures: Fig. 6b (bounds over iterations, both objectives) and the returns.

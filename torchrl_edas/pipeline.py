@@ -99,7 +99,7 @@ def learn_bounds(
 def train_variants(
     stages: Stages,
     data: TensorDictBase,
-    settings: Mapping[str, tuple[TranslationBounds | None, float]],
+    settings: Mapping[str, Mapping[str, Any]],
     evaluators: Mapping[str, Callable],
     *,
     seed: int = 0,
@@ -109,13 +109,16 @@ def train_variants(
 ) -> dict[str, dict[str, dict[str, float]]]:
     """EDAS step 3: one CRR policy per variant (stage ``train_<name>``), then its evaluation.
 
-    Every variant starts from the same networks and batch draws (one ``seed_key``), so the
-    translations (and the CRR temperature) are the only differences.
+    Every variant starts from the same networks and batch draws (one ``seed_key``), so its
+    ``settings`` are the only differences.
 
     Args:
         stages: where the policies and their metrics are cached.
         data: the offline transitions.
-        settings: ``{name: (bounds or None, beta)}``; ``beta = inf`` is behaviour cloning.
+        settings: ``{name: {argument: value}}``, what sets a variant apart, passed to
+            :func:`~torchrl_edas.training.train_crr` over the shared ``crr`` arguments:
+            ``bounds`` (``None``: no augmentation), ``beta`` (``inf``: behaviour cloning),
+            ``relabel_ratio``, ...
         evaluators: ``{split: Evaluator}``.
 
     Keyword Args:
@@ -130,14 +133,12 @@ def train_variants(
         ``{name: {split: {"success", "normalized_return"}}}``.
     """
     variants = {}
-    for name, (bounds, beta) in settings.items():
+    for name, own in settings.items():
 
-        def train(bounds=bounds, beta=beta, name=name):
+        def train(own=own, name=name):
             generator = torch.Generator().manual_seed(seed)
-            return train_crr(
-                data, bounds=bounds, beta=beta, generator=generator, logger=logger,
-                prefix=name, **crr,
-            )  # fmt: skip
+            kwargs = {**crr, **own}
+            return train_crr(data, generator=generator, logger=logger, prefix=name, **kwargs)
 
         policy = stages.run(f"train_{name}", train, kind="torch", seed_key="train")
         variants[name] = stages.run(
