@@ -244,3 +244,25 @@ def test_errors_name_the_problem(clean):
         BoundLearner(state_keys=KEYS, lambda_e=0.0)
     with pytest.raises(ValueError, match="seed="):
         learner.fit(data, model, steps=1, seed=0, generator=torch.Generator())
+
+
+@pytest.mark.slow
+def test_point_mass_fig_3():
+    """The paper's Point Mass data, defaults throughout: position bounds cover the arena
+    (+-0.3, walls included), velocity widths collapse (Fig. 3b); entropy alone explodes
+    (Fig. 3a)."""
+    from torchrl_edas.tasks import point_mass_dataset
+
+    data = point_mass_dataset(100, seed=0)
+    model = DynamicsModel(state_keys=KEYS)
+    model.fit(data, seed=0, progress=False)
+    bounds = BoundLearner(state_keys=KEYS).fit(data, model, seed=0, progress=False)
+    low, high = bounds["position"]
+    assert (low < -0.25).all() and (high > 0.25).all(), bounds
+    assert (bounds.width["position"] > data_range(data, "position")).all(), bounds
+    assert (bounds.width["velocity"] < 0.05 * bounds.width["position"]).all(), bounds
+    exploded = BoundLearner(state_keys=KEYS, objective="entropy").fit(
+        data, model, seed=0, progress=False
+    )
+    for key in KEYS:
+        assert (exploded.width[key] > 2 * data_range(data, key)).all(), exploded
