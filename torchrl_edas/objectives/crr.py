@@ -64,7 +64,16 @@ class CRRLoss(LossModule):
     :class:`~torchrl.modules.TanhNormal` policy are scored at most ``action_eps`` (relative to
     the half-width) inside the bounds, where ``atanh`` is finite; actions outside the bounds
     raise. The critic ensemble runs under :func:`torch.vmap` with the loss's
-    ``vmap_randomness`` (``"different"`` when a critic has dropout).
+    ``vmap_randomness`` (``"different"`` when a critic has dropout); ``deactivate_vmap=True``
+    loops over the critics instead, which is faster on CPU (``benchmarks/crr_throughput.py``).
+
+    The exp weight is only as informative as A is large against ``beta`` and accurate against
+    the critic's error. With ``beta = 1`` and values of tens to hundreds, a one-step action gap
+    of a fraction of a unit leaves every weight near 1 (behaviour cloning); a smaller ``beta``,
+    ``normalize_advantage=True`` (A divided by its batch std, which makes ``beta`` unitless) or
+    binary weights amplify A, including the critic's errors. On the goal-conditioned Point
+    Mass the critic's advantage does not carry the true one; see ``docs/design-notes.md``
+    ("CRR on Point Mass: does the critic matter?") for the numbers.
 
     Args:
         actor_network (ProbabilisticTensorDictSequential): the policy, e.g. a
