@@ -18,7 +18,7 @@ records, on a fixed batch of the data, what the exp / binary weights are made of
   one: Q(s, a_j) by running a_j for one step and then the noise-free scripted controller
   (the dataset's controller without its noise), for the dataset action and the policy's
   samples. Its std is the true one-step action gap; the correlation and sign agreement
-  say whether the critic's advantage carries it.
+  (where the simulated A is not exactly 0) say whether the critic's advantage carries it.
 
     python benchmarks/crr_critic_study.py [--steps 3000] [--configs bc exp binary ...]
 
@@ -169,8 +169,16 @@ def critic_vs_simulation(loss: CRRLoss, task, probe: TensorDict, gamma: float) -
         "q_rmse_vs_simulated": (q_critic - q_true).pow(2).mean().sqrt().item(),
         "adv_rmse_vs_simulated": (adv_critic - adv_true).pow(2).mean().sqrt().item(),
         "adv_corr_vs_simulated": corr.item(),
-        "adv_sign_vs_simulated": (adv_critic.sign() == adv_true.sign()).float().mean().item(),
+        # Near the goal every action keeps the reward, so the simulated A is often exactly 0:
+        # the sign is compared where it exists.
+        "simulated_flat_fraction": (adv_true.abs() < 1e-6).float().mean().item(),
+        "adv_sign_vs_simulated": _same_sign(adv_critic, adv_true),
     }
+
+
+def _same_sign(critic: torch.Tensor, simulated: torch.Tensor) -> float:
+    signed = simulated.abs() >= 1e-6
+    return (critic[signed].sign() == simulated[signed].sign()).float().mean().item()
 
 
 @torch.no_grad()
@@ -209,7 +217,7 @@ def breakdown(loss: CRRLoss, task, probe: TensorDict, gamma: float) -> dict:
             "states": int(mask.sum()),
             "adv_critic": adv_critic[mask].mean().item(),
             "adv_simulated": adv_true[mask].mean().item(),
-            "same_sign": (adv_critic[mask].sign() == adv_true[mask].sign()).float().mean().item(),
+            "same_sign": _same_sign(adv_critic[mask], adv_true[mask]),
         }
     return out
 

@@ -367,10 +367,10 @@ def test_priority_weights_of_a_prioritized_buffer_weight_both_losses():
         torch.testing.assert_close(loss, (w * loss_i).sum() / w.sum())
 
 
-def _bandit(n: int, generator: torch.Generator) -> TensorDict:
-    """One-step bandit: uniform actions in [-1, 1], reward 10 * N(a; 0.5, 0.15) peak-scaled."""
+def _bandit(n: int, generator: torch.Generator, peak: float) -> TensorDict:
+    """One-step bandit: uniform actions in [-1, 1], reward peaked (at ``peak``) at a = 0.5."""
     action = torch.rand(n, 1, generator=generator) * 2 - 1
-    reward = 10.0 * torch.exp(-((action - 0.5) ** 2) / (2 * 0.15**2))
+    reward = peak * torch.exp(-((action - 0.5) ** 2) / (2 * 0.15**2))
     obs = torch.zeros(n, 1)
     end = torch.ones(n, 1, dtype=torch.bool)
     return TensorDict(
@@ -386,10 +386,10 @@ def _bandit(n: int, generator: torch.Generator) -> TensorDict:
     )
 
 
-def _train_policy_mean(steps: int = 300, **kwargs) -> float:
-    torch.manual_seed(0)
-    g = torch.Generator().manual_seed(0)
-    data = _bandit(2048, g)
+def _train_policy_mean(steps: int = 300, *, peak: float = 10.0, seed: int = 0, **kwargs) -> float:
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    data = _bandit(2048, g, peak)
     actor = make_actor(["observation"], 1, 1, cells=32)
     loss = CRRLoss(actor, make_qvalue(["observation"], 1, 1, cells=32), **kwargs)
     optim = torch.optim.Adam(loss.parameters(), lr=3e-3)
@@ -410,3 +410,12 @@ def test_crr_moves_the_policy_to_the_good_action(weight_type):
 def test_behaviour_cloning_stays_at_the_data_mean():
     # beta -> infinity makes every weight 1: CRR's actor loss becomes behaviour cloning.
     assert abs(_train_policy_mean(beta=1e6)) < 0.1
+
+
+def test_normalized_advantage_makes_the_improvement_independent_of_reward_scale():
+    # With rewards of order 1, A / beta is small and exp-CRR stays near behaviour cloning;
+    # normalizing A by its spread moves the policy towards the good action at any scale.
+    plain = _train_policy_mean(peak=1.0)
+    normalized = [_train_policy_mean(peak=peak, normalize_advantage=True) for peak in (1.0, 10.0)]
+    assert plain < 0.12 < min(normalized)
+    assert abs(normalized[0] - normalized[1]) < 0.05
