@@ -29,6 +29,7 @@ nav:
       - A custom dynamics model: how-to/custom-dynamics-model.md
       - Save and load bounds: how-to/save-load-bounds.md
       - TorchRL dataset classes (Minari, D4RL): how-to/torchrl-datasets.md
+  - Results: results.md
   - Design notes: design-notes.md
   - API reference:
       - api/index.md
