@@ -11,7 +11,8 @@ stage is cached in ``--output-dir``: a re-run, or a run killed midway, resumes.
 
 Variants: ``none`` (no augmentation), ``edas`` (translations from the learned bounds,
 on the fly, after hindsight relabelling), ``oracle`` (translations over the known arena,
-positions only), ``bc_edas`` (behaviour cloning on the EDAS batches: does the critic matter?).
+positions only), ``bc_edas`` (behaviour cloning on the EDAS batches: does the critic matter?);
+``--variants ... bc_none`` adds plain behaviour cloning without augmentation.
 Networks read the raw state and goal, never ``goal - position``, which would make the task
 translation-invariant by construction and hide what EDAS does. Results: docs/results.md.
 """
@@ -41,7 +42,7 @@ from torchrl_edas.tasks import PointMassTask, point_mass_dataset
 STATE_KEYS = ["position", "velocity"]
 GOAL_KEYS = {"goal": "position"}
 OBS_KEYS = ["position", "velocity", "goal"]  # raw state and goal
-VARIANTS = ("none", "edas", "oracle", "bc_edas")
+VARIANTS = ("none", "edas", "oracle", "bc_edas", "bc_none")
 
 
 @dataclasses.dataclass
@@ -80,8 +81,8 @@ class Config(ExperimentConfig):
     """Episodes per split (train goals, test goals), one goal each."""
     eval_steps: int = 300
     """Steps per evaluation episode."""
-    variants: tuple[str, ...] = VARIANTS
-    """Which of none, edas, oracle, bc_edas to train."""
+    variants: tuple[str, ...] = VARIANTS[:4]
+    """Which of none, edas, oracle, bc_edas (and bc_none, plain BC, not run by default)."""
 
     QUICK: ClassVar[dict] = {
         "num_trajectories": 4,
@@ -133,6 +134,7 @@ def main(cfg: Config) -> dict:
         "oracle": {"bounds": oracle},
         # Behaviour cloning: CRR with every weight 1 (beta = inf), on the EDAS batches.
         "bc_edas": {"bounds": bounds, "beta": float("inf"), "relabel_ratio": cfg.bc_relabel_ratio},
+        "bc_none": {"bounds": None, "beta": float("inf"), "relabel_ratio": cfg.bc_relabel_ratio},
     }
     evaluators = split_evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
