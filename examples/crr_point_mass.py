@@ -22,13 +22,12 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import ClassVar
 
 import torch
 
 from torchrl_edas import TranslationBounds, symmetry_report
 from torchrl_edas.experiment import (
-    ExperimentConfig,
+    EDASConfig,
     claim,
     parse_config,
     results_document,
@@ -46,54 +45,19 @@ VARIANTS = ("none", "edas", "oracle", "bc_edas", "bc_none")
 
 
 @dataclasses.dataclass
-class Config(ExperimentConfig):
+class Config(EDASConfig):
     """EDAS + offline CRR on goal-conditioned Point Mass (docs/results.md)."""
 
     output_dir: str = "runs/crr_point_mass"
     """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
     num_trajectories: int = 100
     """Trajectories in the dataset (300 steps each, all ending at rest at (0, 0))."""
-    dynamics_steps: int = 3000
-    """Gradient steps of the dynamics model (step 1)."""
-    bound_steps: int = 1500
-    """Adam steps of the bound learner (step 2), also for the entropy-only ablation."""
-    lambda_e: float = 1e-3
-    """Entropy weight of the bound objective (Eq. 2), dimensionless."""
-    crr_steps: int = 3000
-    """Gradient steps of each offline policy."""
-    batch_size: int = 256
-    """Transitions per gradient step (policy and critic)."""
-    num_cells: tuple[int, ...] = (128, 128)
-    """Hidden layers of the policy and of each critic."""
-    beta: float = 1.0
-    """CRR temperature (the paper uses 1)."""
-    gamma: float = 0.99
-    """Discount."""
-    lr: float = 3e-4
-    """Adam learning rate of policy and critics."""
-    relabel_ratio: float = 0.5
-    """Share of sampled transitions whose goal is relabelled in hindsight (all variants)."""
     bc_relabel_ratio: float = 0.0
     """Hindsight relabelling share of the behaviour-cloning control. 0: plain BC of the data's
     actions toward the data's (translated) goals; relabelled goals would ask BC to imitate
     full-speed actions at the goal itself, which a critic filters out and BC cannot."""
-    eval_episodes: int = 100
-    """Episodes per split (train goals, test goals), one goal each."""
-    eval_steps: int = 300
-    """Steps per evaluation episode."""
     variants: tuple[str, ...] = VARIANTS[:4]
     """Which of none, edas, oracle, bc_edas (and bc_none, plain BC, not run by default)."""
-
-    QUICK: ClassVar[dict] = {
-        "num_trajectories": 4,
-        "dynamics_steps": 20,
-        "bound_steps": 10,
-        "crr_steps": 5,
-        "batch_size": 32,
-        "num_cells": (16,),
-        "eval_episodes": 4,
-        "eval_steps": 200,
-    }
 
 
 def main(cfg: Config) -> dict:
@@ -113,11 +77,7 @@ def main(cfg: Config) -> dict:
 
     # Steps 1 and 2: a dynamics model f(s, a) -> s', then the largest translations under
     # which it stays equivariant (Eq. 2), and the entropy-only ablation (Fig. 3a).
-    edas = learn_bounds(
-        stages, data, state_keys=STATE_KEYS, dynamics_steps=cfg.dynamics_steps,
-        bound_steps=cfg.bound_steps, lambda_e=cfg.lambda_e, seed=cfg.seed, logger=logger,
-        progress=cfg.progress,
-    )  # fmt: skip
+    edas = learn_bounds(stages, data, state_keys=STATE_KEYS, logger=logger, **cfg.bound_kwargs())
     bounds = edas["bounds"]
     print(bounds)
     report = symmetry_report(bounds, data)
@@ -142,9 +102,7 @@ def main(cfg: Config) -> dict:
     variants = train_variants(
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,
-        steps=cfg.crr_steps, goal_keys=GOAL_KEYS, reward_fn=task.reward,
-        relabel_ratio=cfg.relabel_ratio, num_cells=cfg.num_cells, beta=cfg.beta,
-        gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr, progress=cfg.progress,
+        goal_keys=GOAL_KEYS, reward_fn=task.reward, **cfg.crr_kwargs(),
     )  # fmt: skip
 
     # Figures: Fig. 2 (augmentation), Fig. 3 (bounds over iterations), Fig. 5c (returns).

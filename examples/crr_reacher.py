@@ -17,11 +17,10 @@ import dataclasses
 import math
 import time
 from pathlib import Path
-from typing import ClassVar
 
 from torchrl_edas import TranslationBounds, symmetry_report
 from torchrl_edas.experiment import (
-    ExperimentConfig,
+    EDASConfig,
     claim,
     parse_config,
     results_document,
@@ -39,49 +38,19 @@ VARIANTS = ("none", "edas", "oracle")
 
 
 @dataclasses.dataclass
-class Config(ExperimentConfig):
+class Config(EDASConfig):
     """EDAS + offline CRR on goal-conditioned Planar Reacher (hard) (docs/results.md)."""
 
     output_dir: str = "runs/crr_reacher"
     """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
     num_trajectories: int = 100
     """Trajectories in the dataset (100 steps each, one train goal each)."""
-    dynamics_steps: int = 3000
-    """Gradient steps of the dynamics model (step 1)."""
-    bound_steps: int = 1500
-    """Adam steps of the bound learner (step 2), also for the entropy-only ablation."""
-    lambda_e: float = 1e-3
-    """Entropy weight of the bound objective (Eq. 2), dimensionless."""
-    crr_steps: int = 3000
-    """Gradient steps of each offline policy."""
-    batch_size: int = 256
-    """Transitions per gradient step."""
     num_cells: tuple[int, ...] = (256, 256)
     """Hidden layers of the policy and of each critic."""
-    beta: float = 1.0
-    """CRR temperature."""
-    gamma: float = 0.99
-    """Discount."""
-    lr: float = 3e-4
-    """Adam learning rate."""
-    relabel_ratio: float = 0.5
-    """Share of sampled transitions whose goal is relabelled in hindsight (all variants)."""
-    eval_episodes: int = 100
-    """Episodes per split (train goals, test goals)."""
     eval_steps: int = 100
     """Steps per evaluation episode (the scripted controller settles within 60)."""
     variants: tuple[str, ...] = VARIANTS
     """Which of none, edas, oracle to train."""
-
-    QUICK: ClassVar[dict] = {
-        "num_trajectories": 4,
-        "dynamics_steps": 20,
-        "bound_steps": 10,
-        "crr_steps": 5,
-        "batch_size": 32,
-        "num_cells": (16,),
-        "eval_episodes": 4,
-    }
 
 
 def main(cfg: Config) -> dict:
@@ -99,11 +68,7 @@ def main(cfg: Config) -> dict:
     )
 
     # Steps 1 and 2: dynamics model, then bounds (Eq. 2) and the entropy-only ablation.
-    edas = learn_bounds(
-        stages, data, state_keys=STATE_KEYS, dynamics_steps=cfg.dynamics_steps,
-        bound_steps=cfg.bound_steps, lambda_e=cfg.lambda_e, seed=cfg.seed, logger=logger,
-        progress=cfg.progress,
-    )  # fmt: skip
+    edas = learn_bounds(stages, data, state_keys=STATE_KEYS, logger=logger, **cfg.bound_kwargs())
     bounds = edas["bounds"]
     print(bounds)
     report = symmetry_report(bounds, data)
@@ -121,9 +86,7 @@ def main(cfg: Config) -> dict:
     variants = train_variants(
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, distance_bins=(1.5, 3.0), in_keys=OBS_KEYS,
-        steps=cfg.crr_steps, goal_keys=GOAL_KEYS, reward_fn=task.reward,
-        relabel_ratio=cfg.relabel_ratio, num_cells=cfg.num_cells, beta=cfg.beta,
-        gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr, progress=cfg.progress,
+        goal_keys=GOAL_KEYS, reward_fn=task.reward, **cfg.crr_kwargs(),
     )  # fmt: skip
 
     # Figures: Fig. 4 (bounds over iterations), Fig. 5d (returns).

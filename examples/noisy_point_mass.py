@@ -17,11 +17,10 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import ClassVar
 
 from torchrl_edas import symmetry_report
 from torchrl_edas.experiment import (
-    ExperimentConfig,
+    EDASConfig,
     claim,
     parse_config,
     results_document,
@@ -39,7 +38,7 @@ VARIANTS = ("none", "edas")
 
 
 @dataclasses.dataclass
-class Config(ExperimentConfig):
+class Config(EDASConfig):
     """EDAS (relative objective) + offline CRR on noisy Point Mass (docs/results.md)."""
 
     output_dir: str = "runs/noisy_point_mass"
@@ -48,43 +47,10 @@ class Config(ExperimentConfig):
     """Trajectories in the dataset (300 steps each, all ending at (0, 0))."""
     noise_scale: float = 0.01
     """Half-width of the uniform noise on the next state of transitions with x > 0."""
-    dynamics_steps: int = 3000
-    """Gradient steps of the dynamics model (step 1)."""
-    bound_steps: int = 1500
-    """Adam steps of the bound learner (step 2), for both objectives."""
     lambda_e: float = 1e-3
     """Tolerated excess error of translated predictions (Eq. 4), dimensionless."""
-    crr_steps: int = 3000
-    """Gradient steps of each offline policy."""
-    batch_size: int = 256
-    """Transitions per gradient step."""
-    num_cells: tuple[int, ...] = (128, 128)
-    """Hidden layers of the policy and of each critic."""
-    beta: float = 1.0
-    """CRR temperature."""
-    gamma: float = 0.99
-    """Discount."""
-    lr: float = 3e-4
-    """Adam learning rate."""
-    relabel_ratio: float = 0.5
-    """Share of sampled transitions whose goal is relabelled in hindsight (all variants)."""
-    eval_episodes: int = 100
-    """Episodes per split (train goals, test goals)."""
-    eval_steps: int = 300
-    """Steps per evaluation episode."""
     variants: tuple[str, ...] = VARIANTS
     """Which of none, edas to train."""
-
-    QUICK: ClassVar[dict] = {
-        "num_trajectories": 4,
-        "dynamics_steps": 20,
-        "bound_steps": 10,
-        "crr_steps": 5,
-        "batch_size": 32,
-        "num_cells": (16,),
-        "eval_episodes": 4,
-        "eval_steps": 200,
-    }
 
 
 def main(cfg: Config) -> dict:
@@ -105,10 +71,14 @@ def main(cfg: Config) -> dict:
 
     # Steps 1 and 2 with the relative objective (Eq. 4); Eq. 2 on the same data to compare.
     edas = learn_bounds(
-        stages, data, state_keys=STATE_KEYS, dynamics_steps=cfg.dynamics_steps,
-        bound_steps=cfg.bound_steps, objective="relative", lambda_e=cfg.lambda_e,
-        ablation="equivariance", seed=cfg.seed, logger=logger, progress=cfg.progress,
-    )  # fmt: skip
+        stages,
+        data,
+        state_keys=STATE_KEYS,
+        objective="relative",
+        ablation="equivariance",
+        logger=logger,
+        **cfg.bound_kwargs(),
+    )
     bounds = edas["bounds"]
     print(bounds)
     report = symmetry_report(bounds, data)
@@ -121,9 +91,7 @@ def main(cfg: Config) -> dict:
     variants = train_variants(
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,
-        steps=cfg.crr_steps, goal_keys=GOAL_KEYS, reward_fn=task.reward,
-        relabel_ratio=cfg.relabel_ratio, num_cells=cfg.num_cells, beta=cfg.beta,
-        gamma=cfg.gamma, batch_size=cfg.batch_size, lr=cfg.lr, progress=cfg.progress,
+        goal_keys=GOAL_KEYS, reward_fn=task.reward, **cfg.crr_kwargs(),
     )  # fmt: skip
 
     # Figures: Fig. 6b (bounds over iterations, both objectives) and the returns.

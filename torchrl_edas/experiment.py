@@ -38,6 +38,7 @@ from torchrl.record.loggers import Logger, get_logger
 from torchrl_edas.bounds import TranslationBounds
 
 __all__ = [
+    "EDASConfig",
     "ExperimentConfig",
     "Stages",
     "claim",
@@ -75,6 +76,77 @@ class ExperimentConfig:
     """Show tqdm progress bars."""
 
     QUICK: ClassVar[dict[str, Any]] = {}
+
+
+@dataclasses.dataclass
+class EDASConfig(ExperimentConfig):
+    """The budgets and hyperparameters of an EDAS + offline CRR example (steps 1 to 3)."""
+
+    num_trajectories: int = 100
+    """Trajectories in the dataset."""
+    dynamics_steps: int = 3000
+    """Gradient steps of the dynamics model (step 1)."""
+    bound_steps: int = 1500
+    """Adam steps of the bound learner (step 2), also for the comparison fit."""
+    lambda_e: float = 1e-3
+    """Weight of the bound objective's entropy term (tolerance, for Eq. 4), dimensionless."""
+    crr_steps: int = 3000
+    """Gradient steps of each offline policy."""
+    batch_size: int = 256
+    """Transitions per gradient step (policy and critics)."""
+    num_cells: tuple[int, ...] = (128, 128)
+    """Hidden layers of the policy and of each critic."""
+    beta: float = 1.0
+    """CRR temperature (the paper uses 1)."""
+    gamma: float = 0.99
+    """Discount."""
+    lr: float = 3e-4
+    """Adam learning rate of policy and critics."""
+    relabel_ratio: float = 0.5
+    """Share of sampled transitions whose goal is relabelled in hindsight (CRR variants)."""
+    eval_episodes: int = 100
+    """Episodes per split (train goals, test goals), one goal each."""
+    eval_steps: int = 300
+    """Steps per evaluation episode."""
+
+    QUICK: ClassVar[dict[str, Any]] = {
+        "num_trajectories": 4,
+        "dynamics_steps": 20,
+        "bound_steps": 10,
+        "crr_steps": 5,
+        "batch_size": 32,
+        "num_cells": (16,),
+        "eval_episodes": 4,
+        "eval_steps": 200,
+    }
+
+    def bound_kwargs(self) -> dict[str, Any]:
+        """The arguments of :func:`~torchrl_edas.pipeline.learn_bounds` this config sets."""
+        return {
+            "dynamics_steps": self.dynamics_steps,
+            "bound_steps": self.bound_steps,
+            "lambda_e": self.lambda_e,
+            "seed": self.seed,
+            "progress": self.progress,
+        }
+
+    def crr_kwargs(self) -> dict[str, Any]:
+        """The arguments of :func:`~torchrl_edas.training.train_crr` this config sets.
+
+        Examples:
+            >>> sorted(EDASConfig().crr_kwargs())[:3]
+            ['batch_size', 'beta', 'gamma']
+        """
+        return {
+            "steps": self.crr_steps,
+            "batch_size": self.batch_size,
+            "num_cells": self.num_cells,
+            "beta": self.beta,
+            "gamma": self.gamma,
+            "lr": self.lr,
+            "relabel_ratio": self.relabel_ratio,
+            "progress": self.progress,
+        }
 
 
 def start_run(cfg: ExperimentConfig, name: str) -> tuple[Stages, Logger | None]:
