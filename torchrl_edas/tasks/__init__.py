@@ -1,5 +1,14 @@
 """Goal-conditioned dm_control tasks, the paper's datasets, and evaluation."""
 
+import os
+import sys
+
+# dm_control chooses a rendering backend when it is imported; nothing here renders, and on a
+# headless Linux machine its default (GLFW) warns that there is no display. A user's own
+# MUJOCO_GL always wins.
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
 from torchrl_edas.tasks.base import GoalTask
 from torchrl_edas.tasks.conditioning import GoalConditioning
 from torchrl_edas.tasks.datasets import (
