@@ -6,7 +6,7 @@
 Dataset (100 noisy scripted trajectories, all ending at rest at (0, 0)) -> dynamics model ->
 learned translation bounds -> offline goal-conditioned CRR trained four ways on the same data
 and seed -> evaluation on train goals (the centre) and test goals (elsewhere in the arena) ->
-figures and ``results.json`` (layout: ``torchrl_edas.experiment.results_document``). Every
+figures and ``results.json`` (layout: ``torchrl_edas.results.results_document``). Every
 stage is cached in ``--output-dir``: a re-run, or a run killed midway, resumes.
 
 Variants: ``none`` (no augmentation), ``edas`` (translations from the learned bounds,
@@ -26,16 +26,10 @@ from pathlib import Path
 import torch
 
 from torchrl_edas import TranslationBounds, symmetry_report
-from torchrl_edas.experiment import (
-    EDASConfig,
-    claim,
-    parse_config,
-    results_document,
-    start_run,
-    write_results,
-)
+from torchrl_edas.experiment import EDASConfig, parse_config, start_run
 from torchrl_edas.pipeline import learn_bounds, split_evaluators, train_variants
 from torchrl_edas.plots import plot_bounds_history, plot_point_mass_augmentation, plot_returns
+from torchrl_edas.results import claim, results_document, write_results
 from torchrl_edas.tasks import PointMassTask, point_mass_dataset
 
 STATE_KEYS = ["position", "velocity"]

@@ -19,16 +19,10 @@ import time
 from pathlib import Path
 
 from torchrl_edas import symmetry_report
-from torchrl_edas.experiment import (
-    EDASConfig,
-    claim,
-    parse_config,
-    results_document,
-    start_run,
-    write_results,
-)
+from torchrl_edas.experiment import EDASConfig, parse_config, start_run
 from torchrl_edas.pipeline import learn_bounds, split_evaluators, train_variants
 from torchrl_edas.plots import plot_bounds_history, plot_returns
+from torchrl_edas.results import claim, results_document, write_results
 from torchrl_edas.tasks import PointMassTask, noisy_point_mass_dataset
 
 STATE_KEYS = ["position", "velocity"]

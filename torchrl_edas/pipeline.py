@@ -16,8 +16,9 @@ from torchrl.record.loggers import Logger
 
 from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.dynamics import DynamicsModel
-from torchrl_edas.experiment import Stages, history_from_json, history_to_json
+from torchrl_edas.experiment import Stages
 from torchrl_edas.learner import BoundLearner
+from torchrl_edas.results import history_from_json, history_to_json
 from torchrl_edas.tasks import Evaluator, GoalTask
 from torchrl_edas.training import evaluate_splits, train_crr
 
