@@ -8,17 +8,25 @@ prototype's kind of code) is the reference. Each TorchRL loss runs eagerly with 
 critic ensemble (TorchRL's default), eagerly with a Python loop instead (``deactivate_vmap``;
 faster on CPU), and, with ``--compile``, with its update under ``torch.compile``. Configurations are
 interleaved repeat after repeat and medians reported, so background load hits all alike.
+``--baseline REV`` adds CRRLoss as it was at git revision REV (eager and loop), so a change to
+``crr.py`` is timed before and after in the same run.
 
     python benchmarks/crr_throughput.py [--threads 2 1] [--repeats 5] [--steps 40] [--compile]
+        [--baseline REV]
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import importlib.util
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -64,11 +72,33 @@ def networks() -> dict[str, nn.Module]:
     return {"actor": actor, "det_actor": det, "qvalue": qvalue, "value": value}
 
 
+def crr_at_revision(rev: str) -> type:
+    """CRRLoss as ``torchrl_edas/objectives/crr.py`` was at git revision ``rev``."""
+    root = Path(__file__).resolve().parents[1]
+    source = subprocess.run(
+        ["git", "show", f"{rev}:torchrl_edas/objectives/crr.py"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    path = Path(tempfile.mkdtemp()) / "crr_baseline.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location("crr_baseline", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module.CRRLoss
+
+
+LOSSES = {"CRRLoss": CRRLoss}
+
+
 def make_loss(name: str, nets: dict[str, nn.Module], loop: bool):
     """``loop``: TorchRL's ``deactivate_vmap``, a Python loop over the critic ensemble."""
     nets = copy.deepcopy(nets)
-    if name == "CRRLoss":
-        return CRRLoss(nets["actor"], nets["qvalue"], deactivate_vmap=loop)
+    if name.startswith("CRRLoss"):
+        return LOSSES[name](nets["actor"], nets["qvalue"], deactivate_vmap=loop)
     if name == "TD3BCLoss":
         spec = Bounded(-torch.ones(ACT), torch.ones(ACT), (ACT,))
         return TD3BCLoss(nets["det_actor"], nets["qvalue"], action_spec=spec, deactivate_vmap=loop)
@@ -172,9 +202,9 @@ def updates_per_second(step, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def configurations(compile_too: bool) -> list[tuple[str, str]]:
+def configurations(compile_too: bool, baseline: str | None) -> list[tuple[str, str]]:
     """(loss, mode) pairs; modes: eager (vmap over critics), loop (no vmap), compiled."""
-    losses = ("CRRLoss", "TD3BCLoss", "IQLLoss")
+    losses = ("CRRLoss", *([f"CRRLoss@{baseline}"] if baseline else []), "TD3BCLoss", "IQLLoss")
     configs = [(n, "eager") for n in (*losses, "plain CRR")] + [(n, "loop") for n in losses]
     if compile_too:
         configs += [(n, "compiled") for n in (*losses, "plain CRR")]
@@ -188,13 +218,16 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=40, help="updates timed per round")
     parser.add_argument("--warmup", type=int, default=5, help="untimed updates (compilation)")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile'd steps")
+    parser.add_argument("--baseline", metavar="REV", help="also time CRRLoss at git revision REV")
     args = parser.parse_args()
+    if args.baseline:
+        LOSSES[f"CRRLoss@{args.baseline}"] = crr_at_revision(args.baseline)
 
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), batch_size=BATCH)
     rb.extend(dataset())
     nets = networks()
     steps = {}
-    for name, mode in configurations(args.compile):
+    for name, mode in configurations(args.compile, args.baseline):
         if name == "plain CRR":
             steps[name, mode] = PlainCRRStep(rb, mode == "compiled")
         else:
@@ -215,7 +248,7 @@ def main() -> None:
         )
         for (name, mode), value in med.items():
             r = rates[name, mode]
-            print(f"  {name:10s} {mode:8s} {value:7.1f}  ({min(r):.1f}-{max(r):.1f})")
+            print(f"  {name:18s} {mode:8s} {value:7.1f}  ({min(r):.1f}-{max(r):.1f})")
         for mode in sorted({m for _, m in steps}):
             crr = med["CRRLoss", mode]
             others = [n for n, m in steps if m == mode and n != "CRRLoss"]
