@@ -354,6 +354,22 @@ def test_critic_with_dropout_runs_under_vmap():
     assert torch.isfinite(out["loss_qvalue"])
 
 
+def test_loop_over_critics_matches_vmap_in_values_and_gradients():
+    vmapped, looped = _loss(), _loss(deactivate_vmap=True)
+    looped.load_state_dict(vmapped.state_dict())
+    outs, grads = [], []
+    for loss in (vmapped, looped):
+        torch.manual_seed(1)
+        out = loss(_batch())
+        (out["loss_actor"] + out["loss_qvalue"]).backward()
+        outs.append(out)
+        grads.append({k: p.grad for k, p in loss.named_parameters()})
+    torch.testing.assert_close(outs[1], outs[0])
+    assert grads[0].keys() == grads[1].keys()
+    for name, grad in grads[0].items():
+        torch.testing.assert_close(grads[1][name], grad, msg=name)
+
+
 def test_priority_weights_of_a_prioritized_buffer_weight_both_losses():
     data = _batch()
     data["priority_weight"] = torch.rand(16, generator=torch.Generator().manual_seed(1))

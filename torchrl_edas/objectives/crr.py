@@ -306,8 +306,16 @@ class CRRLoss(LossModule):
     def _qvalues(self, tensordict: TensorDictBase, params: TensorDictBase) -> torch.Tensor:
         """Q of every critic, shape [num_qvalue_nets, *batch]."""
         td = tensordict.select(*self.qvalue_network.in_keys, strict=False)
-        out = self._vmap_qvalue_networkN0(td, params)
-        return out.get(self.tensor_keys.state_action_value).squeeze(-1)
+        key = self.tensor_keys.state_action_value
+        if not self.deactivate_vmap:
+            return self._vmap_qvalue_networkN0(td, params).get(key).squeeze(-1)
+        # A plain loop over the members: TorchRL's pseudo-vmap costs about 0.3 ms more per
+        # ensemble call on CPU (pytree unbinding, and stacking every key of every output).
+        q = []
+        for member in params.unbind(0):
+            with member.to_module(self.qvalue_network, preserve_module_state=False):
+                q.append(self.qvalue_network(td).get(key))
+        return torch.stack(q).squeeze(-1)
 
     def _scored_action(self, dist: torch.distributions.Distribution, action: torch.Tensor):
         """The dataset action where the policy can score it (finite atanh for TanhNormal)."""
