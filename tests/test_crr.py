@@ -94,6 +94,16 @@ def test_forward_outputs_and_gradients():
     assert data["td_error"].shape == (16,) and (data["td_error"] >= 0).all()
 
 
+def test_the_callers_batch_gains_only_the_priority_key():
+    loss, data = _loss(), _batch()
+    before = data.clone()
+    loss(data)
+    loss.actor_loss(data)
+    loss.qvalue_loss(data)
+    assert set(data.keys(True, True)) == {*before.keys(True, True), "td_error"}
+    torch.testing.assert_close(data.exclude("td_error"), before)
+
+
 def test_actor_loss_and_qvalue_loss_return_loss_and_metadata():
     loss = _loss(num_qvalue_nets=3, reduction="none")
     data = _batch(8)

@@ -299,9 +299,11 @@ class CRRLoss(LossModule):
     def _inputs(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The keys the loss reads, floating point cast to the networks' dtype."""
         dtype = next(iter(self.qvalue_network_params.values(True, True))).dtype
-        return tensordict.select(*self.in_keys, strict=False).apply(
-            lambda x: x.to(dtype) if x.is_floating_point() else x
-        )
+        td = tensordict.select(*self.in_keys, strict=False)
+        # select() already gives a TensorDict of our own: copy it again only to cast.
+        if all(x.dtype == dtype for x in td.values(True, True) if x.is_floating_point()):
+            return td
+        return td.apply(lambda x: x.to(dtype) if x.is_floating_point() else x)
 
     def _qvalues(self, tensordict: TensorDictBase, params: TensorDictBase) -> torch.Tensor:
         """Q of every critic, shape [num_qvalue_nets, *batch]."""
