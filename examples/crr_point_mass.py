@@ -50,6 +50,10 @@ class Config(EDASConfig):
     """Hindsight relabelling share of the behaviour-cloning control. 0: plain BC of the data's
     actions toward the data's (translated) goals; relabelled goals would ask BC to imitate
     full-speed actions at the goal itself, which a critic filters out and BC cannot."""
+    test_starts: str = "matched"
+    """Test episodes' starts: matched (each train episode's start-to-goal displacement moved to
+    a test goal, so both splits ask for the same journeys; the uniform starts, farther from
+    off-centre goals, are reported too, as test_uniform) or uniform."""
     variants: tuple[str, ...] = VARIANTS[:4]
     """Which of none, edas, oracle, bc_edas (and bc_none, plain BC, not run by default)."""
 
@@ -91,8 +95,9 @@ def main(cfg: Config) -> dict:
         "bc_none": {"bounds": None, "beta": float("inf"), "relabel_ratio": cfg.bc_relabel_ratio},
     }
     evaluators = split_evaluators(
-        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
-    )
+        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed,
+        test_starts=cfg.test_starts,
+    )  # fmt: skip
     variants = train_variants(
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,

@@ -6,10 +6,17 @@
 Every transition whose x > 0 has uniform noise on its next state (paper Fig. 6a), so the
 dynamics model is worse there, and a translation along x moves states into (or out of) the
 region where it is worse. The relative objective (Eq. 4) compares the translated error with
-the model's own one-step error, and shrinks the x bounds while y stays free (Fig. 6b); the
-plain Eq. 2 fit on the same data is kept as the comparison. Then CRR without augmentation
-and with the relative-objective bounds, as in ``crr_point_mass.py``, and the same
-``results.json`` layout.
+the model's own one-step error, and shrinks the x bounds while y stays free (Fig. 6b).
+
+The noise has zero mean, so a model of the mean alone cannot see it: its prediction is as
+good on the noisy side as on the clean one, and a translation into the noisy half changes
+nothing it could measure (the relative objective then shrinks x and y alike;
+docs/design-notes.md, "Zero-mean noise"). So step 1 fits a model that also predicts its
+noise (``scale_key``) and step 2 compares the predicted distributions, which do change when
+a state moves into the noisy half. The plain Eq. 2 fit with a model of the mean, on the same
+data, is kept as the comparison (stages ``mean_*``). Then CRR without augmentation and with
+the relative-objective bounds, as in ``crr_point_mass.py``, and the same ``results.json``
+layout.
 """
 
 from __future__ import annotations
@@ -41,8 +48,14 @@ class Config(EDASConfig):
     """Trajectories in the dataset (300 steps each, all ending at (0, 0))."""
     noise_scale: float = 0.01
     """Half-width of the uniform noise on the next state of transitions with x > 0."""
-    lambda_e: float = 1e-3
-    """Tolerated excess error of translated predictions (Eq. 4), dimensionless."""
+    lambda_e: float | None = None
+    """Tolerated excess error of translated predictions (Eq. 4), dimensionless; unset:
+    BoundLearner's default (chosen from measurements, docs/design-notes.md)."""
+    scale_key: str = "next_scale"
+    """Where the dynamics model writes its predicted noise (the relative objective's model)."""
+    test_starts: str = "matched"
+    """Test episodes' starts: matched (train displacements moved to the test goals; the
+    uniform starts are reported too, as test_uniform) or uniform."""
     variants: tuple[str, ...] = VARIANTS
     """Which of none, edas to train."""
 
@@ -63,14 +76,25 @@ def main(cfg: Config) -> dict:
         kind="tensordict",
     )
 
-    # Steps 1 and 2 with the relative objective (Eq. 4); Eq. 2 on the same data to compare.
+    # Steps 1 and 2 with the relative objective (Eq. 4) and a model of the noise.
     edas = learn_bounds(
         stages,
         data,
         state_keys=STATE_KEYS,
         objective="relative",
-        ablation="equivariance",
+        scale_key=cfg.scale_key,
+        ablation=None,
         logger=logger,
+        **cfg.bound_kwargs(),
+    )
+    # For comparison, Eq. 2 with a model of the mean on the same data.
+    mean = learn_bounds(
+        stages,
+        data,
+        state_keys=STATE_KEYS,
+        objective="equivariance",
+        ablation=None,
+        prefix="mean_",
         **cfg.bound_kwargs(),
     )
     bounds = edas["bounds"]
@@ -80,8 +104,9 @@ def main(cfg: Config) -> dict:
 
     settings = {"none": {"bounds": None}, "edas": {"bounds": bounds}}
     evaluators = split_evaluators(
-        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
-    )
+        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed,
+        test_starts=cfg.test_starts,
+    )  # fmt: skip
     variants = train_variants(
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,
@@ -92,14 +117,14 @@ def main(cfg: Config) -> dict:
     plot_bounds_history(
         {
             "relative objective (Eq. 4)": edas["history"],
-            "equivariance objective (Eq. 2), same data": edas["ablation_history"],
+            "equivariance objective (Eq. 2, model of the mean), same data": mean["history"],
         },
         out / "fig6b_bounds",
     )
     plot_returns(variants, out / "returns")
 
     x, y = bounds.width["position"].tolist()
-    x2, y2 = edas["ablation_bounds"].width["position"].tolist()
+    x2, y2 = mean["bounds"].width["position"].tolist()
     claims = {
         "x_suppressed": claim(
             "relative objective: learned x width <= half the y width",
@@ -108,7 +133,7 @@ def main(cfg: Config) -> dict:
         ),
         # Not a claim of the paper, a comparison: what Eq. 2 learns on the same data.
         "equivariance_objective_widths": claim(
-            "for comparison, Eq. 2 on the same data: x width <= half the y width",
+            "for comparison, Eq. 2 (model of the mean), same data: x width <= half the y width",
             {"x_width": x2, "y_width": y2},
             x2 <= 0.5 * y2,
         ),
@@ -120,7 +145,7 @@ def main(cfg: Config) -> dict:
         config=dataclasses.asdict(cfg),
         seed=cfg.seed,
         resumed=stages.resumed,
-        equivariance_objective_bounds=edas["ablation_bounds"].to_dict(),
+        equivariance_objective_bounds=mean["bounds"].to_dict(),
         symmetry_report=report.splitlines(),
         claims=claims,
     )

@@ -76,8 +76,9 @@ class EDASConfig(ExperimentConfig):
     """Gradient steps of the dynamics model (step 1)."""
     bound_steps: int = 1500
     """Adam steps of the bound learner (step 2), also for the comparison fit."""
-    lambda_e: float = 1e-3
-    """Weight of the bound objective's entropy term (tolerance, for Eq. 4), dimensionless."""
+    lambda_e: float | None = None
+    """Weight of the bound objective's entropy term (tolerance, for Eq. 4), dimensionless;
+    unset: BoundLearner's default (chosen from measurements, docs/design-notes.md)."""
     crr_steps: int = 3000
     """Gradient steps of each offline policy."""
     batch_size: int = 256

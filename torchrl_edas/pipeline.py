@@ -33,8 +33,10 @@ def learn_bounds(
     dynamics_steps: int,
     bound_steps: int,
     objective: str = "equivariance",
-    lambda_e: float = 1e-3,
+    lambda_e: float | None = None,
+    scale_key: str | None = None,
     ablation: str | None = "entropy",
+    prefix: str = "",
     seed: int = 0,
     logger: Logger | None = None,
     progress: bool = True,
@@ -48,10 +50,18 @@ def learn_bounds(
     Keyword Args:
         state_keys: the state entries (model inputs and translated keys).
         dynamics_steps, bound_steps: the fits' budgets.
-        objective, lambda_e: the :class:`BoundLearner` objective and its weight.
+        objective, lambda_e: the :class:`BoundLearner` objective and its weight
+            (``None``: :class:`BoundLearner`'s default).
+        scale_key: passed to both :class:`DynamicsModel` and :class:`BoundLearner`: the
+            model also predicts its noise (the standard deviation of ``s'``, written at
+            ``(scale_key, k)``) and the bound objective compares errors in those units, so a
+            translation into a noisier region counts even when the noise has zero mean;
+            ``None``: a model of the mean, squared errors.
         ablation: also fit bounds with this other objective, as a comparison (stage
             ``bounds_<ablation>``): ``"entropy"`` is the paper's Fig. 3a ablation; ``None``
             skips it.
+        prefix: put before every stage name, so a second fit on the same data (another
+            model, say) has stages of its own.
         seed: seeds both fits. logger: a TorchRL logger. progress: tqdm bars.
 
     Returns:
@@ -71,27 +81,30 @@ def learn_bounds(
     """
 
     def fit_dynamics() -> DynamicsModel:
-        model = DynamicsModel(state_keys=list(state_keys))
+        model = DynamicsModel(state_keys=list(state_keys), scale_key=scale_key)
         model.fit(data, steps=dynamics_steps, seed=seed, logger=logger, progress=progress)
         return model
 
-    model = stages.run("dynamics", fit_dynamics, kind="torch")
+    model = stages.run(f"{prefix}dynamics", fit_dynamics, kind="torch")
 
     def fit_bounds(objective: str, logger: Logger | None) -> dict:
-        learner = BoundLearner(state_keys=list(state_keys), objective=objective, lambda_e=lambda_e)
+        weight = {} if lambda_e is None else {"lambda_e": lambda_e}
+        learner = BoundLearner(
+            state_keys=list(state_keys), objective=objective, scale_key=scale_key, **weight
+        )
         bounds = learner.fit(
             data, model, steps=bound_steps, seed=seed, logger=logger, progress=progress
         )
         return {"bounds": bounds.to_dict(), "history": history_to_json(learner.history)}
 
-    learned = stages.run("bounds", lambda: fit_bounds(objective, logger))
+    learned = stages.run(f"{prefix}bounds", lambda: fit_bounds(objective, logger))
     out = {
         "model": model,
         "bounds": TranslationBounds(**learned["bounds"]),
         "history": history_from_json(learned["history"]),
     }
     if ablation is not None:
-        other = stages.run(f"bounds_{ablation}", lambda: fit_bounds(ablation, None))
+        other = stages.run(f"{prefix}bounds_{ablation}", lambda: fit_bounds(ablation, None))
         out["ablation_bounds"] = TranslationBounds(**other["bounds"])
         out["ablation_history"] = history_from_json(other["history"])
     return out
@@ -155,20 +168,78 @@ def train_variants(
 
 
 def split_evaluators(
-    task: GoalTask, *, episodes: int, steps: int, seed: int = 0
+    task: GoalTask,
+    *,
+    episodes: int,
+    steps: int,
+    seed: int = 0,
+    test_starts: str = "uniform",
+    max_redraws: int = 100,
 ) -> dict[str, Evaluator]:
     """``{"train": Evaluator, "test": Evaluator}``: ``episodes`` seeded goals of each split.
 
+    Train episodes start from ``task.sample_starts``. With ``test_starts="uniform"`` so do
+    the test episodes, wherever their goals are; on Point Mass that makes them longer (the
+    train goal is the centre of the arena, test goals are off-centre, so uniform starts are
+    farther from them) and test returns then mix generalization with difficulty. With
+    ``"matched"`` test episode ``i`` starts at ``test_goal_i + (train_start_i -
+    train_goal_i)``, the train episode's displacement translated to the new goal, so both
+    splits ask for the same journeys; a start outside ``[-task.start_range,
+    task.start_range]`` gets its displacement redrawn from further seeded train-like starts
+    until it fits. The uniform-start test episodes are then kept as a third split,
+    ``"test_uniform"``, so those numbers are still reported.
+
+    Keyword Args:
+        episodes: episodes (goals) per split.
+        steps: episode length.
+        seed: seeds goals, starts and redraws.
+        test_starts: ``"uniform"`` or ``"matched"`` (needs ``task.start_range``: positions
+            that start uniformly in a box, like :class:`~torchrl_edas.tasks.PointMassTask`).
+        max_redraws: redraws of displacements before a matched start is an error.
+
     Examples:
         >>> from torchrl_edas.tasks import PointMassTask
-        >>> evaluators = split_evaluators(PointMassTask(), episodes=3, steps=200)
+        >>> task = PointMassTask()
+        >>> evaluators = split_evaluators(task, episodes=3, steps=200)
         >>> [len(e.reference_return) for e in evaluators.values()]
         [3, 3]
+        >>> matched = split_evaluators(task, episodes=3, steps=200, test_starts="matched")
+        >>> list(matched)
+        ['train', 'test', 'test_uniform']
+        >>> train, test = (matched[s].initial for s in ("train", "test"))
+        >>> torch.allclose(test["position"] - test["goal"], train["position"] - train["goal"])
+        True
     """
-    out = {}
-    for i, split in enumerate(("train", "test")):
-        goals = task.sample_goals(
+    if test_starts not in ("uniform", "matched"):
+        raise ValueError(f"test_starts must be 'uniform' or 'matched', got {test_starts!r}")
+    if test_starts == "matched" and not hasattr(task, "start_range"):
+        raise ValueError(f"test_starts='matched' needs task.start_range; {task} has none")
+    goals = {
+        split: task.sample_goals(
             episodes, split=split, generator=torch.Generator().manual_seed(seed + i)
         )
-        out[split] = Evaluator(task, goals, steps=steps, seed=seed + 10 + i)
-    return out
+        for i, split in enumerate(("train", "test"))
+    }
+    starts = task.sample_starts(episodes, generator=torch.Generator().manual_seed(seed + 10))
+    out = {"train": Evaluator(task, goals["train"], starts=starts, steps=steps, seed=seed + 10)}
+    uniform = Evaluator(task, goals["test"], steps=steps, seed=seed + 11)
+    if test_starts == "uniform":
+        return {**out, "test": uniform}
+    position, velocity = starts[0].clone(), starts[1].clone()
+    position += goals["test"] - goals["train"]
+    for redraw in range(max_redraws + 1):
+        outside = (position.abs() > task.start_range).any(-1)
+        if not outside.any():
+            break
+        if redraw == max_redraws:
+            raise ValueError(
+                f"{int(outside.sum())} matched test starts still leave the arena after "
+                f"{max_redraws} redraws (e.g. goal {goals['test'][outside][0].tolist()})"
+            )
+        generator = torch.Generator().manual_seed(seed + 1000 + redraw)
+        new_position, new_velocity = task.sample_starts(episodes, generator=generator)
+        displacement = new_position - goals["train"]
+        position[outside] = goals["test"][outside] + displacement[outside]
+        velocity[outside] = new_velocity[outside]
+    test = Evaluator(task, goals["test"], starts=(position, velocity), steps=steps, seed=seed + 11)
+    return {**out, "test": test, "test_uniform": uniform}

@@ -122,7 +122,7 @@ def results_document(
 
 
 def format_table(variants: dict[str, dict[str, dict[str, float]]]) -> str:
-    """The variants' train and test metrics as a fixed-width table.
+    """The variants' train and test metrics (then any other split's) as a fixed-width table.
 
     Examples:
         >>> print(format_table({"none": {"train": {"success": 1.0, "normalized_return": 0.93},
@@ -130,9 +130,10 @@ def format_table(variants: dict[str, dict[str, dict[str, float]]]) -> str:
         variant  train success  train return  test success  test return
         none              1.00          0.93          0.00         0.01
     """
+    extra = [s for s in next(iter(variants.values()), {}) if s not in ("train", "test")]
     columns = [
         (split, metric, f"{split} {title}")
-        for split in ("train", "test")
+        for split in ("train", "test", *extra)
         for metric, title in (("success", "success"), ("normalized_return", "return"))
     ]
     width = max([len("variant"), *map(len, variants)])
