@@ -130,7 +130,12 @@ class TorchRLStep:
 
 
 class PlainCRRStep:
-    """The same CRR update written in plain PyTorch: the reference for CRRLoss's overhead."""
+    """The same CRR update written in plain PyTorch: the reference for CRRLoss's overhead.
+
+    The same work as CRRLoss's default: 2 critics, 4 policy samples per state for the mean
+    baseline, next actions from a target policy, Q(s, a) of the TD loss reused for the
+    advantage; only the metadata CRRLoss logs (TD error, weight statistics) is left out.
+    """
 
     def __init__(self, rb, compiled: bool):
         torch.manual_seed(0)
@@ -167,11 +172,13 @@ class PlainCRRStep:
             target = reward + 0.99 * alive * self._q(self.target_critics, next_obs, next_act).amin(
                 0
             )
-        loss_q = ((self._q(self.critics, obs, act) - target) ** 2).mean(-1).sum()
+        q = self._q(self.critics, obs, act)
+        loss_q = ((q - target) ** 2).mean(-1).sum()
         dist = self._dist(self.actor, obs)
         with torch.no_grad():
             sampled = dist.sample((4,))
-            q_data = self._q(self.critics, obs, act).mean(0)
+            # Reused, as CRRLoss.forward does, instead of a second pass of the critics.
+            q_data = q.detach().mean(0)
             q_pi = self._q(self.critics, obs.expand(4, *obs.shape), sampled).mean(0)
             weight = torch.exp(q_data - q_pi.mean(0)).clamp_max(20.0)
         log_prob = dist.log_prob(act.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1)
