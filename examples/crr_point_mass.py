@@ -52,8 +52,9 @@ class Config(EDASConfig):
     full-speed actions at the goal itself, which a critic filters out and BC cannot."""
     test_starts: str = "matched"
     """Test episodes' starts: matched (each train episode's start-to-goal displacement moved to
-    a test goal, so both splits ask for the same journeys; the uniform starts, farther from
-    off-centre goals, are reported too, as test_uniform) or uniform."""
+    a test goal, reflected along an axis where it would leave the arena, so both splits ask
+    for journeys of the same lengths; the uniform starts, farther from off-centre goals, are
+    reported too, as test_uniform) or uniform."""
     variants: tuple[str, ...] = VARIANTS[:4]
     """Which of none, edas, oracle, bc_edas (and bc_none, plain BC, not run by default)."""
 

@@ -54,8 +54,8 @@ class Config(EDASConfig):
     scale_key: str = "next_scale"
     """Where the dynamics model writes its predicted noise (the relative objective's model)."""
     test_starts: str = "matched"
-    """Test episodes' starts: matched (train displacements moved to the test goals; the
-    uniform starts are reported too, as test_uniform) or uniform."""
+    """Test episodes' starts: matched (train displacements moved to the test goals, as in
+    crr_point_mass.py; the uniform starts are reported too, as test_uniform) or uniform."""
     variants: tuple[str, ...] = VARIANTS
     """Which of none, edas to train."""
 

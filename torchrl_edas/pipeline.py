@@ -174,7 +174,6 @@ def split_evaluators(
     steps: int,
     seed: int = 0,
     test_starts: str = "uniform",
-    max_redraws: int = 100,
 ) -> dict[str, Evaluator]:
     """``{"train": Evaluator, "test": Evaluator}``: ``episodes`` seeded goals of each split.
 
@@ -184,18 +183,21 @@ def split_evaluators(
     farther from them) and test returns then mix generalization with difficulty. With
     ``"matched"`` test episode ``i`` starts at ``test_goal_i + (train_start_i -
     train_goal_i)``, the train episode's displacement translated to the new goal, so both
-    splits ask for the same journeys; a start outside ``[-task.start_range,
-    task.start_range]`` gets its displacement redrawn from further seeded train-like starts
-    until it fits. The uniform-start test episodes are then kept as a third split,
-    ``"test_uniform"``, so those numbers are still reported.
+    splits ask for the same journeys. Where that start leaves ``[-task.start_range,
+    task.start_range]`` along an axis, the displacement is reflected along that axis: the
+    start moves to the other side of the goal, at the same distance. (Redrawing the
+    displacement from further train-like starts instead keeps only those that fit, short
+    ones and ones pointing at the centre: on Point Mass about 45 of 100 need it, and the
+    mean start-goal distance fell from 0.21 to 0.18, an easier test split.) The
+    uniform-start test episodes are then kept as a third split, ``"test_uniform"``, so
+    those numbers are still reported.
 
     Keyword Args:
         episodes: episodes (goals) per split.
         steps: episode length.
-        seed: seeds goals, starts and redraws.
+        seed: seeds goals and starts.
         test_starts: ``"uniform"`` or ``"matched"`` (needs ``task.start_range``: positions
             that start uniformly in a box, like :class:`~torchrl_edas.tasks.PointMassTask`).
-        max_redraws: redraws of displacements before a matched start is an error.
 
     Examples:
         >>> from torchrl_edas.tasks import PointMassTask
@@ -207,7 +209,8 @@ def split_evaluators(
         >>> list(matched)
         ['train', 'test', 'test_uniform']
         >>> train, test = (matched[s].initial for s in ("train", "test"))
-        >>> torch.allclose(test["position"] - test["goal"], train["position"] - train["goal"])
+        >>> distance = [(e["position"] - e["goal"]).norm(dim=-1) for e in (train, test)]
+        >>> torch.allclose(*distance)
         True
     """
     if test_starts not in ("uniform", "matched"):
@@ -225,21 +228,16 @@ def split_evaluators(
     uniform = Evaluator(task, goals["test"], steps=steps, seed=seed + 11)
     if test_starts == "uniform":
         return {**out, "test": uniform}
-    position, velocity = starts[0].clone(), starts[1].clone()
-    position += goals["test"] - goals["train"]
-    for redraw in range(max_redraws + 1):
-        outside = (position.abs() > task.start_range).any(-1)
-        if not outside.any():
-            break
-        if redraw == max_redraws:
-            raise ValueError(
-                f"{int(outside.sum())} matched test starts still leave the arena after "
-                f"{max_redraws} redraws (e.g. goal {goals['test'][outside][0].tolist()})"
-            )
-        generator = torch.Generator().manual_seed(seed + 1000 + redraw)
-        new_position, new_velocity = task.sample_starts(episodes, generator=generator)
-        displacement = new_position - goals["train"]
-        position[outside] = goals["test"][outside] + displacement[outside]
-        velocity[outside] = new_velocity[outside]
-    test = Evaluator(task, goals["test"], starts=(position, velocity), steps=steps, seed=seed + 11)
+    displacement = starts[0] - goals["train"]
+    position = goals["test"] + displacement
+    outside = position.abs() > task.start_range
+    position = torch.where(outside, goals["test"] - displacement, position)
+    if (still := (position.abs() > task.start_range).any(-1)).any():
+        raise ValueError(
+            f"{int(still.sum())} matched test starts leave [-{task.start_range}, "
+            f"{task.start_range}] on both sides of their goal (e.g. goal "
+            f"{goals['test'][still][0].tolist()}, train displacement "
+            f"{displacement[still][0].tolist()})"
+        )
+    test = Evaluator(task, goals["test"], starts=(position, starts[1]), steps=steps, seed=seed + 11)
     return {**out, "test": test, "test_uniform": uniform}
