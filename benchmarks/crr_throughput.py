@@ -82,12 +82,13 @@ def crr_at_revision(rev: str) -> type:
         text=True,
         check=True,
     ).stdout
-    path = Path(tempfile.mkdtemp()) / "crr_baseline.py"
-    path.write_text(source)
-    spec = importlib.util.spec_from_file_location("crr_baseline", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "crr_baseline.py"
+        path.write_text(source)
+        spec = importlib.util.spec_from_file_location("crr_baseline", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module
+        spec.loader.exec_module(module)
     return module.CRRLoss
 
 
