@@ -166,10 +166,12 @@ def point_mass_claims(variants, bounds, data, task) -> dict:
         )
     if "edas" in ret and "oracle" in ret:
         gap = ret["edas"]["test"] - ret["oracle"]["test"]
+        # One-sided: the claim is that learned bounds lose nothing against knowing the
+        # arena; EDAS above the oracle is reported in "gap", not counted as a failure.
         claims["edas_matches_oracle"] = claim(
-            "EDAS test return within 0.05 of the oracle's",
+            "EDAS test return at most 0.05 below the oracle's",
             {"edas": ret["edas"]["test"], "oracle": ret["oracle"]["test"], "gap": gap},
-            abs(gap) <= 0.05,
+            gap >= -0.05,
         )
     return claims
 
