@@ -241,7 +241,8 @@ class EquivariantAugment(Transform):
                 if x is not None:
                     v = u if dims is None else u[..., dims]
                     tensordict.set(target, x + (v if v.dtype == x.dtype else v.to(x.dtype)))
-        self._last = (flat, batch_shape)
+        # Straight into __dict__: nn.Module.__setattr__ costs more than the rest of this line.
+        self.__dict__["_last"] = (flat, batch_shape)
         return tensordict
 
     def _offset(self, offsets: TensorDictBase, key: NestedKey, expected: torch.Size):
