@@ -25,6 +25,11 @@ def _dim_str(key: NestedKey, index: Sequence[int]) -> str:
     return f"{key_str(key)}[{', '.join(str(int(i)) for i in index)}]"
 
 
+def _first(mask: torch.Tensor) -> tuple[int, ...]:
+    """The index of the first True entry (``()`` for a 0-d mask)."""
+    return tuple(torch.nonzero(mask)[0].tolist())
+
+
 def _as_tensordict(value, name: str) -> TensorDictBase:
     if isinstance(value, TensorDictBase):
         return value
@@ -142,17 +147,16 @@ class TranslationBounds:
             for which, value in (("low", lo), ("high", hi)):
                 bad = ~torch.isfinite(value)
                 if bad.any():
-                    index = torch.nonzero(bad.reshape(value.shape))[0].tolist()
-                    shown = value[tuple(index)].item() if value.ndim else value.item()
+                    at = _first(bad)
                     raise ValueError(
-                        f"{which} of {_dim_str(key, index)} is {shown}: bounds must be finite"
+                        f"{which} of {_dim_str(key, at)} is {value[at].item()}: "
+                        "bounds must be finite"
                     )
             inverted = lo > hi
             if inverted.any():
-                index = torch.nonzero(inverted)[0].tolist() if lo.ndim else []
-                at = tuple(index)
+                at = _first(inverted)
                 raise ValueError(
-                    f"low > high at {_dim_str(key, index)}: "
+                    f"low > high at {_dim_str(key, at)}: "
                     f"low={lo[at].item():g}, high={hi[at].item():g}"
                 )
 
