@@ -1,8 +1,11 @@
 """What EquivariantAugment costs at rb.sample() time, measured side by side in one run.
 
 For each batch size and state size, the same buffer is sampled with no transform, with an
-identity Transform (TorchRL's own cost of having any transform) and with EquivariantAugment;
-the three are interleaved repeat after repeat and the medians compared. Then the memory of the
+identity Transform (TorchRL's own cost of having any transform), with two references, and with
+EquivariantAugment; all are interleaved repeat after repeat and the medians compared. The
+references: ``draw`` only draws the ``[batch, dim]`` uniform numbers and keeps them (the least
+any random translation must do), ``naive`` is the textbook version (one draw, one ``lerp``,
+then ``td.set(k, td.get(k) + u)`` for the state, next state and goal). Then the memory of the
 materialized ``augment(copies=M)`` is compared with on-the-fly augmentation, which stores nothing.
 
     python benchmarks/augment_overhead.py [--repeats 30] [--calls 200] [--threads 1]
@@ -24,6 +27,29 @@ from torchrl_edas import EquivariantAugment, TranslationBounds, augment
 
 class Identity(Transform):
     def forward(self, tensordict):
+        return tensordict
+
+
+class DrawOnly(Transform):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.shape = torch.Size([dim])
+
+    def forward(self, tensordict):
+        self.__dict__["u"] = torch.rand(tensordict.batch_size + self.shape)
+        return tensordict
+
+
+class Naive(Transform):
+    def __init__(self, bounds: TranslationBounds):
+        super().__init__()
+        self.low = bounds.low["observation"]
+        self.high = bounds.high["observation"]
+
+    def forward(self, tensordict):
+        u = torch.lerp(self.low, self.high, torch.rand(tensordict.batch_size + self.low.shape))
+        for key in ("observation", ("next", "observation"), "goal"):
+            tensordict.set(key, tensordict.get(key) + u)
         return tensordict
 
 
@@ -78,9 +104,12 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), buffer of {args.size} transitions")
     print(f"medians of {args.repeats} interleaved repeats of {args.calls} rb.sample() calls\n")
+    names = ("none", "identity", "draw", "naive", "edas")
     print(
-        f"{'batch':>6} {'dim':>4} {'none us':>9} {'ident us':>9} {'edas us':>9} "
-        f"{'edas/ident':>10} {'edas/none':>10} {'ident/none':>10}"
+        f"{'batch':>6} {'dim':>4}"
+        + "".join(f"{n + ' us':>12}" for n in names)
+        + "".join(f"{n + '/ident':>12}" for n in names[2:])
+        + f"{'edas/naive':>12}"
     )
     for batch in (256, 4096):
         for dim in (4, 64):
@@ -88,6 +117,8 @@ def main() -> None:
             rbs = {
                 "none": buffer(data, batch, None),
                 "identity": buffer(data, batch, Identity()),
+                "draw": buffer(data, batch, DrawOnly(dim)),
+                "naive": buffer(data, batch, Naive(bounds_for(dim))),
                 "edas": buffer(
                     data,
                     batch,
@@ -102,9 +133,10 @@ def main() -> None:
                     times[name].append(time_calls(rb, args.calls))
             med = {name: statistics.median(t) * 1e6 for name, t in times.items()}
             print(
-                f"{batch:>6} {dim:>4} {med['none']:>9.1f} {med['identity']:>9.1f} "
-                f"{med['edas']:>9.1f} {med['edas'] / med['identity']:>10.3f} "
-                f"{med['edas'] / med['none']:>10.3f} {med['identity'] / med['none']:>10.3f}"
+                f"{batch:>6} {dim:>4}"
+                + "".join(f"{med[n]:>12.1f}" for n in names)
+                + "".join(f"{med[n] / med['identity']:>12.3f}" for n in names[2:])
+                + f"{med['edas'] / med['naive']:>12.3f}"
             )
 
     data = dataset(args.size, 4)

@@ -95,17 +95,17 @@ class EquivariantAugment(Transform):
         goal_keys = {
             unravel_key(g): _parse_goal(g, s, bounds) for g, s in (goal_keys or {}).items()
         }
-        # The targets of each state key: (key, required, dims) for itself, its next value,
-        # then its goals; ("next", goal) is optional because offline data often stores the
-        # goal once per transition. dims selects the coordinates a goal shares, or None.
-        self._targets = {}
-        for k in state_keys:
-            targets = [(k, True, None), (_next(k), True, None)]
+        # Every entry a draw moves, as (key, required, dims, index of its state key): the
+        # state, its next value, then its goals; ("next", goal) is optional because offline
+        # data often stores the goal once per transition. dims selects the coordinates a goal
+        # shares, or None.
+        self._targets = []
+        for i, k in enumerate(state_keys):
+            self._targets += [(_tuple(k), True, None, i), (_next(k), True, None, i)]
             for g, (s, dims) in goal_keys.items():
                 if s == k:
-                    targets += [(g, True, dims), (_next(g), False, dims)]
-            self._targets[k] = targets
-        keys = [t[0] for k in state_keys for t in self._targets[k]]
+                    self._targets += [(_tuple(g), True, dims, i), (_next(g), False, dims, i)]
+        keys = [unravel_key(t[0]) for t in self._targets]
         super().__init__(in_keys=keys, out_keys=keys)
         self.state_keys = state_keys
         self.goal_keys = goal_keys
@@ -114,6 +114,10 @@ class EquivariantAugment(Transform):
         self.generator = generator
         self._shapes = [bounds.low.get(k).shape for k in state_keys]
         self._numels = [math.prod(s) for s in self._shapes]
+        self._target_shapes = [
+            self._shapes[i] if dims is None else torch.Size([_count(dims)])
+            for _, _, dims, i in self._targets
+        ]
         # Flat buffers: one random draw per call covers every dimension of every key, and
         # rb.dumps()/loads() save and restore them with the transform's state_dict.
         self.register_buffer("low", torch.cat([bounds.low.get(k).reshape(-1) for k in state_keys]))
@@ -204,7 +208,7 @@ class EquivariantAugment(Transform):
             flat = flat[groups.to(device)]
         if flat.device != like.device:
             flat = flat.to(like.device)
-        return flat.view(batch_shape + low.shape)
+        return flat if len(batch_shape) == 1 else flat.view(batch_shape + low.shape)
 
     def forward(
         self, tensordict: TensorDictBase, offsets: TensorDictBase | None = None
@@ -212,23 +216,20 @@ class EquivariantAugment(Transform):
         """Translates ``tensordict`` by fresh offsets, or by ``offsets`` when given."""
         batch_shape = tensordict.batch_size
         # Read and check every target before anything is written: a bad batch fails whole.
+        # tensordict's private getters and setters skip the checks that ours make redundant
+        # (the sum of a batch entry and its offset has the entry's shape and device); TorchRL's
+        # step_mdp takes the same route. The public ones cost more than the translation.
         values = []
-        for key, shape in zip(self.state_keys, self._shapes):
-            expected = batch_shape + shape
-            values.append(
-                [
-                    self._get(
-                        tensordict,
-                        target,
-                        expected if dims is None else torch.Size([*batch_shape, _count(dims)]),
-                        required,
-                        key,
-                    )
-                    for target, required, dims in self._targets[key]
-                ]
-            )
+        for (key, required, _, _), shape in zip(self._targets, self._target_shapes):
+            x = tensordict._get_tuple(key, None)
+            if x is None:
+                if required:
+                    self._missing(tensordict, key)
+            elif x.shape != batch_shape + shape or not x.is_floating_point():
+                self._check(tensordict, key, x, batch_shape + shape)
+            values.append(x)
         if offsets is None:
-            flat = self._draw(tensordict, values[0][0])
+            flat = self._draw(tensordict, values[0])
             per_key = [flat] if self._flat_is_key else self._split(flat, batch_shape)
         else:
             per_key = [
@@ -236,11 +237,12 @@ class EquivariantAugment(Transform):
                 for k, s in zip(self.state_keys, self._shapes)
             ]
             flat = torch.cat([u.reshape(*batch_shape, -1) for u in per_key], dim=-1)
-        for key, u, xs in zip(self.state_keys, per_key, values):
-            for (target, _, dims), x in zip(self._targets[key], xs):
-                if x is not None:
-                    v = u if dims is None else u[..., dims]
-                    tensordict.set(target, x + (v if v.dtype == x.dtype else v.to(x.dtype)))
+        for (key, _, dims, i), x in zip(self._targets, values):
+            if x is not None:
+                u = per_key[i] if dims is None else per_key[i][..., dims]
+                if u.dtype != x.dtype:
+                    u = u.to(x.dtype)
+                tensordict._set_tuple(key, x + u, inplace=False, validated=True)
         # Straight into __dict__: nn.Module.__setattr__ costs more than the rest of this line.
         self.__dict__["_last"] = (flat, batch_shape)
         return tensordict
@@ -255,34 +257,30 @@ class EquivariantAugment(Transform):
             )
         return u
 
-    @staticmethod
-    def _get(
+    def _missing(self, tensordict: TensorDictBase, key: tuple[str, ...]) -> None:
+        raise KeyError(
+            f"EquivariantAugment: {key_str(key)!r} not found in the sampled batch "
+            f"(keys: {_keys(tensordict)})"
+        )
+
+    def _check(
+        self,
         tensordict: TensorDictBase,
-        key: NestedKey,
+        key: tuple[str, ...],
+        x: torch.Tensor,
         expected: torch.Size,
-        required: bool = True,
-        state: NestedKey | None = None,
-    ) -> torch.Tensor | None:
-        x = tensordict.get(key, None)
-        if x is None:
-            if not required:
-                return None
-            raise KeyError(
-                f"EquivariantAugment: {key_str(key)!r} not found in the sampled batch "
-                f"(keys: {_keys(tensordict)})"
-            )
+    ) -> None:
         if x.shape != expected:
-            what = "" if state is None or key == state else f" (it moves with {key_str(state)!r})"
+            state = next(self.state_keys[i] for k, _, _, i in self._targets if k == key)
+            what = "" if _tuple(state) == key else f" (it moves with {key_str(state)!r})"
             raise ValueError(
                 f"EquivariantAugment: {key_str(key)!r}{what} has shape {tuple(x.shape)}, "
                 f"expected {tuple(expected)} (batch {tuple(tensordict.batch_size)} + the "
                 "bounds' feature shape)"
             )
-        if not x.is_floating_point():
-            raise TypeError(
-                f"EquivariantAugment: {key_str(key)!r} is {x.dtype}; translations need floats"
-            )
-        return x
+        raise TypeError(
+            f"EquivariantAugment: {key_str(key)!r} is {x.dtype}; translations need floats"
+        )
 
     def _env_error(self, *args, **kwargs):
         raise RuntimeError(
@@ -352,8 +350,12 @@ def _dims_list(dims) -> list[int]:
     return list(range(dims.start, dims.stop)) if isinstance(dims, slice) else dims.tolist()
 
 
+def _tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
 def _next(key: NestedKey) -> tuple[str, ...]:
-    return ("next", key) if isinstance(key, str) else ("next", *key)
+    return ("next", *_tuple(key))
 
 
 def _keys(tensordict: TensorDictBase) -> list[str]:
