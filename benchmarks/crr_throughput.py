@@ -9,16 +9,21 @@ critic ensemble (TorchRL's default), eagerly with a Python loop instead (``deact
 faster on CPU), and, with ``--compile``, with its update under ``torch.compile``. Configurations are
 interleaved repeat after repeat and medians reported, so background load hits all alike.
 ``--baseline REV`` adds CRRLoss as it was at git revision REV (eager and loop), so a change to
-``crr.py`` is timed before and after in the same run.
+``crr.py`` is timed before and after in the same run. ``--find-spec`` adds each TorchRL loss in
+the loop mode with ``importlib.util.find_spec`` memoized while it runs (mode ``loop+spec``), which
+measures what tensordict 0.14's ``TensorDict.from_any`` costs: it calls
+``find_spec("pandas")``, a scan of ``sys.path`` when pandas is not installed, for every tensor a
+TensorDictModule writes.
 
     python benchmarks/crr_throughput.py [--threads 2 1] [--repeats 5] [--steps 40] [--compile]
-        [--baseline REV]
+        [--baseline REV] [--find-spec]
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import importlib.util
 import os
 import statistics
@@ -203,6 +208,24 @@ class PlainCRRStep:
                 torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), 0.005)
 
 
+_memoized_find_spec = functools.lru_cache(maxsize=None)(importlib.util.find_spec)
+
+
+class FindSpecMemoized:
+    """Runs a step with ``importlib.util.find_spec`` memoized (a diagnosis, not a fix)."""
+
+    def __init__(self, step):
+        self.step = step
+
+    def __call__(self):
+        original = importlib.util.find_spec
+        importlib.util.find_spec = _memoized_find_spec
+        try:
+            self.step()
+        finally:
+            importlib.util.find_spec = original
+
+
 def updates_per_second(step, steps: int) -> float:
     start = time.perf_counter()
     for _ in range(steps):
@@ -210,10 +233,15 @@ def updates_per_second(step, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def configurations(compile_too: bool, baseline: str | None) -> list[tuple[str, str]]:
-    """(loss, mode) pairs; modes: eager (vmap over critics), loop (no vmap), compiled."""
+def configurations(
+    compile_too: bool, baseline: str | None, find_spec: bool = False
+) -> list[tuple[str, str]]:
+    """(loss, mode) pairs; modes: eager (vmap over critics), loop (no vmap), loop+spec (loop,
+    find_spec memoized), compiled."""
     losses = ("CRRLoss", *([f"CRRLoss@{baseline}"] if baseline else []), "TD3BCLoss", "IQLLoss")
     configs = [(n, "eager") for n in (*losses, "plain CRR")] + [(n, "loop") for n in losses]
+    if find_spec:
+        configs += [(n, "loop+spec") for n in losses]
     if compile_too:
         configs += [(n, "compiled") for n in (*losses, "plain CRR")]
     return configs
@@ -227,6 +255,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=5, help="untimed updates (compilation)")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile'd steps")
     parser.add_argument("--baseline", metavar="REV", help="also time CRRLoss at git revision REV")
+    parser.add_argument(
+        "--find-spec", action="store_true", help="also time the loop mode, find_spec memoized"
+    )
     args = parser.parse_args()
     if args.baseline:
         LOSSES[f"CRRLoss@{args.baseline}"] = crr_at_revision(args.baseline)
@@ -235,11 +266,12 @@ def main() -> None:
     rb.extend(dataset())
     nets = networks()
     steps = {}
-    for name, mode in configurations(args.compile, args.baseline):
+    for name, mode in configurations(args.compile, args.baseline, args.find_spec):
         if name == "plain CRR":
             steps[name, mode] = PlainCRRStep(rb, mode == "compiled")
         else:
-            steps[name, mode] = TorchRLStep(name, nets, rb, mode == "compiled", mode == "loop")
+            step = TorchRLStep(name, nets, rb, mode == "compiled", mode.startswith("loop"))
+            steps[name, mode] = FindSpecMemoized(step) if mode == "loop+spec" else step
     print(f"load average at start (1, 5, 15 min): {os.getloadavg()} on {os.cpu_count()} CPUs")
     for threads in args.threads:
         torch.set_num_threads(threads)

@@ -51,6 +51,9 @@ class Config(EDASConfig):
     lambda_e: float | None = None
     """Tolerated excess error of translated predictions (Eq. 4), dimensionless; unset:
     BoundLearner's default (chosen from measurements, docs/design-notes.md)."""
+    tolerance: str = "per_dim"
+    """BoundLearner's tolerance: per_dim (each dimension judged alone, so the noisy x axis
+    does not spend the budget of y) or shared (Eq. 4 as written)."""
     scale_key: str = "next_scale"
     """Where the dynamics model writes its predicted noise (the relative objective's model)."""
     test_starts: str = "matched"
@@ -83,6 +86,7 @@ def main(cfg: Config) -> dict:
         state_keys=STATE_KEYS,
         objective="relative",
         scale_key=cfg.scale_key,
+        tolerance=cfg.tolerance,
         ablation=None,
         logger=logger,
         **cfg.bound_kwargs(),

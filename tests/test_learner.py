@@ -99,6 +99,45 @@ def test_noise_aware_relative_objective_suppresses_the_noisy_axis():
     assert x < 0.5 * y, bounds
 
 
+@pytest.mark.parametrize("tolerance, widens", [("shared", False), ("per_dim", True)])
+def test_a_bad_axis_spends_a_shared_tolerance_only(clean, tolerance, widens):
+    """Velocity bounds far too wide make the joint gap exceed lambda_e: with one shared
+    tolerance that shrinks the (equivariant) positions too; per dimension it does not."""
+    data, model = clean
+    learner = BoundLearner(state_keys=KEYS, objective="relative", tolerance=tolerance)
+    learner.reset(data)
+    with torch.no_grad():
+        learner.low[2:], learner.high[2:] = -1.0, 1.0
+    terms = learner.loss(data[:256], model, generator=torch.Generator().manual_seed(0))
+    terms["loss"].backward()
+    # Gradient descent widens the position bounds where d loss / d high < 0 < d loss / d low.
+    grows = (learner.high.grad[:2] < 0).all() and (learner.low.grad[:2] > 0).all()
+    assert bool(grows) == widens, (learner.low.grad, learner.high.grad)
+
+
+class _BiasedDynamics(nn.Module):
+    """Exact, plus an error ``0.1 * (x - 1)`` on the next x: translating x by +1 cancels it
+    on average, so the error pulls the bounds of x towards +1 and off 0."""
+
+    def forward(self, p, v, a):
+        p_next, v_next = _ExactDynamics()(p, v, a)
+        return p_next + 0.1 * (p[..., :1] - 1) * torch.tensor([1.0, 0.0]), v_next
+
+
+@pytest.mark.parametrize("contain_identity", [True, False])
+def test_bounds_contain_zero_unless_told_otherwise(contain_identity):
+    model = TensorDictModule(
+        _BiasedDynamics(), in_keys=[*KEYS, "action"], out_keys=[("next", k) for k in KEYS]
+    )
+    learner = BoundLearner(state_keys=KEYS, contain_identity=contain_identity)
+    bounds = learner.fit(SMALL, model, steps=300, seed=0, progress=False)
+    low, high = bounds["position"]
+    if contain_identity:
+        assert (low <= 0).all() and (high >= 0).all(), bounds
+    else:  # the drift the clipping prevents
+        assert low[0] > 0, bounds
+
+
 def test_bounds_scale_with_the_units_of_the_state(clean, clean_bounds):
     scaled = double_integrator(N, seed=0, scale=100.0)
     bounds = fit_bounds(scaled, fit_model(scaled))
@@ -242,6 +281,10 @@ def test_errors_name_the_problem(clean):
         BoundLearner(state_keys=KEYS, objective="entropie")
     with pytest.raises(ValueError, match="lambda_e"):
         BoundLearner(state_keys=KEYS, lambda_e=0.0)
+    with pytest.raises(ValueError, match="tolerance must be one of"):
+        BoundLearner(state_keys=KEYS, tolerance="each")
+    with pytest.raises(ValueError, match="objective='relative' only"):
+        BoundLearner(state_keys=KEYS, tolerance="per_dim")
     with pytest.raises(ValueError, match="seed="):
         learner.fit(data, model, steps=1, seed=0, generator=torch.Generator())
 

@@ -20,6 +20,7 @@ from torchrl_edas.bounds import TranslationBounds, key_str
 __all__ = ["BoundLearner", "symmetry_report"]
 
 OBJECTIVES = ("equivariance", "relative", "entropy")
+TOLERANCES = ("shared", "per_dim")
 
 
 class BoundLearner(nn.Module):
@@ -48,6 +49,23 @@ class BoundLearner(nn.Module):
       that term *maximizes* the error and the bounds diverge. See ``docs/design-notes.md``;
     - ``"entropy"``: ``-entropy + lambda_v * validity``, the paper's ablation (Fig. 3a):
       nothing stops the bounds, they grow for as long as one trains.
+
+    **One tolerance, or one per dimension** (``tolerance=``, relative objective only). With
+    ``"shared"`` (Eq. 4) a single gap ``g`` over the joint offset decides for every
+    dimension at once, so one dimension that must not move (a velocity, the noisy x axis)
+    spends the tolerance for all: the others shrink with it. ``"per_dim"`` translates
+    ``D`` copies of the batch, copy ``d`` along dimension ``d`` only, and gives each
+    dimension its own gap: ``sum_d g_d + sg(g_d - lambda_e) * log(w_d + delta)``. It costs
+    ``D + 1`` model evaluations per step instead of 2 and judges each dimension alone, not
+    the joint box the augmentation draws from.
+
+    **The interval contains 0** (``contain_identity=True``): after every step of :meth:`fit`
+    ``low`` is clipped to at most 0 and ``high`` to at least 0. The untranslated data are valid by
+    definition, and an interval that excludes 0 would move every sample away from its own
+    state: the relative objective minimizes ``g`` itself, whose slope can slide a narrow
+    interval off 0 (measured on noisy Point Mass: y in ``[0.080, 0.192]``). The validity
+    term cannot act then (``low <= 0 <= high``); ``contain_identity=False`` gives the paper's
+    unconstrained bounds, with the validity term.
 
     **Noise.** Zero-mean noise leaves the *mean* dynamics equivariant: a model of the mean
     cannot tell a translation into a noisy region from one along it (the errors it makes
@@ -93,6 +111,9 @@ class BoundLearner(nn.Module):
             ``(scale_key, k)``; ``None`` (default) measures squared errors.
         scale_floor: ``f`` above: the noise level, in units of the delta's variance, below
             which predictions are compared as squared differences. Default ``1e-2``.
+        tolerance: ``"shared"`` (default, Eq. 4) or ``"per_dim"``, see above; only for
+            ``objective="relative"``.
+        contain_identity: keep ``low <= 0 <= high`` (default ``True``), see above.
 
     Examples:
         >>> import torch
@@ -122,6 +143,8 @@ class BoundLearner(nn.Module):
         next_key: str = "next",
         scale_key: str | None = None,
         scale_floor: float = 1e-2,
+        tolerance: str = "shared",
+        contain_identity: bool = True,
     ) -> None:
         super().__init__()
         if isinstance(state_keys, (str, tuple)) or not state_keys:
@@ -137,6 +160,12 @@ class BoundLearner(nn.Module):
             entropy_floor=entropy_floor,
             scale_floor=scale_floor,
         )
+        if tolerance not in TOLERANCES:
+            raise ValueError(f"tolerance must be one of {TOLERANCES}, got {tolerance!r}")
+        if tolerance == "per_dim" and objective != "relative":
+            raise ValueError(
+                f"tolerance='per_dim' applies to objective='relative' only, not {objective!r}"
+            )
         if not lambda_v >= 0:
             raise ValueError(f"lambda_v must be >= 0, got {lambda_v}")
         self.objective = objective
@@ -147,6 +176,8 @@ class BoundLearner(nn.Module):
             [unravel_key((scale_key, k)) for k in self.state_keys] if scale_key else []
         )
         self.scale_floor = float(scale_floor)
+        self.tolerance = tolerance
+        self.contain_identity = bool(contain_identity)
         self.shapes: list[torch.Size] | None = None
         self.history: list[dict] = []
 
@@ -234,25 +265,36 @@ class BoundLearner(nn.Module):
         target = (self._flat(batch, self.next_keys) - self._flat(batch, self.state_keys)).to(
             torch.float32
         ) / self.delta_scale
-        moved, var = self._predict(batch, model, u)
         with torch.no_grad():
             still, var_still = self._predict(batch, model, torch.zeros_like(u))
+        copies = width.numel() if self.tolerance == "per_dim" else 1
+        if copies > 1:
+            # Copy d of the batch moves along dimension d only: [D * B] elements.
+            u = (torch.eye(copies)[:, None, :] * u).reshape(-1, copies)
+            batch = batch.expand(copies, len(batch)).reshape(-1)
+            target, still = target.repeat(copies, 1), still.repeat(copies, 1)
+            var_still = None if var_still is None else var_still.repeat(copies, 1)
+        moved, var = self._predict(batch, model, u)
         if var is None:
-            loss_eq = (moved - target).pow(2).mean()
+            err_eq = (moved - target).pow(2)
             loss_dyn = (still - target).pow(2).mean()
         else:
             # 2 f KL(untranslated || translated) between the Gaussian predictions.
             ratio = var_still / var
-            kl = (moved - still).pow(2) / var + ratio - 1 - ratio.log()
-            loss_eq = self.scale_floor * kl.mean()
-            loss_dyn = torch.zeros_like(loss_eq)
-        entropy = (width.relu() + self.entropy_floor).log().sum()
+            err_eq = self.scale_floor * ((moved - still).pow(2) / var + ratio - 1 - ratio.log())
+            loss_dyn = torch.zeros((), device=err_eq.device)
+        loss_eq = err_eq.mean()
+        log_width = (width.relu() + self.entropy_floor).log()
+        entropy = log_width.sum()
         validity = (self.low - self.high).relu().sum()
         if self.objective == "equivariance":
             loss = loss_eq - self.lambda_e * entropy
         elif self.objective == "relative":
-            gap = loss_eq - loss_dyn
-            loss = gap + (gap - self.lambda_e).detach() * entropy
+            # One gap per copy: the joint gap, or one per dimension.
+            gap = err_eq.reshape(copies, -1).mean(-1) - loss_dyn
+            loss = (
+                gap + (gap - self.lambda_e).detach() * (log_width if copies > 1 else entropy)
+            ).sum()
         else:
             loss = -entropy
         return TensorDict(
@@ -337,6 +379,10 @@ class BoundLearner(nn.Module):
                 optim.zero_grad(set_to_none=True)
                 terms["loss"].backward()
                 optim.step()
+                if self.contain_identity:
+                    with torch.no_grad():
+                        self.low.clamp_(max=0.0)
+                        self.high.clamp_(min=0.0)
                 terms = terms.detach()
                 sums, count = (terms if sums is None else sums + terms), count + 1
                 if step % log_interval == 0 or step == steps:

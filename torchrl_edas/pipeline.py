@@ -35,6 +35,7 @@ def learn_bounds(
     objective: str = "equivariance",
     lambda_e: float | None = None,
     scale_key: str | None = None,
+    tolerance: str = "shared",
     ablation: str | None = "entropy",
     prefix: str = "",
     seed: int = 0,
@@ -57,6 +58,8 @@ def learn_bounds(
             ``(scale_key, k)``) and the bound objective compares errors in those units, so a
             translation into a noisier region counts even when the noise has zero mean;
             ``None``: a model of the mean, squared errors.
+        tolerance: :class:`BoundLearner`'s ``tolerance`` for the main fit (``"per_dim"``
+            needs ``objective="relative"``); the ablation keeps one shared tolerance.
         ablation: also fit bounds with this other objective, as a comparison (stage
             ``bounds_<ablation>``): ``"entropy"`` is the paper's Fig. 3a ablation; ``None``
             skips it.
@@ -87,17 +90,21 @@ def learn_bounds(
 
     model = stages.run(f"{prefix}dynamics", fit_dynamics, kind="torch")
 
-    def fit_bounds(objective: str, logger: Logger | None) -> dict:
+    def fit_bounds(objective: str, logger: Logger | None, tolerance: str = "shared") -> dict:
         weight = {} if lambda_e is None else {"lambda_e": lambda_e}
         learner = BoundLearner(
-            state_keys=list(state_keys), objective=objective, scale_key=scale_key, **weight
+            state_keys=list(state_keys),
+            objective=objective,
+            scale_key=scale_key,
+            tolerance=tolerance,
+            **weight,
         )
         bounds = learner.fit(
             data, model, steps=bound_steps, seed=seed, logger=logger, progress=progress
         )
         return {"bounds": bounds.to_dict(), "history": history_to_json(learner.history)}
 
-    learned = stages.run(f"{prefix}bounds", lambda: fit_bounds(objective, logger))
+    learned = stages.run(f"{prefix}bounds", lambda: fit_bounds(objective, logger, tolerance))
     out = {
         "model": model,
         "bounds": TranslationBounds(**learned["bounds"]),

@@ -1,0 +1,113 @@
+"""The relative objective (Eq. 4) on noisy Point Mass, seed by seed: which variant suppresses x.
+
+For each seed, one noise-aware dynamics model (``scale_key``), then BoundLearner's relative
+objective with one shared tolerance (Eq. 4) or one per dimension, each with and without
+``contain_identity`` (0 kept inside every interval), and each ``--lambda-e``. Prints the x and y
+intervals and the x/y width ratio (the paper's claim, Fig. 6b: x suppressed; the examples'
+criterion: x width at most half the y width) and writes ``noisy_bounds_sweep.json`` and
+``noisy_bounds_sweep.png`` to ``--out``.
+
+    python benchmarks/noisy_bounds_sweep.py [--seeds 0 1 2] [--lambda-e 3e-3] [--threads 1]
+        [--out benchmarks/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_edas import BoundLearner, DynamicsModel
+from torchrl_edas.tasks import noisy_point_mass_dataset
+
+KEYS = ["position", "velocity"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--lambda-e", type=float, nargs="+", default=[3e-3])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    print(f"{'seed':>4} {'tolerance':>9} {'contain 0':>9} {'lambda_e':>8}  x interval        "
+          f"y interval        x/y")  # fmt: skip
+    for seed in args.seeds:
+        data = noisy_point_mass_dataset(100, seed=seed)
+        model = DynamicsModel(state_keys=KEYS, scale_key="next_scale")
+        model.fit(data, seed=seed, progress=False)
+        for tolerance, contain, lambda_e in itertools.product(
+            ("shared", "per_dim"), (True, False), args.lambda_e
+        ):
+            start = time.perf_counter()
+            learner = BoundLearner(
+                state_keys=KEYS,
+                objective="relative",
+                scale_key="next_scale",
+                tolerance=tolerance,
+                contain_identity=contain,
+                lambda_e=lambda_e,
+            )
+            bounds = learner.fit(data, model, seed=seed, progress=False)
+            (x_lo, y_lo), (x_hi, y_hi) = (b.tolist() for b in bounds["position"])
+            x, y = x_hi - x_lo, y_hi - y_lo
+            rows.append(
+                {
+                    "seed": seed,
+                    "tolerance": tolerance,
+                    "contain_identity": contain,
+                    "lambda_e": lambda_e,
+                    "x": [x_lo, x_hi],
+                    "y": [y_lo, y_hi],
+                    "x_over_y": x / y if y > 0 else None,
+                    "velocity_widths": bounds.width["velocity"].tolist(),
+                    "seconds": time.perf_counter() - start,
+                }
+            )
+            print(
+                f"{seed:>4} {tolerance:>9} {contain!s:>9} {lambda_e:>8.0e}  "
+                f"[{x_lo:6.3f}, {x_hi:6.3f}]  [{y_lo:6.3f}, {y_hi:6.3f}]  {x / y:6.3f}",
+                flush=True,
+            )
+    (out / "noisy_bounds_sweep.json").write_text(json.dumps({"command": vars(args), "rows": rows}))
+    plot(rows, out / "noisy_bounds_sweep.png")
+    print(f"wrote {out / 'noisy_bounds_sweep.json'} and {out / 'noisy_bounds_sweep.png'}")
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = sorted({(r["tolerance"], r["contain_identity"], r["lambda_e"]) for r in rows})
+    seeds = sorted({r["seed"] for r in rows})
+    fig, ax = plt.subplots(figsize=(6.4, 3.4))
+    width = 0.8 / len(variants)
+    for n, variant in enumerate(variants):
+        ratios = [
+            next(r["x_over_y"] for r in rows if r["seed"] == s and variant == (
+                r["tolerance"], r["contain_identity"], r["lambda_e"]))
+            for s in seeds
+        ]  # fmt: skip
+        label = f"{variant[0]}, contain 0: {variant[1]}, lambda_e {variant[2]:g}"
+        ax.bar([s + n * width for s in range(len(seeds))], ratios, width, label=label)
+    ax.axhline(0.5, color="k", lw=0.8, ls="--", label="criterion: x <= y / 2")
+    ax.set_xticks([s + 0.4 - width / 2 for s in range(len(seeds))], [f"seed {s}" for s in seeds])
+    ax.set_ylabel("learned x width / y width")
+    ax.set_title("noisy Point Mass, relative objective (Eq. 4)", fontsize=9)
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,103 @@
+"""Planar Reacher hard, steps 1 + 2 only: how wide the wrist bound comes out, and whether a more
+accurate dynamics model or a smaller lambda_e narrows it.
+
+The paper (Fig. 4) translates only the shoulder angle. For each seed, dynamics budget and
+``lambda_e``, fits a DynamicsModel and BoundLearner (Eq. 2) on the 100-trajectory dataset and
+prints each angle's width against its range in the data and the wrist against the shoulder.
+Writes ``reacher_bounds.json`` and ``reacher_bounds.png`` to ``--out``.
+
+    python benchmarks/reacher_bounds.py [--seeds 0] [--dynamics-steps 3000 10000]
+        [--lambda-e 3e-3] [--threads 1] [--out benchmarks/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_edas import BoundLearner, DynamicsModel
+from torchrl_edas.tasks import reacher_dataset
+
+KEYS = ["position", "velocity"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--dynamics-steps", type=int, nargs="+", default=[3000, 10000])
+    parser.add_argument("--lambda-e", type=float, nargs="+", default=[3e-3])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for seed in args.seeds:
+        data = reacher_dataset(100, seed=seed, progress=False)
+        span = (data["position"].amax(0) - data["position"].amin(0)).tolist()
+        for steps in args.dynamics_steps:
+            start = time.perf_counter()
+            model = DynamicsModel(state_keys=KEYS)
+            fit = model.fit(data, steps=steps, seed=seed, progress=False)
+            for lambda_e in args.lambda_e:
+                learner = BoundLearner(state_keys=KEYS, lambda_e=lambda_e)
+                bounds = learner.fit(data, model, seed=seed, progress=False)
+                shoulder, wrist = bounds.width["position"].tolist()
+                row = {
+                    "seed": seed,
+                    "dynamics_steps": steps,
+                    "val_mse": fit["val_mse"],
+                    "lambda_e": lambda_e,
+                    "shoulder_width": shoulder,
+                    "wrist_width": wrist,
+                    "angle_ranges": span,
+                    "wrist_over_range": wrist / span[1],
+                    "wrist_over_shoulder": wrist / shoulder,
+                    "velocity_over_range": (
+                        bounds.width["velocity"]
+                        / (data["velocity"].amax(0) - data["velocity"].amin(0))
+                    ).tolist(),
+                    "seconds": time.perf_counter() - start,
+                }
+                rows.append(row)
+                print(
+                    f"seed {seed}, dynamics {steps} steps (val MSE {fit['val_mse']:.2e}), "
+                    f"lambda_e {lambda_e:g}: shoulder {shoulder:.2f} rad, wrist {wrist:.3f} rad "
+                    f"= {row['wrist_over_range']:.1%} of its range {span[1]:.2f}, "
+                    f"{row['wrist_over_shoulder']:.1%} of the shoulder's width",
+                    flush=True,
+                )
+    (out / "reacher_bounds.json").write_text(json.dumps({"command": vars(args), "rows": rows}))
+    plot(rows, out / "reacher_bounds.png")
+    print(f"wrote {out / 'reacher_bounds.json'} and {out / 'reacher_bounds.png'}")
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.6, 3.2))
+    labels = [
+        f"seed {r['seed']}\n{r['dynamics_steps']} steps\nlambda_e {r['lambda_e']:g}" for r in rows
+    ]
+    ax.bar(range(len(rows)), [r["wrist_over_range"] for r in rows], label="wrist / its range")
+    ax.plot(
+        range(len(rows)), [r["wrist_over_shoulder"] for r in rows], "ko", label="wrist / shoulder"
+    )
+    ax.set_xticks(range(len(rows)), labels, fontsize=7)
+    ax.set_ylabel("learned wrist width (fraction)")
+    ax.set_title("Planar Reacher hard: the wrist bound (Eq. 2)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    main()
