@@ -8,7 +8,11 @@ any random translation must do), ``naive`` is the textbook version (one draw, on
 then ``td.set(k, td.get(k) + u)`` for the state, next state and goal). Then the memory of the
 materialized ``augment(copies=M)`` is compared with on-the-fly augmentation, which stores nothing.
 
+``--baseline REV`` adds EquivariantAugment as ``augment.py`` was at git revision REV
+(``edas@REV``), so a change is timed before and after in the same run.
+
     python benchmarks/augment_overhead.py [--repeats 30] [--calls 200] [--threads 1]
+        [--baseline REV]
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import statistics
 import time
 
 import torch
+from _common import module_at_revision
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
@@ -100,15 +105,24 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--size", type=int, default=100_000, help="transitions in the buffer")
     parser.add_argument("--copies", type=int, default=10, help="M for augment(copies=M)")
+    parser.add_argument("--baseline", metavar="REV", help="also time augment.py at revision REV")
     args = parser.parse_args()
+    baseline = (
+        module_at_revision("torchrl_edas/augment.py", args.baseline).EquivariantAugment
+        if args.baseline
+        else None
+    )
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), buffer of {args.size} transitions")
-    print(f"medians of {args.repeats} interleaved repeats of {args.calls} rb.sample() calls\n")
-    names = ("none", "identity", "draw", "naive", "edas")
+    print(f"medians of {args.repeats} interleaved repeats of {args.calls} rb.sample() calls")
+    if baseline is not None:
+        print(f"baseline: EquivariantAugment at {args.baseline}")
+    print()
+    names = ("none", "identity", "draw", "naive", "edas", *(("baseline",) if baseline else ()))
     print(
         f"{'batch':>6} {'dim':>4}"
         + "".join(f"{n + ' us':>12}" for n in names)
-        + "".join(f"{n + '/ident':>12}" for n in names[2:])
+        + "".join(f"{n + '/ident':>15}" for n in names[2:])
         + f"{'edas/naive':>12}"
     )
     for batch in (256, 4096):
@@ -125,6 +139,10 @@ def main() -> None:
                     EquivariantAugment(bounds_for(dim), goal_keys={"goal": "observation"}),
                 ),
             }
+            if baseline is not None:
+                rbs["baseline"] = buffer(
+                    data, batch, baseline(bounds_for(dim), goal_keys={"goal": "observation"})
+                )
             for rb in rbs.values():
                 time_calls(rb, 20)
             times = {name: [] for name in rbs}
@@ -135,7 +153,7 @@ def main() -> None:
             print(
                 f"{batch:>6} {dim:>4}"
                 + "".join(f"{med[n]:>12.1f}" for n in names)
-                + "".join(f"{med[n] / med['identity']:>12.3f}" for n in names[2:])
+                + "".join(f"{med[n] / med['identity']:>15.3f}" for n in names[2:])
                 + f"{med['edas'] / med['naive']:>12.3f}"
             )
 

@@ -27,13 +27,10 @@ import functools
 import importlib.util
 import os
 import statistics
-import subprocess
-import sys
-import tempfile
 import time
-from pathlib import Path
 
 import torch
+from _common import module_at_revision
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
@@ -75,26 +72,6 @@ def networks() -> dict[str, nn.Module]:
     qvalue = ValueOperator(MLP(OBS + ACT, 1, num_cells=CELLS), in_keys=[*OBS_KEYS, "action"])
     value = ValueOperator(MLP(OBS, 1, num_cells=CELLS), in_keys=OBS_KEYS)
     return {"actor": actor, "det_actor": det, "qvalue": qvalue, "value": value}
-
-
-def crr_at_revision(rev: str) -> type:
-    """CRRLoss as ``torchrl_edas/objectives/crr.py`` was at git revision ``rev``."""
-    root = Path(__file__).resolve().parents[1]
-    source = subprocess.run(
-        ["git", "show", f"{rev}:torchrl_edas/objectives/crr.py"],
-        cwd=root,
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
-    with tempfile.TemporaryDirectory() as folder:
-        path = Path(folder) / "crr_baseline.py"
-        path.write_text(source)
-        spec = importlib.util.spec_from_file_location("crr_baseline", path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module
-        spec.loader.exec_module(module)
-    return module.CRRLoss
 
 
 LOSSES = {"CRRLoss": CRRLoss}
@@ -260,7 +237,8 @@ def main() -> None:
     )
     args = parser.parse_args()
     if args.baseline:
-        LOSSES[f"CRRLoss@{args.baseline}"] = crr_at_revision(args.baseline)
+        crr = module_at_revision("torchrl_edas/objectives/crr.py", args.baseline)
+        LOSSES[f"CRRLoss@{args.baseline}"] = crr.CRRLoss
 
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), batch_size=BATCH)
     rb.extend(dataset())

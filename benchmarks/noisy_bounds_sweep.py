@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import time
 from pathlib import Path
 
 import torch
+from _common import save_rows
 
 from torchrl_edas import BoundLearner, DynamicsModel
 from torchrl_edas.tasks import noisy_point_mass_dataset
@@ -77,9 +77,7 @@ def main() -> None:
                 f"[{x_lo:6.3f}, {x_hi:6.3f}]  [{y_lo:6.3f}, {y_hi:6.3f}]  {x / y:6.3f}",
                 flush=True,
             )
-    (out / "noisy_bounds_sweep.json").write_text(json.dumps({"command": vars(args), "rows": rows}))
-    plot(rows, out / "noisy_bounds_sweep.png")
-    print(f"wrote {out / 'noisy_bounds_sweep.json'} and {out / 'noisy_bounds_sweep.png'}")
+    save_rows(out, "noisy_bounds_sweep", vars(args), rows, plot)
 
 
 def plot(rows: list[dict], path: Path) -> None:

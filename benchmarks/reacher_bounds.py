@@ -13,11 +13,11 @@ Writes ``reacher_bounds.json`` and ``reacher_bounds.png`` to ``--out``.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import torch
+from _common import save_rows
 
 from torchrl_edas import BoundLearner, DynamicsModel
 from torchrl_edas.tasks import reacher_dataset
@@ -72,9 +72,7 @@ def main() -> None:
                     f"{row['wrist_over_shoulder']:.1%} of the shoulder's width",
                     flush=True,
                 )
-    (out / "reacher_bounds.json").write_text(json.dumps({"command": vars(args), "rows": rows}))
-    plot(rows, out / "reacher_bounds.png")
-    print(f"wrote {out / 'reacher_bounds.json'} and {out / 'reacher_bounds.png'}")
+    save_rows(out, "reacher_bounds", vars(args), rows, plot)
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -83,15 +81,15 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5.6, 3.2))
-    labels = [
-        f"seed {r['seed']}\n{r['dynamics_steps']} steps\nlambda_e {r['lambda_e']:g}" for r in rows
-    ]
+    fig, ax = plt.subplots(figsize=(7.5, 3.4))
+    # seed, dynamics steps (thousands), lambda_e: short, so a dozen bars stay readable.
+    labels = [f"s{r['seed']}\n{r['dynamics_steps'] // 1000}k\n{r['lambda_e']:g}" for r in rows]
     ax.bar(range(len(rows)), [r["wrist_over_range"] for r in rows], label="wrist / its range")
     ax.plot(
         range(len(rows)), [r["wrist_over_shoulder"] for r in rows], "ko", label="wrist / shoulder"
     )
     ax.set_xticks(range(len(rows)), labels, fontsize=7)
+    ax.set_xlabel("seed / dynamics steps / lambda_e")
     ax.set_ylabel("learned wrist width (fraction)")
     ax.set_title("Planar Reacher hard: the wrist bound (Eq. 2)", fontsize=9)
     ax.legend(fontsize=7)

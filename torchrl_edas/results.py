@@ -44,8 +44,9 @@ def history_from_json(history: list[dict]) -> list[dict]:
     ]
 
 
-def versions() -> dict[str, str]:
-    """Versions of Python, the platform and the libraries a result depends on."""
+def versions() -> dict[str, str | bool]:
+    """Versions of Python, the platform and the libraries a result depends on, and the git
+    commit of the package (with ``git_dirty``: whether tracked files had uncommitted changes)."""
     import tensordict
     import torchrl
 
@@ -66,6 +67,14 @@ def versions() -> dict[str, str]:
             ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True
         )
         out["git_commit"] = proc.stdout.strip() or "unavailable"
+        if proc.stdout.strip():
+            # Uncommitted changes to tracked files mean the commit alone does not say what ran.
+            status = subprocess.run(
+                ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True,
+                text=True,
+            )
+            out["git_dirty"] = bool(status.stdout.strip())
     except OSError:
         out["git_commit"] = "unavailable"
     for name in ("dm_control", "mujoco"):
