@@ -45,7 +45,11 @@ class Config(EDASConfig):
     output_dir: str = "runs/noisy_point_mass"
     """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
     num_trajectories: int = 100
-    """Trajectories in the dataset (300 steps each, all ending at (0, 0))."""
+    """Trajectories in the dataset (all ending at rest at (0, 0), on the noise boundary)."""
+    trajectory_steps: int = 100
+    """Steps per trajectory. Shorter than crr_point_mass.py's 300: the controller reaches (0, 0)
+    well before 300 steps, and the rest of each trajectory sits still at the boundary of the
+    noise, 80% of all transitions, which the bound fit then hinges on (docs/design-notes.md)."""
     noise_scale: float = 0.01
     """Half-width of the uniform noise on the next state of transitions with x > 0."""
     lambda_e: float | None = None
@@ -74,7 +78,10 @@ def main(cfg: Config) -> dict:
     data = stages.run(
         "dataset",
         lambda: noisy_point_mass_dataset(
-            cfg.num_trajectories, seed=cfg.seed, noise_scale=cfg.noise_scale
+            cfg.num_trajectories,
+            seed=cfg.seed,
+            steps=cfg.trajectory_steps,
+            noise_scale=cfg.noise_scale,
         ),
         kind="tensordict",
     )
