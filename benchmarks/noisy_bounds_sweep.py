@@ -7,8 +7,15 @@ intervals and the x/y width ratio (the paper's claim, Fig. 6b: x suppressed; the
 criterion: x width at most half the y width) and writes ``noisy_bounds_sweep.json`` and
 ``noisy_bounds_sweep.png`` to ``--out``.
 
-    python benchmarks/noisy_bounds_sweep.py [--seeds 0 1 2] [--lambda-e 3e-3] [--threads 1]
-        [--out benchmarks/results]
+    python benchmarks/noisy_bounds_sweep.py [--seeds 0 1 2] [--lambda-e 3e-3]
+        [--trajectory-steps 300] [--num-trajectories 100] [--threads 1] [--out benchmarks/results]
+
+The defaults are the example's data. 300 steps leave 80% of the transitions still at (0, 0),
+on the noise boundary; ``--trajectory-steps 100`` shows what shorter trajectories do to the
+bounds, ``--settle-steps K`` what ending each trajectory K steps after it reaches the goal
+does. Each seed's data are summarized first: when the trajectories first come within 0.02 of
+the goal, and the share of transitions within 0.05 of x = 0.
+``--data-only`` stops after that summary.
 """
 
 from __future__ import annotations
@@ -31,6 +38,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--lambda-e", type=float, nargs="+", default=[3e-3])
+    parser.add_argument("--trajectory-steps", type=int, default=300)
+    parser.add_argument("--num-trajectories", type=int, default=100)
+    parser.add_argument("--settle-steps", type=int, default=None)
+    parser.add_argument("--data-only", action="store_true", help="only summarize the data")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
@@ -41,7 +52,15 @@ def main() -> None:
     print(f"{'seed':>4} {'tolerance':>9} {'contain 0':>9} {'lambda_e':>8}  x interval        "
           f"y interval        x/y")  # fmt: skip
     for seed in args.seeds:
-        data = noisy_point_mass_dataset(100, seed=seed)
+        data = noisy_point_mass_dataset(
+            args.num_trajectories,
+            seed=seed,
+            steps=args.trajectory_steps,
+            settle_steps=args.settle_steps,
+        )
+        summarize(data, seed)
+        if args.data_only:
+            continue
         model = DynamicsModel(state_keys=KEYS, scale_key="next_scale")
         model.fit(data, seed=seed, progress=False)
         for tolerance, contain, lambda_e in itertools.product(
@@ -77,7 +96,33 @@ def main() -> None:
                 f"[{x_lo:6.3f}, {x_hi:6.3f}]  [{y_lo:6.3f}, {y_hi:6.3f}]  {x / y:6.3f}",
                 flush=True,
             )
-    save_rows(out, "noisy_bounds_sweep", vars(args), rows, plot)
+    if not args.data_only:
+        save_rows(out, "noisy_bounds_sweep", vars(args), rows, plot)
+
+
+def summarize(data, seed: int) -> None:
+    ids = data["collector", "traj_ids"]
+    near = data["position"].norm(dim=-1) < 0.02
+    reached = torch.zeros(int(ids.max()) + 1, dtype=torch.bool).index_put_(
+        (ids,), near, accumulate=True
+    )
+    first = torch.tensor(
+        [
+            int(data["step_count"][(ids == i) & near].min())
+            for i in range(len(reached))
+            if reached[i]
+        ],
+        dtype=torch.float,
+    )
+    quantiles = torch.quantile(first, torch.tensor([0.1, 0.5, 0.9])).tolist() if len(first) else []
+    boundary = (data["position"][:, 0].abs() < 0.05).float().mean().item()
+    print(
+        f"seed {seed}: {len(data)} transitions; {reached.float().mean().item():.0%} of the "
+        f"trajectories come within 0.02 of the goal, first at steps "
+        f"{[round(q) for q in quantiles]} (10/50/90%); {boundary:.0%} of the transitions have "
+        "|x| < 0.05",
+        flush=True,
+    )
 
 
 def plot(rows: list[dict], path: Path) -> None:

@@ -45,11 +45,14 @@ class Config(EDASConfig):
     output_dir: str = "runs/noisy_point_mass"
     """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
     num_trajectories: int = 100
-    """Trajectories in the dataset (all ending at rest at (0, 0), on the noise boundary)."""
-    trajectory_steps: int = 100
-    """Steps per trajectory. Shorter than crr_point_mass.py's 300: the controller reaches (0, 0)
-    well before 300 steps, and the rest of each trajectory sits still at the boundary of the
-    noise, 80% of all transitions, which the bound fit then hinges on (docs/design-notes.md)."""
+    """Trajectories in the dataset (from random starts to rest at (0, 0), the noise boundary)."""
+    trajectory_steps: int = 300
+    """Steps per trajectory at most (see settle_steps)."""
+    settle_steps: int | None = 30
+    """End each trajectory this many steps after it first reaches the goal. The controller
+    reaches (0, 0), the noise boundary, after 51 to 160 steps (10%-90%) and would then sit
+    still: with all 300 steps, 80% of the transitions lie within 0.05 of x = 0 and the bound
+    fit hinges on that one cluster (docs/design-notes.md). None keeps all 300."""
     noise_scale: float = 0.01
     """Half-width of the uniform noise on the next state of transitions with x > 0."""
     lambda_e: float | None = None
@@ -81,6 +84,7 @@ def main(cfg: Config) -> dict:
             cfg.num_trajectories,
             seed=cfg.seed,
             steps=cfg.trajectory_steps,
+            settle_steps=cfg.settle_steps,
             noise_scale=cfg.noise_scale,
         ),
         kind="tensordict",

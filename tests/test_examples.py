@@ -105,6 +105,13 @@ def test_help_comes_from_the_config_docstrings():
     assert proc.returncode == 0
     assert "Gradient steps of each offline policy" in proc.stdout
     assert "--quick" in proc.stdout and "--output-dir" in proc.stdout
+    # A literal % in a field docstring (noisy_point_mass.py has some) reaches --help intact.
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "noisy_point_mass.py"), "--help"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "80% of the transitions" in " ".join(proc.stdout.split())
 
 
 @pytest.mark.slow

@@ -225,7 +225,8 @@ def parse_config(cls: type[C], argv: Sequence[str] | None = None) -> C:
             kwargs["type"] = next(a for a in typing.get_args(kind) if a is not type(None))
         else:
             kwargs["type"] = kind
-        kwargs["help"] += f" (default: {default!r})"
+        # argparse %-formats help strings: a literal % in a docstring must be doubled.
+        kwargs["help"] = f"{kwargs['help']} (default: {default!r})".replace("%", "%%")
         parser.add_argument(flag, dest=f.name, **kwargs)
     given = vars(parser.parse_args(argv))
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()}

@@ -33,6 +33,7 @@ def collect(
     seed: int = 0,
     noise_std: float = 0.5,
     noise_fade: float = 0.1,
+    settle_steps: int | None = None,
     progress: bool = False,
 ) -> TensorDict:
     """Runs the noisy scripted controller from random starts, one trajectory per goal.
@@ -52,6 +53,10 @@ def collect(
         steps: transitions per trajectory.
         seed: seeds starts and noise.
         noise_std, noise_fade: the controller's action noise (see ``ScriptedController``).
+        settle_steps: if given, each trajectory ends ``settle_steps`` transitions after the
+            first one that reaches its goal (the env's success flag), truncated there; a
+            trajectory that never reaches it keeps all ``steps``. The result then has fewer
+            than ``len(goals) * steps`` transitions. ``None`` (default): all ``steps``.
         progress: show a progress bar.
 
     Examples:
@@ -68,15 +73,29 @@ def collect(
     generator = torch.Generator().manual_seed(seed + 1)
     policy = scripted_policy(task, noise_std=noise_std, noise_fade=noise_fade, generator=generator)
     td = env.reset(TensorDict({env.goal_key: goals}, batch_size=[n]), set_state=True)
-    frames = []
+    if settle_steps is not None and not (isinstance(settle_steps, int) and settle_steps >= 0):
+        raise ValueError(
+            f"settle_steps must be a non-negative integer or None, got {settle_steps!r}"
+        )
+    frames, successes = [], []
     for _ in tqdm(range(steps), desc=f"collect {task.domain}", disable=not progress):
         td = env.step(policy(td))
+        successes.append(td.get(("next", env.success_key)).reshape(n))
         frames.append(td.exclude(env.success_key, ("next", env.success_key)))
         td = env.step_mdp(td)
     data = torch.stack(frames, dim=1)
     data.set(TRAJ_KEY, torch.arange(n).unsqueeze(-1).expand(n, steps).clone())
     data.set(STEP_KEY, torch.arange(steps).expand(n, steps).unsqueeze(-1).clone())
-    return data.reshape(-1)
+    if settle_steps is None:
+        return data.reshape(-1)
+    success = torch.stack(successes, dim=1)
+    first = torch.where(success.any(1), success.float().argmax(1), steps - 1)
+    last = (first + settle_steps).clamp_max(steps - 1)
+    step = torch.arange(steps).expand(n, steps)
+    for key in ("done", "truncated"):
+        flag = data.get(("next", key))
+        flag[step == last[:, None]] = True
+    return data[step <= last[:, None]]
 
 
 def _cached(name: str, cache_dir: str | Path | None, build: Callable[[], TensorDict]):
@@ -107,6 +126,7 @@ def point_mass_dataset(
     seed: int = 0,
     steps: int = 300,
     noise_std: float = 0.5,
+    settle_steps: int | None = None,
     cache_dir: str | Path | None = None,
     task: PointMassTask | None = None,
     progress: bool = False,
@@ -126,6 +146,8 @@ def point_mass_dataset(
         steps: transitions per trajectory (300 steps = 6 s; the noise-free controller
             settles in under 4 s from anywhere in the arena).
         noise_std: action noise far from the goal.
+        settle_steps: end each trajectory this many steps after it first reaches the goal
+            (see :func:`collect`) instead of letting it sit there until ``steps``.
         cache_dir: if given, the data is saved there with ``tensordict``'s memmap on the
             first call and loaded from there on the next ones.
         task: a configured ``PointMassTask`` (default ``PointMassTask()``).
@@ -147,12 +169,22 @@ def point_mass_dataset(
     """
     task = task or PointMassTask()
     goals = task.sample_goals(num_trajectories, split="train")
-    name = f"point_mass-n{num_trajectories}-s{seed}-T{steps}-noise{noise_std}-{_task_tag(task)}"
+    settle = "" if settle_steps is None else f"-settle{settle_steps}"
+    name = (
+        f"point_mass-n{num_trajectories}-s{seed}-T{steps}{settle}-noise{noise_std}-"
+        f"{_task_tag(task)}"
+    )
     return _cached(
         name,
         cache_dir,
         lambda: collect(
-            task, goals, steps=steps, seed=seed, noise_std=noise_std, progress=progress
+            task,
+            goals,
+            steps=steps,
+            seed=seed,
+            noise_std=noise_std,
+            settle_steps=settle_steps,
+            progress=progress,
         ),
     )
 
