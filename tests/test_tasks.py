@@ -122,6 +122,29 @@ def test_point_mass_dataset_is_seeded_and_cached(tmp_path, pm_data):
     assert torch.equal(point_mass_dataset(100, seed=0)["action"], pm_data["action"])
 
 
+def test_settle_steps_end_each_trajectory_after_it_reaches_the_goal(pm_data, tmp_path):
+    settle, task = 30, PointMassTask()
+    short = point_mass_dataset(100, seed=0, settle_steps=settle, cache_dir=tmp_path)
+    full = pm_data.reshape(100, 300)
+    ids, steps = short["collector", "traj_ids"], short["step_count"].squeeze(-1)
+    reached = (full["next", "position"].norm(dim=-1) < task.success_radius).float().argmax(1)
+    assert torch.equal(torch.bincount(ids), (reached + settle + 1).clamp_max(300))
+    for i in (0, 50, 99):  # a prefix of the full trajectory, counted from 0, truncated last
+        mine = short[ids == i]
+        assert torch.equal(steps[ids == i], torch.arange(len(mine)))
+        assert (mine["action"] == full[i, : len(mine)]["action"]).all()
+        truncated = mine["next", "truncated"].squeeze(-1)
+        assert truncated[-1] and not truncated[:-1].any() and (mine["next", "done"][-1]).all()
+        assert not mine["next", "terminated"].any()
+    assert (
+        len(list(tmp_path.iterdir())) == 1
+        and point_mass_dataset(100, seed=0, settle_steps=settle, cache_dir=tmp_path).batch_size
+        == short.batch_size
+    )
+    with pytest.raises(ValueError, match="settle_steps"):
+        point_mass_dataset(2, steps=5, settle_steps=-1)
+
+
 def test_noisy_point_mass_dataset(pm_data):
     scale = 0.01
     noisy = noisy_point_mass_dataset(100, seed=0, noise_scale=scale)
