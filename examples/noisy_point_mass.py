@@ -52,7 +52,7 @@ class Config(EDASConfig):
     """End each trajectory this many steps after it first reaches the goal. The controller
     reaches (0, 0), the noise boundary, after 51 to 160 steps (10%-90%) and would then sit
     still: with all 300 steps, 80% of the transitions lie within 0.05 of x = 0 and the bound
-    fit hinges on that one cluster (docs/design-notes.md). None keeps all 300."""
+    fit hinges on that one cluster (docs/design-notes.md). none keeps all 300."""
     noise_scale: float = 0.01
     """Half-width of the uniform noise on the next state of transitions with x > 0."""
     lambda_e: float | None = None

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import hashlib
 import inspect
 import json
@@ -185,13 +186,17 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+def _optional(kind: type, value: str) -> Any:
+    return None if value.lower() == "none" else kind(value)
+
+
 def parse_config(cls: type[C], argv: Sequence[str] | None = None) -> C:
     """Builds ``cls`` (a dataclass) from the command line, one ``--flag`` per field.
 
     Field docstrings are the ``--help``; booleans get ``--flag/--no-flag``; tuples take
-    several values. If ``cls`` has a class attribute ``QUICK`` (a dict of field values) and
-    a boolean field ``quick``, ``--quick`` applies those values to every field not given on
-    the command line.
+    several values; a field that may be ``None`` takes ``none`` for it. If ``cls`` has a
+    class attribute ``QUICK`` (a dict of field values) and a boolean field ``quick``,
+    ``--quick`` applies those values to every field not given on the command line.
 
     Examples:
         >>> import dataclasses
@@ -201,9 +206,13 @@ def parse_config(cls: type[C], argv: Sequence[str] | None = None) -> C:
         ...     '''Gradient steps.'''
         ...     quick: bool = False
         ...     '''Tiny budgets.'''
+        ...     settle: int | None = 30
+        ...     '''Steps kept after the goal is reached (none: all).'''
         ...     QUICK = {"steps": 10}
         >>> parse_config(Config, ["--quick"]).steps, parse_config(Config, ["--steps", "5"]).steps
         (10, 5)
+        >>> parse_config(Config, ["--settle", "none"]).settle, parse_config(Config, []).settle
+        (None, 30)
     """
     if not dataclasses.is_dataclass(cls):
         raise TypeError(f"{cls} is not a dataclass")
@@ -222,7 +231,9 @@ def parse_config(cls: type[C], argv: Sequence[str] | None = None) -> C:
         elif typing.get_origin(kind) is tuple:
             kwargs.update(nargs="+", type=typing.get_args(kind)[0], metavar="N")
         elif typing.get_origin(kind) in (typing.Union, types.UnionType):
-            kwargs["type"] = next(a for a in typing.get_args(kind) if a is not type(None))
+            inner = next(a for a in typing.get_args(kind) if a is not type(None))
+            optional = type(None) in typing.get_args(kind)
+            kwargs["type"] = functools.partial(_optional, inner) if optional else inner
         else:
             kwargs["type"] = kind
         # argparse %-formats help strings: a literal % in a docstring must be doubled.
