@@ -17,6 +17,12 @@ a state moves into the noisy half. The plain Eq. 2 fit with a model of the mean,
 data, is kept as the comparison (stages ``mean_*``). Then CRR without augmentation and with
 the relative-objective bounds, as in ``crr_point_mass.py``, and the same ``results.json``
 layout.
+
+Two settings differ from ``crr_point_mass.py`` and the paper's text, each for a measured reason
+(docs/design-notes.md): every dimension gets its own tolerance (``--tolerance per_dim``), and
+each trajectory ends 30 steps after it reaches the goal (``--settle-steps``), which is on the
+noise boundary. On these data EDAS's policies currently do worse than no augmentation
+(docs/results.md): the example shows the bounds, not yet a policy that profits from them.
 """
 
 from __future__ import annotations
