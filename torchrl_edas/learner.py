@@ -270,7 +270,9 @@ class BoundLearner(nn.Module):
         copies = width.numel() if self.tolerance == "per_dim" else 1
         if copies > 1:
             # Copy d of the batch moves along dimension d only: [D * B] elements.
-            u = (torch.eye(copies)[:, None, :] * u).reshape(-1, copies)
+            u = (torch.eye(copies, device=u.device, dtype=u.dtype)[:, None, :] * u).reshape(
+                -1, copies
+            )
             batch = batch.expand(copies, len(batch)).reshape(-1)
             target, still = target.repeat(copies, 1), still.repeat(copies, 1)
             var_still = None if var_still is None else var_still.repeat(copies, 1)
