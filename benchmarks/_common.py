@@ -1,13 +1,11 @@
-"""Helpers the benchmark scripts share: code at a git revision, and writing a sweep's rows."""
+"""Helpers the benchmark scripts share: code as it was at a git revision."""
 
 from __future__ import annotations
 
 import importlib.util
-import json
 import subprocess
 import sys
 import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
@@ -32,12 +30,3 @@ def module_at_revision(path: str, rev: str) -> ModuleType:
         sys.modules[name] = module
         spec.loader.exec_module(module)
     return module
-
-
-def save_rows(
-    out: Path, name: str, command: dict, rows: list[dict], plot: Callable[[list, Path], None]
-) -> None:
-    """Writes ``<name>.json`` (the command and the rows) and ``<name>.png`` to ``out``."""
-    (out / f"{name}.json").write_text(json.dumps({"command": command, "rows": rows}))
-    plot(rows, out / f"{name}.png")
-    print(f"wrote {out / f'{name}.json'} and {out / f'{name}.png'}")

@@ -26,9 +26,10 @@ import time
 from pathlib import Path
 
 import torch
-from _common import save_rows
+from matplotlib.figure import Figure
 
 from torchrl_edas import BoundLearner, DynamicsModel
+from torchrl_edas.plots import save_figure
 from torchrl_edas.tasks import noisy_point_mass_dataset
 
 KEYS = ["position", "velocity"]
@@ -97,7 +98,10 @@ def main() -> None:
                 flush=True,
             )
     if not args.data_only:
-        save_rows(out, "noisy_bounds_sweep", vars(args), rows, plot)
+        png, js = save_figure(
+            plot(rows), out / "noisy_bounds_sweep", {"command": vars(args), "rows": rows}
+        )
+        print(f"wrote {js} and {png}")
 
 
 def summarize(data, seed: int) -> None:
@@ -125,15 +129,11 @@ def summarize(data, seed: int) -> None:
     )
 
 
-def plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def plot(rows: list[dict]) -> Figure:
     variants = sorted({(r["tolerance"], r["contain_identity"], r["lambda_e"]) for r in rows})
     seeds = sorted({r["seed"] for r in rows})
-    fig, ax = plt.subplots(figsize=(6.4, 3.4))
+    fig = Figure(figsize=(6.4, 3.4))
+    ax = fig.subplots()
     width = 0.8 / len(variants)
     for n, variant in enumerate(variants):
         ratios = [
@@ -149,7 +149,7 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.set_title("noisy Point Mass, relative objective (Eq. 4)", fontsize=9)
     ax.legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    return fig
 
 
 if __name__ == "__main__":

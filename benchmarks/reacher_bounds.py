@@ -17,9 +17,10 @@ import time
 from pathlib import Path
 
 import torch
-from _common import save_rows
+from matplotlib.figure import Figure
 
 from torchrl_edas import BoundLearner, DynamicsModel
+from torchrl_edas.plots import save_figure
 from torchrl_edas.tasks import reacher_dataset
 
 KEYS = ["position", "velocity"]
@@ -72,16 +73,13 @@ def main() -> None:
                     f"{row['wrist_over_shoulder']:.1%} of the shoulder's width",
                     flush=True,
                 )
-    save_rows(out, "reacher_bounds", vars(args), rows, plot)
+    png, js = save_figure(plot(rows), out / "reacher_bounds", {"command": vars(args), "rows": rows})
+    print(f"wrote {js} and {png}")
 
 
-def plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7.5, 3.4))
+def plot(rows: list[dict]) -> Figure:
+    fig = Figure(figsize=(7.5, 3.4))
+    ax = fig.subplots()
     # seed, dynamics steps (thousands), lambda_e: short, so a dozen bars stay readable.
     labels = [f"s{r['seed']}\n{r['dynamics_steps'] // 1000}k\n{r['lambda_e']:g}" for r in rows]
     ax.bar(range(len(rows)), [r["wrist_over_range"] for r in rows], label="wrist / its range")
@@ -94,7 +92,7 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.set_title("Planar Reacher hard: the wrist bound (Eq. 2)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    return fig
 
 
 if __name__ == "__main__":
