@@ -220,13 +220,15 @@ class EquivariantAugment(Transform):
         # (the sum of a batch entry and its offset has the entry's shape and device); TorchRL's
         # step_mdp takes the same route. The public ones cost more than the translation.
         values = []
-        for (key, required, _, _), shape in zip(self._targets, self._target_shapes):
+        for (key, required, _, i), shape in zip(self._targets, self._target_shapes):
             x = tensordict._get_tuple(key, None)
             if x is None:
                 if required:
                     self._missing(tensordict, key)
-            elif x.shape != batch_shape + shape or not x.is_floating_point():
-                self._check(tensordict, key, x, batch_shape + shape)
+            else:
+                expected = batch_shape + shape
+                if x.shape != expected or not x.is_floating_point():
+                    self._check(tensordict, key, x, expected, self.state_keys[i])
             values.append(x)
         if offsets is None:
             flat = self._draw(tensordict, values[0])
@@ -269,9 +271,9 @@ class EquivariantAugment(Transform):
         key: tuple[str, ...],
         x: torch.Tensor,
         expected: torch.Size,
+        state: NestedKey,
     ) -> None:
         if x.shape != expected:
-            state = next(self.state_keys[i] for k, _, _, i in self._targets if k == key)
             what = "" if _tuple(state) == key else f" (it moves with {key_str(state)!r})"
             raise ValueError(
                 f"EquivariantAugment: {key_str(key)!r}{what} has shape {tuple(x.shape)}, "

@@ -68,15 +68,15 @@ def collect(
     """
     if goals.ndim != 2 or goals.shape[-1] != task.position_dim:
         raise ValueError(f"goals must be [N, {task.position_dim}], got {tuple(goals.shape)}")
+    if settle_steps is not None and not (isinstance(settle_steps, int) and settle_steps >= 0):
+        raise ValueError(
+            f"settle_steps must be a non-negative integer or None, got {settle_steps!r}"
+        )
     n = len(goals)
     env = GoalEnv(task, batch_size=(n,), max_steps=steps, seed=seed)
     generator = torch.Generator().manual_seed(seed + 1)
     policy = scripted_policy(task, noise_std=noise_std, noise_fade=noise_fade, generator=generator)
     td = env.reset(TensorDict({env.goal_key: goals}, batch_size=[n]), set_state=True)
-    if settle_steps is not None and not (isinstance(settle_steps, int) and settle_steps >= 0):
-        raise ValueError(
-            f"settle_steps must be a non-negative integer or None, got {settle_steps!r}"
-        )
     frames, successes = [], []
     for _ in tqdm(range(steps), desc=f"collect {task.domain}", disable=not progress):
         td = env.step(policy(td))
