@@ -86,6 +86,9 @@ class EDASConfig(ExperimentConfig):
     """Transitions per gradient step (policy and critics)."""
     num_cells: tuple[int, ...] = (128, 128)
     """Hidden layers of the policy and of each critic."""
+    normalize: bool = True
+    """Standardize the networks' inputs with the dataset's statistics (goals like the
+    state they live in); without it EDAS policies on Point Mass lose the goal (design notes)."""
     beta: float = 1.0
     """CRR temperature (the paper uses 1)."""
     gamma: float = 0.99
@@ -131,6 +134,7 @@ class EDASConfig(ExperimentConfig):
             "steps": self.crr_steps,
             "batch_size": self.batch_size,
             "num_cells": self.num_cells,
+            "normalize": self.normalize,
             "beta": self.beta,
             "gamma": self.gamma,
             "lr": self.lr,
