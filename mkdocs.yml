@@ -40,6 +40,7 @@ nav:
       - HindsightRelabel: api/relabel.md
       - CRRLoss: api/objectives.md
       - Tasks and datasets: api/tasks.md
+      - Training helpers: api/training.md
       - Evaluation: api/evaluation.md
       - Plots: api/plots.md
 

@@ -13,8 +13,9 @@ Variants: ``none`` (no augmentation), ``edas`` (translations from the learned bo
 on the fly, after hindsight relabelling), ``oracle`` (translations over the known arena,
 positions only), ``bc_edas`` (behaviour cloning on the EDAS batches: does the critic matter?);
 ``--variants ... bc_none`` adds plain behaviour cloning without augmentation.
-Networks read the raw state and goal, never ``goal - position``, which would make the task
-translation-invariant by construction and hide what EDAS does. Results: docs/results.md.
+Networks read the state and goal, standardized with the data's statistics (the goal with
+the position's), never ``goal - position``, which would make the task translation-invariant
+by construction and hide what EDAS does. Results: docs/results.md.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from torchrl_edas.tasks import PointMassTask, point_mass_dataset
 
 STATE_KEYS = ["position", "velocity"]
 GOAL_KEYS = {"goal": "position"}
-OBS_KEYS = ["position", "velocity", "goal"]  # raw state and goal
+OBS_KEYS = ["position", "velocity", "goal"]  # state and goal, not goal - position
 VARIANTS = ("none", "edas", "oracle", "bc_edas", "bc_none")
 
 

@@ -117,7 +117,8 @@ class Standardized(nn.Module):
 
     Args:
         net: the network on the standardized features.
-        loc, scale: one entry per feature (see :func:`input_statistics`).
+        loc: the features' means, one entry per feature (see :func:`input_statistics`).
+        scale: their standard deviations, all > 0.
 
     Examples:
         >>> import torch
