@@ -47,6 +47,10 @@ class Config(EDASConfig):
     """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
     num_trajectories: int = 100
     """Trajectories in the dataset (300 steps each, all ending at rest at (0, 0))."""
+    crr_steps: int = 1500
+    """Gradient steps of each offline policy. With standardized inputs 1,500 give the same
+    returns as 3,000 on seed 0 (train / test EDAS 0.97 / 0.96 against 0.97 / 0.97,
+    docs/results.md) in half the time."""
     bc_relabel_ratio: float = 0.0
     """Hindsight relabelling share of the behaviour-cloning control. 0: plain BC of the data's
     actions toward the data's (translated) goals; relabelled goals would ask BC to imitate
