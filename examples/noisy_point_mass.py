@@ -21,8 +21,8 @@ layout.
 Two settings differ from ``crr_point_mass.py`` and the paper's text, each for a measured reason
 (docs/design-notes.md): every dimension gets its own tolerance (``--tolerance per_dim``), and
 each trajectory ends 30 steps after it reaches the goal (``--settle-steps``), which is on the
-noise boundary. On these data EDAS's policies currently do worse than no augmentation
-(docs/results.md): the example shows the bounds, not yet a policy that profits from them.
+noise boundary. EDAS's policies keep the train goal and reach test goals as far as the
+suppressed x bounds allow (docs/results.md).
 """
 
 from __future__ import annotations
