@@ -120,3 +120,20 @@ def test_networks_standardize_unless_asked_not_to(normalize):
     td = data.float()
     assert actor(td)["action"].shape == (64, 2)
     assert qvalue(td)["state_action_value"].shape == (64, 1)
+
+
+def test_statistics_survive_the_losss_critic_ensemble_and_targets():
+    """CRRLoss re-initialises its critic members and copies targets: the statistics stay."""
+    from torchrl_edas import CRRLoss
+
+    data = batch()
+    keys = ["position", "velocity", "goal"]
+    kwargs = {"in_keys": keys, "num_cells": (8,), "goal_keys": {"goal": "position"}}
+    loss = CRRLoss(goal_conditioned_actor(data, **kwargs), goal_conditioned_qvalue(data, **kwargs))
+    loc, scale = input_statistics(data, keys, goal_keys={"goal": "position"})
+    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+        assert params["module", "scale"].shape == (2, 8)
+        torch.testing.assert_close(params["module", "loc"][1], torch.cat([loc, torch.zeros(2)]))
+        torch.testing.assert_close(params["module", "scale"][1], torch.cat([scale, torch.ones(2)]))
+    weights = loss.qvalue_network_params["module", "net", "0", "weight"]
+    assert not torch.equal(weights[0], weights[1])
