@@ -47,6 +47,11 @@ def test_goal_of_some_coordinates_of_a_flat_state():
     )
     torch.testing.assert_close(loc[4:], data["position"].mean(0).float())
     torch.testing.assert_close(scale[4:], data["position"].std(0).float())
+    # The same coordinates as a slice, as EquivariantAugment's goal_keys accept them.
+    by_slice = input_statistics(
+        data, ["observation", "goal"], goal_keys={"goal": ("observation", slice(0, 2))}
+    )
+    torch.testing.assert_close(by_slice, (loc, scale))
 
 
 def test_constant_feature_keeps_scale_one():

@@ -308,12 +308,18 @@ class EquivariantAugment(Transform):
         )
 
 
-def _parse_goal(goal, value, bounds: TranslationBounds):
-    """``"position"`` -> (``"position"``, None); ``("observation", [0, 1])`` -> (key, dims)."""
-    dims = None
+def _goal_source(value) -> tuple[NestedKey, list[int] | slice | None]:
+    """A ``goal_keys`` value as (state key, dims): ``"position"`` -> (``"position"``, None),
+    ``("observation", [0, 1])`` -> (``"observation"``, [0, 1]); a tuple of strings is a
+    nested key."""
     if isinstance(value, tuple) and len(value) == 2 and not isinstance(value[1], str):
-        value, dims = value
-    state = unravel_key(value)
+        return unravel_key(value[0]), value[1]
+    return unravel_key(value), None
+
+
+def _parse_goal(goal, value, bounds: TranslationBounds):
+    """The checked (state key, dims) of one ``goal_keys`` entry; dims a slice or an index."""
+    state, dims = _goal_source(value)
     if state not in bounds.keys:
         raise ValueError(
             f"goal_keys maps {key_str(goal)!r} to {key_str(state)!r}, which has no "

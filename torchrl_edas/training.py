@@ -23,7 +23,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
-from torchrl_edas.augment import EquivariantAugment
+from torchrl_edas.augment import EquivariantAugment, _goal_source
 from torchrl_edas.bounds import TranslationBounds, key_str
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
@@ -48,7 +48,8 @@ def input_statistics(
     data: TensorDictBase,
     in_keys: Sequence[NestedKey],
     *,
-    goal_keys: Mapping[NestedKey, NestedKey | tuple[NestedKey, Sequence[int]]] | None = None,
+    goal_keys: Mapping[NestedKey, NestedKey | tuple[NestedKey, Sequence[int] | slice]]
+    | None = None,
     min_std: float = 1e-6,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean and standard deviation of the concatenated ``in_keys`` over ``data``.
@@ -88,12 +89,10 @@ def input_statistics(
         if source is None:
             value = data.get(key)
         else:
-            state, dims = source, None
-            if isinstance(source, tuple) and len(source) == 2 and not isinstance(source[1], str):
-                state, dims = source
+            state, dims = _goal_source(source)
             value = data.get(state)
             if dims is not None:
-                value = value[..., list(dims)]
+                value = value[..., dims if isinstance(dims, slice) else list(dims)]
             if value.shape[-1] != data.get(key).shape[-1]:
                 raise ValueError(
                     f"goal_keys maps {key_str(key)!r} ({data.get(key).shape[-1]} features) to "
