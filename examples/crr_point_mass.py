@@ -96,7 +96,7 @@ def main(cfg: Config) -> dict:
         "none": {"bounds": None},
         "edas": {"bounds": bounds},
         "oracle": {"bounds": oracle},
-        # Behaviour cloning: CRR with every weight 1 (beta = inf), on the EDAS batches.
+        # Behaviour cloning (beta = inf: CRR with every weight 1, TorchRL's BCLoss), no critic.
         "bc_edas": {"bounds": bounds, "beta": float("inf"), "relabel_ratio": cfg.bc_relabel_ratio},
         "bc_none": {"bounds": None, "beta": float("inf"), "relabel_ratio": cfg.bc_relabel_ratio},
     }
@@ -107,7 +107,8 @@ def main(cfg: Config) -> dict:
     variants = train_variants(
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,
-        goal_keys=GOAL_KEYS, reward_fn=task.reward, **cfg.crr_kwargs(),
+        goal_keys=GOAL_KEYS, reward_fn=task.reward, workers=cfg.variant_workers(),
+        **cfg.crr_kwargs(),
     )  # fmt: skip
 
     # Figures: Fig. 2 (augmentation), Fig. 3 (bounds over iterations), Fig. 5c (returns).

@@ -8,7 +8,11 @@ the dynamics are equivariant to shoulder offsets, and not to wrist offsets (the 
 sets the arm's inertia and has joint limits) nor to velocity offsets. Data: 100 noisy
 scripted trajectories, each to its own train goal (shoulder in the half circle
 [-pi/2, pi/2)); test goals have the shoulder in the other half (paper Fig. 4, Fig. 5d).
-Same stages, caching and ``results.json`` layout as ``crr_point_mass.py``.
+Variants: CRR with no augmentation (``none``), learned bounds (``edas``) and the known
+symmetry (``oracle``), and behaviour cloning without and with EDAS (``bc_none``,
+``bc_edas``): on this data BC beats CRR (docs/results.md), so the BC pair shows what EDAS
+does for a policy learner that works here. Same stages, caching and ``results.json`` layout
+as ``crr_point_mass.py``.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from torchrl_edas.tasks import ReacherTask, reacher_dataset
 STATE_KEYS = ["position", "velocity"]  # position = (shoulder, wrist) angles
 GOAL_KEYS = {"goal": "position"}
 OBS_KEYS = ["position", "velocity", "goal"]
-VARIANTS = ("none", "edas", "oracle")
+VARIANTS = ("none", "edas", "oracle", "bc_none", "bc_edas")
 
 
 @dataclasses.dataclass
@@ -43,8 +47,11 @@ class Config(EDASConfig):
     """Hidden layers of the policy and of each critic."""
     eval_steps: int = 100
     """Steps per evaluation episode (the scripted controller settles within 60)."""
+    bc_relabel_ratio: float = 0.0
+    """Hindsight relabelling share of the behaviour-cloning variants (0: the data's own goals;
+    relabelled goals would ask BC to imitate moving actions at the goal itself)."""
     variants: tuple[str, ...] = VARIANTS
-    """Which of none, edas, oracle to train."""
+    """Which of none, edas, oracle, bc_none, bc_edas to train."""
 
 
 def main(cfg: Config) -> dict:
@@ -73,14 +80,22 @@ def main(cfg: Config) -> dict:
     )
 
     # Step 3: offline goal-conditioned CRR, same data and seed, per variant.
-    settings = {"none": {"bounds": None}, "edas": {"bounds": bounds}, "oracle": {"bounds": oracle}}
+    bc = {"beta": float("inf"), "relabel_ratio": cfg.bc_relabel_ratio}  # BCLoss, no critic
+    settings = {
+        "none": {"bounds": None},
+        "edas": {"bounds": bounds},
+        "oracle": {"bounds": oracle},
+        "bc_none": {"bounds": None, **bc},
+        "bc_edas": {"bounds": bounds, **bc},
+    }
     evaluators = split_evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
     )
     variants = train_variants(
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, distance_bins=(1.5, 3.0), in_keys=OBS_KEYS,
-        goal_keys=GOAL_KEYS, reward_fn=task.reward, **cfg.crr_kwargs(),
+        goal_keys=GOAL_KEYS, reward_fn=task.reward, workers=cfg.variant_workers(),
+        **cfg.crr_kwargs(),
     )  # fmt: skip
 
     # Figures: Fig. 4 (bounds over iterations), Fig. 5d (returns).
@@ -127,13 +142,15 @@ def reacher_claims(variants, bounds, data) -> dict:
         ),
     }
     ret = {n: {s: v[s]["normalized_return"] for s in v} for n, v in variants.items()}
-    if "none" in ret and "edas" in ret:
-        gain = ret["edas"]["test"] - ret["none"]["test"]
-        claims["edas_above_none_on_test"] = claim(
-            "EDAS test return clearly above no augmentation's (by >= 0.2)",
-            {"edas": ret["edas"]["test"], "none": ret["none"]["test"], "gain": gain},
-            gain >= 0.2,
-        )
+    for prefix, learner in (("", "CRR"), ("bc_", "behaviour cloning")):
+        edas, none = f"{prefix}edas", f"{prefix}none"
+        if none in ret and edas in ret:
+            gain = ret[edas]["test"] - ret[none]["test"]
+            claims[f"{edas}_above_{none}_on_test"] = claim(
+                f"{learner}: EDAS test return clearly above no augmentation's (by >= 0.2)",
+                {"edas": ret[edas]["test"], "none": ret[none]["test"], "gain": gain},
+                gain >= 0.2,
+            )
     return claims
 
 

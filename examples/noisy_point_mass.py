@@ -131,7 +131,8 @@ def main(cfg: Config) -> dict:
     variants = train_variants(
         stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
         seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,
-        goal_keys=GOAL_KEYS, reward_fn=task.reward, **cfg.crr_kwargs(),
+        goal_keys=GOAL_KEYS, reward_fn=task.reward, workers=cfg.variant_workers(),
+        **cfg.crr_kwargs(),
     )  # fmt: skip
 
     # Figures: Fig. 6b (bounds over iterations, both objectives) and the returns.

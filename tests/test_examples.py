@@ -21,7 +21,10 @@ EXAMPLES = {  # script: (variants, figures)
         ("none", "edas", "oracle", "bc_edas"),
         ["fig2_augmentation", "fig3_bounds", "fig5c_returns"],
     ),
-    "crr_reacher.py": (("none", "edas", "oracle"), ["fig4_bounds", "fig5d_returns"]),
+    "crr_reacher.py": (
+        ("none", "edas", "oracle", "bc_none", "bc_edas"),
+        ["fig4_bounds", "fig5d_returns"],
+    ),
     "noisy_point_mass.py": (("none", "edas"), ["fig6b_bounds", "returns"]),
 }
 STAGES = ["dataset", "dynamics", "bounds"]

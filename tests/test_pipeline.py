@@ -7,9 +7,10 @@ import inspect
 import pytest
 import torch
 
+from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.experiment import Stages
 from torchrl_edas.learner import BoundLearner
-from torchrl_edas.pipeline import learn_bounds, split_evaluators
+from torchrl_edas.pipeline import learn_bounds, split_evaluators, train_variants
 from torchrl_edas.tasks import PointMassTask, point_mass_dataset
 
 KEYS = ["position", "velocity"]
@@ -79,3 +80,53 @@ def test_matched_starts_need_a_box_of_starts():
         split_evaluators(NoBox(), episodes=2, steps=10, test_starts="matched")
     with pytest.raises(ValueError, match="test_starts"):
         split_evaluators(PointMassTask(), episodes=2, steps=10, test_starts="mirrored")
+
+
+class _Recorder:
+    def __init__(self):
+        self.calls = []
+
+    def log_scalar(self, name, value, step=None):
+        self.calls.append((name, value, step))
+
+
+def test_variants_in_worker_processes_match_one_after_another(tmp_path, data):
+    """Same policies and metrics (each stage seeds itself, each worker has its own copies of
+    the evaluation envs), and the parent learns every stage's timing and metric."""
+    task = PointMassTask()
+    bounds = TranslationBounds(
+        {"position": ([-0.1, -0.1], [0.1, 0.1]), "velocity": ([0.0] * 2,) * 2}
+    )
+    settings = {
+        "edas": {"bounds": bounds},
+        "bc": {"bounds": bounds, "beta": float("inf"), "relabel_ratio": 0.0},
+    }
+    evaluators = split_evaluators(task, episodes=2, steps=200, seed=0)
+    runs = {}
+    for workers in (1, 2):
+        stages, logger = Stages(tmp_path / str(workers), {}), _Recorder()
+        variants = train_variants(
+            stages, data, settings, evaluators, logger=logger, workers=workers,
+            in_keys=["position", "velocity", "goal"], goal_keys={"goal": "position"},
+            reward_fn=task.reward, steps=4, batch_size=8, num_cells=(8,), progress=False,
+        )  # fmt: skip
+        policies = {n: torch.load(tmp_path / str(workers) / "stages" / f"train_{n}" / "result.pt",
+                                  weights_only=False).state_dict() for n in settings}  # fmt: skip
+        runs[workers] = variants, policies, stages, sorted(c[0] for c in logger.calls)
+    (seq, seq_policies, seq_stages, seq_logged), (par, par_policies, par_stages, par_logged) = (
+        runs[1],
+        runs[2],
+    )
+    assert par == seq
+    for name, state in seq_policies.items():
+        assert all(torch.equal(state[k], par_policies[name][k]) for k in state)
+    assert list(par_stages.timings) == list(seq_stages.timings)
+    stage_names = sorted(f"{stage}_{name}" for name in settings for stage in ("train", "eval"))
+    assert sorted(par_stages.timings) == stage_names
+    assert par_stages.resumed == seq_stages.resumed == []
+    assert par_logged == seq_logged and "edas/loss_actor" in par_logged
+
+
+def test_workers_must_be_a_positive_int(tmp_path, data):
+    with pytest.raises(ValueError, match="workers must be a positive int, got 0"):
+        train_variants(Stages(tmp_path, {}), data, {}, {}, workers=0, steps=1)

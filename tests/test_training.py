@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -13,6 +15,7 @@ from torchrl_edas.training import (
     goal_conditioned_actor,
     goal_conditioned_qvalue,
     input_statistics,
+    train_crr,
 )
 
 
@@ -142,3 +145,27 @@ def test_statistics_survive_the_losss_critic_ensemble_and_targets():
         torch.testing.assert_close(params["module", "scale"][1], torch.cat([scale, torch.ones(2)]))
     weights = loss.qvalue_network_params["module", "net", "0", "weight"]
     assert not torch.equal(weights[0], weights[1])
+
+
+def test_behaviour_cloning_trains_the_actor_alone_on_float64_data():
+    """``beta=inf`` is TorchRL's BCLoss: no critic, no target update, no warning, and the
+    policy learns the data's action law."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    data = batch(512)
+    data["action"] = (-5.0 * data["position"]).float()
+    keys = ["position", "velocity", "goal"]
+    kwargs = {"in_keys": keys, "num_cells": (32,), "beta": float("inf"), "relabel_ratio": 0.0}
+    kwargs |= {"batch_size": 64, "lr": 3e-3, "progress": False}
+
+    def error(actor) -> float:
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return (actor(data.float())["action"] - data["action"]).abs().mean().item()
+
+    torch.manual_seed(0)
+    untrained = error(train_crr(data, steps=1, **kwargs))
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        trained = error(train_crr(data, steps=400, **kwargs))
+    assert trained < 0.1 < untrained

@@ -101,6 +101,9 @@ class EDASConfig(ExperimentConfig):
     """Episodes per split (train goals, test goals), one goal each."""
     eval_steps: int = 300
     """Steps per evaluation episode."""
+    workers: int = 0
+    """Variants trained at once, one process each (0: one per CPU core this process may
+    use; 1: one after another, here). Results do not depend on it."""
 
     QUICK: ClassVar[dict[str, Any]] = {
         "num_trajectories": 4,
@@ -122,6 +125,20 @@ class EDASConfig(ExperimentConfig):
             "seed": self.seed,
             "progress": self.progress,
         }
+
+    def variant_workers(self) -> int:
+        """``workers``, with 0 resolved to the CPU cores this process may use.
+
+        Examples:
+            >>> EDASConfig(workers=3).variant_workers()
+            3
+        """
+        if self.workers < 0:
+            raise ValueError(f"workers must be >= 0, got {self.workers}")
+        if self.workers:
+            return self.workers
+        affinity = getattr(os, "sched_getaffinity", None)
+        return len(affinity(0)) if affinity else os.cpu_count() or 1
 
     def crr_kwargs(self) -> dict[str, Any]:
         """The arguments of :func:`~torchrl_edas.training.train_crr` this config sets.
@@ -158,7 +175,7 @@ def start_run(cfg: ExperimentConfig, name: str) -> tuple[Stages, Logger | None]:
         cfg.output_dir,
         dataclasses.asdict(cfg),
         seed=cfg.seed,
-        ignore=("output_dir", "logger", "progress", "num_threads"),
+        ignore=("output_dir", "logger", "progress", "num_threads", "workers"),
     )
     logdir = str(Path(cfg.output_dir) / "logs")
     return stages, get_logger(cfg.logger, logger_name=logdir, experiment_name=name)

@@ -7,12 +7,16 @@ per variant, on the same data and seed, evaluated on train and test goals).
 
 from __future__ import annotations
 
+import concurrent.futures
+import multiprocessing
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDictBase
 from torchrl.record.loggers import Logger
+from tqdm.auto import tqdm
 
 from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.dynamics import DynamicsModel
@@ -126,12 +130,17 @@ def train_variants(
     seed: int = 0,
     logger: Logger | None = None,
     distance_bins: Sequence[float] = (),
+    workers: int = 1,
     **crr: Any,
 ) -> dict[str, dict[str, dict[str, float]]]:
     """EDAS step 3: one CRR policy per variant (stage ``train_<name>``), then its evaluation.
 
     Every variant starts from the same networks and batch draws (one ``seed_key``), so its
-    ``settings`` are the only differences.
+    ``settings`` are the only differences. With ``workers > 1`` that many variants train at
+    once, each in a process forked from this one (with its torch thread count; where there
+    is no ``fork``, one after another, with a warning): the results are the same as one
+    after another (each stage seeds itself), the metrics reach ``logger`` when a variant
+    finishes, and a progress bar counts variants instead of steps.
 
     Args:
         stages: where the policies and their metrics are cached.
@@ -147,30 +156,116 @@ def train_variants(
         distance_bins: passed to :func:`~torchrl_edas.training.evaluate_splits`.
         logger: a TorchRL logger (training metrics under ``<name>/``, evaluation under
             ``eval/<name>/``).
+        workers: variants trained at once (``1``: here, one after another).
         crr: the rest of :func:`~torchrl_edas.training.train_crr`'s arguments (``in_keys``,
             ``steps``, ``goal_keys``, ``reward_fn``, ...).
 
     Returns:
         ``{name: {split: {"success", "normalized_return"}}}``.
     """
-    variants = {}
-    for name, own in settings.items():
-
-        def train(own=own, name=name):
-            generator = torch.Generator().manual_seed(seed)
-            kwargs = {**crr, **own}
-            return train_crr(data, generator=generator, logger=logger, prefix=name, **kwargs)
-
-        policy = stages.run(f"train_{name}", train, kind="torch", seed_key="train")
-        variants[name] = stages.run(
-            f"eval_{name}",
-            lambda p=policy: evaluate_splits(p, evaluators, distance_bins=distance_bins),
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    if workers > 1 and "fork" not in multiprocessing.get_all_start_methods():
+        warnings.warn(
+            f"workers={workers} needs the 'fork' start method, which this platform lacks: "
+            "training the variants one after another",
+            stacklevel=2,
         )
-        if logger is not None:
-            for split, metrics in variants[name].items():
+        workers = 1
+    if workers == 1 or len(settings) == 1:
+        variants = {
+            name: _train_and_evaluate(
+                stages, data, name, own, evaluators, seed, distance_bins, crr, logger
+            )
+            for name, own in settings.items()
+        }
+    else:
+        variants = _in_processes(
+            stages, data, settings, evaluators, seed, distance_bins, crr, logger, workers
+        )
+    if logger is not None:
+        for name, metrics in variants.items():
+            for split, values in metrics.items():
                 for metric in ("success", "normalized_return"):
-                    value = metrics[metric]
-                    logger.log_scalar(f"eval/{name}/{split}_{metric}", value, step=crr["steps"])
+                    step = crr["steps"]
+                    logger.log_scalar(f"eval/{name}/{split}_{metric}", values[metric], step=step)
+    return variants
+
+
+def _train_and_evaluate(stages, data, name, own, evaluators, seed, distance_bins, crr, logger):
+    """Stages ``train_<name>`` and ``eval_<name>``; returns the evaluation's metrics."""
+
+    def train():
+        generator = torch.Generator().manual_seed(seed)
+        kwargs = {**crr, **own}
+        return train_crr(data, generator=generator, logger=logger, prefix=name, **kwargs)
+
+    policy = stages.run(f"train_{name}", train, kind="torch", seed_key="train")
+    return stages.run(
+        f"eval_{name}", lambda: evaluate_splits(policy, evaluators, distance_bins=distance_bins)
+    )
+
+
+class _Scalars:
+    """Records ``log_scalar`` calls in a worker, for the parent's logger to replay."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, float, int | None]] = []
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        self.calls.append((name, value, step))
+
+
+# A worker's copy of what every variant shares, inherited through fork. Sent through the
+# pool instead, it would be pickled (an evaluator's 100 MuJoCo states take 1.2 GB), or put
+# by torch's reducers in memory all workers share (two evaluations stepping one env).
+_SHARED: dict[str, Any] = {}
+
+
+def _adopt(shared: dict[str, Any]) -> None:
+    _SHARED.update(shared)
+    torch.set_num_threads(shared["num_threads"])
+
+
+def _worker(name: str):
+    """Variant ``name`` in a worker: its metrics, and what this worker's ``stages`` recorded."""
+    ctx = _SHARED
+    stages = ctx["stages"]
+    stages.timings, stages.resumed = {}, []  # this process's copy: only this variant's
+    logger = _Scalars() if ctx["record"] else None
+    args = (ctx["evaluators"], ctx["seed"], ctx["distance_bins"], ctx["crr"], logger)
+    metrics = _train_and_evaluate(stages, ctx["data"], name, ctx["settings"][name], *args)
+    return metrics, stages.timings, stages.resumed, [] if logger is None else logger.calls
+
+
+def _in_processes(stages, data, settings, evaluators, seed, distance_bins, crr, logger, workers):
+    shared = {
+        "stages": stages, "data": data, "settings": settings, "evaluators": evaluators,
+        "seed": seed, "distance_bins": distance_bins, "record": logger is not None,
+        "crr": {**crr, "progress": False},  # one bar counting variants, not several at once
+        "num_threads": torch.get_num_threads(),
+    }  # fmt: skip
+    done = {}
+    with concurrent.futures.ProcessPoolExecutor(
+        min(workers, len(settings)),
+        mp_context=multiprocessing.get_context("fork"),
+        initializer=_adopt,
+        initargs=(shared,),
+    ) as pool:
+        futures = {pool.submit(_worker, name): name for name in settings}
+        bar = tqdm(total=len(futures), desc="variants", disable=crr.get("progress") is False)
+        for future in concurrent.futures.as_completed(futures):
+            done[futures[future]] = future.result()
+            bar.set_postfix_str(f"{futures[future]} done")
+            bar.update()
+        bar.close()
+    variants = {}
+    for name in settings:  # in the settings' order, as one after another would record them
+        variants[name], timings, resumed, scalars = done[name]
+        stages.timings.update(timings)
+        stages.resumed.extend(resumed)
+        for call in scalars:
+            logger.log_scalar(*call)
     return variants
 
 

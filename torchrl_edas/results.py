@@ -100,7 +100,9 @@ def results_document(
     "bounds": {"low": {key: [...]}, "high": {key: [...]}}, "timings": {stage: seconds,
     "total": seconds}, "config": {...}, "seed": int, "versions": {...}, "format": 1}``, plus
     the script's own ``extra`` entries (e.g. ``"claims"``). ``timings`` are the seconds each
-    stage took when it ran (``"resumed"`` lists the stages loaded from an earlier run).
+    stage took when it ran (``"resumed"`` lists the stages loaded from an earlier run);
+    variants trained in parallel overlap, so ``"total"``, the run's wall time, is then less
+    than the sum of the stages.
 
     Examples:
         >>> doc = results_document(

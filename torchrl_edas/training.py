@@ -10,6 +10,8 @@ relabelled goals move with the state they came from.
 from __future__ import annotations
 
 import itertools
+import math
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -19,7 +21,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import LossModule, SoftUpdate
+from torchrl.objectives import BCLoss, LossModule, SoftUpdate
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
@@ -321,6 +323,9 @@ def train_offline(
 ) -> dict[str, float]:
     """Adam on ``loss_*`` of ``loss`` over ``steps`` buffer samples, Polyak targets.
 
+    Target networks, where the loss has them (TorchRL's ``target_*_params``), follow the
+    online ones through ``SoftUpdate``; a loss without them (``BCLoss``) trains as it is.
+
     Every ``log_interval`` steps the batch-averaged outputs of the loss are logged as
     ``<prefix>/<name>``.
 
@@ -353,7 +358,11 @@ def train_offline(
     if steps < 1 or log_interval < 1:
         raise ValueError(f"steps and log_interval must be >= 1, got {steps}, {log_interval}")
     optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
-    updater = SoftUpdate(loss, tau=tau)
+    # TorchRL's own test for target networks (SoftUpdate raises without them).
+    has_targets = any(
+        name.startswith("target_") and name.endswith("_params") for name, _ in loss.named_children()
+    )
+    updater = SoftUpdate(loss, tau=tau) if has_targets else None
     sums, count, metrics = None, 0, {}
     bar = tqdm(range(1, steps + 1), desc=prefix, disable=not progress)
     for step in bar:
@@ -362,7 +371,8 @@ def train_offline(
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
-        updater.step()
+        if updater is not None:
+            updater.step()
         out = out.detach()
         sums, count = (out if sums is None else sums + out), count + 1
         if step % log_interval == 0 or step == steps:
@@ -399,11 +409,12 @@ def train_crr(
 
     Networks from :func:`goal_conditioned_actor` / :func:`goal_conditioned_qvalue` on
     ``in_keys`` (standardized unless ``normalize=False``, goals like their state);
-    :class:`~torchrl_edas.CRRLoss` with temperature ``beta`` (``float("inf")``
-    makes every weight 1: behaviour cloning, the critic then trains but has no effect);
-    batches from :func:`offline_buffer` (hindsight relabelling, then translation by
-    ``bounds`` when given); the loop is :func:`train_offline`. Initialization draws from
-    torch's global generator: seed it first.
+    :class:`~torchrl_edas.CRRLoss` with temperature ``beta``; ``beta=float("inf")``, CRR's
+    limit where every weight is 1, is behaviour cloning and trains the actor alone with
+    TorchRL's :class:`~torchrl.objectives.BCLoss` (a critic would train but have no effect)
+    on the data cast to the networks' dtype; batches from :func:`offline_buffer`
+    (hindsight relabelling, then translation by ``bounds`` when given); the loop is
+    :func:`train_offline`. Initialization draws from torch's global generator: seed it first.
 
     Examples:
         >>> import torch
@@ -417,9 +428,18 @@ def train_crr(
     """
     nets = {"in_keys": in_keys, "num_cells": num_cells, "normalize": normalize}
     actor = goal_conditioned_actor(data, goal_keys=goal_keys, **nets)
-    qvalue = goal_conditioned_qvalue(data, goal_keys=goal_keys, **nets)
-    loss = CRRLoss(actor, qvalue, beta=beta)
-    loss.make_value_estimator(gamma=gamma)
+    if math.isinf(beta):
+        with warnings.catch_warnings():
+            # BCLoss has no target networks, which TorchRL's LossModule warns about.
+            warnings.filterwarnings("ignore", "The name target_actor_network_params")
+            loss = BCLoss(actor)
+        # BCLoss does not cast batches to the networks' dtype (CRRLoss does): cast the data.
+        dtype = next(actor.parameters()).dtype
+        data = data.apply(lambda x: x.to(dtype) if x.is_floating_point() else x)
+    else:
+        qvalue = goal_conditioned_qvalue(data, goal_keys=goal_keys, **nets)
+        loss = CRRLoss(actor, qvalue, beta=beta)
+        loss.make_value_estimator(gamma=gamma)
     buffer = offline_buffer(
         data,
         batch_size=batch_size,
