@@ -102,8 +102,8 @@ class EDASConfig(ExperimentConfig):
     eval_steps: int = 300
     """Steps per evaluation episode."""
     workers: int = 0
-    """Variants trained at once, one process each (0: one per CPU core this process may
-    use; 1: one after another, here). Results do not depend on it."""
+    """Variants trained at once, one process each with num_threads torch threads (0: one per
+    CPU core this process may use; 1: one after another, here). Results do not depend on it."""
 
     QUICK: ClassVar[dict[str, Any]] = {
         "num_trajectories": 4,
