@@ -26,7 +26,6 @@ from torchrl_edas.pipeline import split_evaluators
 from torchrl_edas.tasks import PointMassTask, ReacherTask
 
 TASKS = {"crr_reacher": ReacherTask, "crr_point_mass": PointMassTask}
-DEFAULT_STARTS = {"crr_reacher": "uniform", "crr_point_mass": "matched"}
 
 
 def main() -> None:
@@ -46,12 +45,14 @@ def main() -> None:
     for run in map(Path, args.runs):
         config = json.loads((run / "config.json").read_text())
         results = json.loads((run / "results.json").read_text())
+        # As the example built it: an example without a test_starts field takes the default.
+        starts = {"test_starts": config["test_starts"]} if "test_starts" in config else {}
         evaluator = split_evaluators(
             TASKS[args.example](),
             episodes=config["eval_episodes"],
             steps=config["eval_steps"],
             seed=config["seed"],
-            test_starts=config.get("test_starts", DEFAULT_STARTS[args.example]),
+            **starts,
         )[args.split]
         returns = {}
         for name in {n for pair in pairs for n in pair}:

@@ -184,10 +184,10 @@ def train_variants(
             stages, data, settings, evaluators, seed, distance_bins, crr, logger, workers
         )
     if logger is not None:
+        step = crr["steps"]
         for name, metrics in variants.items():
             for split, values in metrics.items():
                 for metric in ("success", "normalized_return"):
-                    step = crr["steps"]
                     logger.log_scalar(f"eval/{name}/{split}_{metric}", values[metric], step=step)
     return variants
 

@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 from torchrl_edas.augment import EquivariantAugment, _goal_source
 from torchrl_edas.bounds import TranslationBounds, key_str
 from torchrl_edas.objectives import CRRLoss
+from torchrl_edas.objectives.crr import floating_as
 from torchrl_edas.relabel import HindsightRelabel
 
 __all__ = [
@@ -435,7 +436,7 @@ def train_crr(
             loss = BCLoss(actor)
         # BCLoss does not cast batches to the networks' dtype (CRRLoss does): cast the data.
         dtype = next(actor.parameters()).dtype
-        data = data.apply(lambda x: x.to(dtype) if x.is_floating_point() else x)
+        data = floating_as(data, dtype)
     else:
         qvalue = goal_conditioned_qvalue(data, goal_keys=goal_keys, **nets)
         loss = CRRLoss(actor, qvalue, beta=beta)

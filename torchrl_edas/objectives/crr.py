@@ -303,7 +303,7 @@ class CRRLoss(LossModule):
         # select() already gives a TensorDict of our own: copy it again only to cast.
         if all(x.dtype == dtype for x in td.values(True, True) if x.is_floating_point()):
             return td
-        return td.apply(lambda x: x.to(dtype) if x.is_floating_point() else x)
+        return floating_as(td, dtype)
 
     def _qvalues(self, tensordict: TensorDictBase, params: TensorDictBase) -> torch.Tensor:
         """Q of every critic, shape [num_qvalue_nets, *batch]."""
@@ -506,6 +506,11 @@ class CRRLoss(LossModule):
             value_network=None,
             **hyperparams,
         )
+
+
+def floating_as(td: TensorDictBase, dtype: torch.dtype) -> TensorDictBase:
+    """``td`` with its floating-point entries cast to ``dtype`` (the others as they are)."""
+    return td.apply(lambda x: x.to(dtype) if x.is_floating_point() else x)
 
 
 def _check_hyperparameters(**hp) -> None:
