@@ -4,7 +4,9 @@ For each batch size and state size, the same buffer is sampled with no transform
 identity Transform (TorchRL's own cost of having any transform), with two references, and with
 EquivariantAugment; all are interleaved repeat after repeat and the medians compared. The
 references: ``draw`` only draws the ``[batch, dim]`` uniform numbers and keeps them (the least
-any random translation must do), ``naive`` is the textbook version (one draw, one ``lerp``,
+any random translation must do), ``arith`` the arithmetic any translation must do (the draw,
+its ``lerp`` into the bounds and the three adds, read with tensordict's private getters and
+kept, not written back), ``naive`` is the textbook version (one draw, one ``lerp``,
 then ``td.set(k, td.get(k) + u)`` for the state, next state and goal). Then the memory of the
 materialized ``augment(copies=M)`` is compared with on-the-fly augmentation, which stores nothing.
 
@@ -42,6 +44,24 @@ class DrawOnly(Transform):
 
     def forward(self, tensordict):
         self.__dict__["u"] = torch.rand(tensordict.batch_size + self.shape)
+        return tensordict
+
+
+class Arithmetic(Transform):
+    def __init__(self, bounds: TranslationBounds):
+        super().__init__()
+        self.__dict__["bounds"] = bounds.low["observation"], bounds.high["observation"]
+
+    def forward(self, tensordict):
+        low, high = self.__dict__["bounds"]
+        u = torch.lerp(low, high, torch.rand(*tensordict.batch_size, low.shape[0]))
+        nxt = tensordict._get_str("next", None)
+        xs = (
+            tensordict._get_str("observation", None),
+            nxt._get_str("observation", None),
+            tensordict._get_str("goal", None),
+        )
+        self.__dict__["out"] = [x + u for x in xs]
         return tensordict
 
 
@@ -118,12 +138,20 @@ def main() -> None:
     if baseline is not None:
         print(f"baseline: EquivariantAugment at {args.baseline}")
     print()
-    names = ("none", "identity", "draw", "naive", "edas", *(("baseline",) if baseline else ()))
+    names = (
+        "none",
+        "identity",
+        "draw",
+        "arith",
+        "naive",
+        "edas",
+        *(("baseline",) if baseline else ()),
+    )
     print(
         f"{'batch':>6} {'dim':>4}"
         + "".join(f"{n + ' us':>12}" for n in names)
         + "".join(f"{n + '/ident':>15}" for n in names[2:])
-        + f"{'edas/naive':>12}"
+        + f"{'edas/naive':>12}{'edas/arith':>12}"
     )
     for batch in (256, 4096):
         for dim in (4, 64):
@@ -132,6 +160,7 @@ def main() -> None:
                 "none": buffer(data, batch, None),
                 "identity": buffer(data, batch, Identity()),
                 "draw": buffer(data, batch, DrawOnly(dim)),
+                "arith": buffer(data, batch, Arithmetic(bounds_for(dim))),
                 "naive": buffer(data, batch, Naive(bounds_for(dim))),
                 "edas": buffer(
                     data,
@@ -154,7 +183,7 @@ def main() -> None:
                 f"{batch:>6} {dim:>4}"
                 + "".join(f"{med[n]:>12.1f}" for n in names)
                 + "".join(f"{med[n] / med['identity']:>15.3f}" for n in names[2:])
-                + f"{med['edas'] / med['naive']:>12.3f}"
+                + f"{med['edas'] / med['naive']:>12.3f}{med['edas'] / med['arith']:>12.3f}"
             )
 
     data = dataset(args.size, 4)

@@ -4,10 +4,12 @@ One update = ``rb.sample()`` + loss + backward + optimizer step + SoftUpdate of 
 at batch 256 with 256x256 MLPs on goal-conditioned inputs (position, velocity, goal: 6 dims;
 2-D actions). TorchRL's TD3BCLoss and IQLLoss get the same networks (copies of the same
 initialisation) and the same buffer; a plain-PyTorch CRR step of the same size (the
-prototype's kind of code) is the reference. Each TorchRL loss runs eagerly with vmap over its
-critic ensemble (TorchRL's default), eagerly with a Python loop instead (``deactivate_vmap``;
-faster on CPU), and, with ``--compile``, with its update under ``torch.compile``. Configurations are
-interleaved repeat after repeat and medians reported, so background load hits all alike.
+prototype's kind of code) is the reference, and a plain-PyTorch TD3+BC step doing
+TD3BCLoss's work measures what TorchRL's structures cost a loss TorchRL ships. Each TorchRL
+loss runs eagerly with vmap over its critic ensemble (TorchRL's default), eagerly with a
+Python loop instead (``deactivate_vmap``; faster on CPU), and, with ``--compile``, with its
+update under ``torch.compile``. Configurations are interleaved repeat after repeat and medians
+reported, so background load hits all alike.
 ``--baseline REV`` adds CRRLoss as it was at git revision REV (eager and loop), so a change to
 ``crr.py`` is timed before and after in the same run. ``--find-spec`` adds each TorchRL loss in
 the loop mode with ``importlib.util.find_spec`` memoized while it runs (mode ``loop+spec``), which
@@ -112,60 +114,32 @@ class TorchRLStep:
         self.updater.step()
 
 
-class PlainCRRStep:
-    """The same CRR update written in plain PyTorch: the reference for CRRLoss's overhead.
+def _mlp(i: int, o: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(i, 256), nn.Tanh(), nn.Linear(256, 256), nn.Tanh(), nn.Linear(256, o)
+    )
 
-    The same work as CRRLoss's default: 2 critics, 4 policy samples per state for the mean
-    baseline, next actions from a target policy, Q(s, a) of the TD loss reused for the
-    advantage; only the metadata CRRLoss logs (TD error, weight statistics) is left out.
-    """
 
-    def __init__(self, rb, compiled: bool):
+def _q(critics, obs, act):
+    x = torch.cat([obs, act], -1)
+    return torch.stack([c(x).squeeze(-1) for c in critics])
+
+
+class PlainStep:
+    """A plain-PyTorch update: the batch read from the buffer as tensors, then the target
+    update as one ``_foreach_lerp_`` over the parameters."""
+
+    def __init__(self, rb, compiled: bool, actor_out: int):
         torch.manual_seed(0)
-
-        def mlp(i, o):
-            return nn.Sequential(
-                nn.Linear(i, 256), nn.Tanh(), nn.Linear(256, 256), nn.Tanh(), nn.Linear(256, o)
-            )
-
-        self.actor = mlp(OBS, 2 * ACT)
-        self.critics = nn.ModuleList([mlp(OBS + ACT, 1) for _ in range(2)])
+        self.actor = _mlp(OBS, actor_out)
+        self.critics = nn.ModuleList([_mlp(OBS + ACT, 1) for _ in range(2)])
         self.target_actor, self.target_critics = map(copy.deepcopy, (self.actor, self.critics))
         params = [*self.actor.parameters(), *self.critics.parameters()]
         self.optim = torch.optim.Adam(params, lr=3e-4)
         self.rb = rb
         self.update = torch.compile(self._update) if compiled else self._update
 
-    @staticmethod
-    def _dist(actor, obs):
-        loc, scale = actor(obs).chunk(2, -1)
-        base = torch.distributions.Normal(loc, nn.functional.softplus(scale) + 1e-4)
-        return torch.distributions.TransformedDistribution(
-            base, [torch.distributions.TanhTransform(cache_size=1)]
-        )
-
-    @staticmethod
-    def _q(critics, obs, act):
-        x = torch.cat([obs, act], -1)
-        return torch.stack([c(x).squeeze(-1) for c in critics])
-
-    def _update(self, obs, act, next_obs, reward, alive):
-        with torch.no_grad():
-            next_act = self._dist(self.target_actor, next_obs).sample()
-            target = reward + 0.99 * alive * self._q(self.target_critics, next_obs, next_act).amin(
-                0
-            )
-        q = self._q(self.critics, obs, act)
-        loss_q = ((q - target) ** 2).mean(-1).sum()
-        dist = self._dist(self.actor, obs)
-        with torch.no_grad():
-            sampled = dist.sample((4,))
-            # Reused, as CRRLoss.forward does, instead of a second pass of the critics.
-            q_data = q.detach().mean(0)
-            q_pi = self._q(self.critics, obs.expand(4, *obs.shape), sampled).mean(0)
-            weight = torch.exp(q_data - q_pi.mean(0)).clamp_max(20.0)
-        log_prob = dist.log_prob(act.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1)
-        loss = loss_q - (weight * log_prob).mean()
+    def _step(self, loss):
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         self.optim.step()
@@ -184,6 +158,77 @@ class PlainCRRStep:
             ):
                 torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), 0.005)
 
+
+class PlainCRRStep(PlainStep):
+    """The same CRR update written in plain PyTorch: the reference for CRRLoss's overhead.
+
+    The same work as CRRLoss's default: 2 critics, 4 policy samples per state for the mean
+    baseline, next actions from a target policy, Q(s, a) of the TD loss reused for the
+    advantage; only the metadata CRRLoss logs (TD error, weight statistics) is left out.
+    """
+
+    def __init__(self, rb, compiled: bool):
+        super().__init__(rb, compiled, 2 * ACT)
+
+    @staticmethod
+    def _dist(actor, obs):
+        loc, scale = actor(obs).chunk(2, -1)
+        base = torch.distributions.Normal(loc, nn.functional.softplus(scale) + 1e-4)
+        return torch.distributions.TransformedDistribution(
+            base, [torch.distributions.TanhTransform(cache_size=1)]
+        )
+
+    def _update(self, obs, act, next_obs, reward, alive):
+        with torch.no_grad():
+            next_act = self._dist(self.target_actor, next_obs).sample()
+            target = reward + 0.99 * alive * _q(self.target_critics, next_obs, next_act).amin(0)
+        q = _q(self.critics, obs, act)
+        loss_q = ((q - target) ** 2).mean(-1).sum()
+        dist = self._dist(self.actor, obs)
+        with torch.no_grad():
+            sampled = dist.sample((4,))
+            # Reused, as CRRLoss.forward does, instead of a second pass of the critics.
+            q_data = q.detach().mean(0)
+            q_pi = _q(self.critics, obs.expand(4, *obs.shape), sampled).mean(0)
+            weight = torch.exp(q_data - q_pi.mean(0)).clamp_max(20.0)
+        log_prob = dist.log_prob(act.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1)
+        return self._step(loss_q - (weight * log_prob).mean())
+
+
+class PlainTD3BCStep(PlainStep):
+    """TD3BCLoss's update in plain PyTorch: TorchRL's own overhead on a loss it ships.
+
+    The same work as TD3BCLoss's forward: target actions smoothed by clipped noise (0.2,
+    0.5), the min of 2 target critics, both critics evaluated on the policy's action with
+    their parameters detached (TorchRL runs the ensemble and uses the first), ``alpha = 2.5``.
+    """
+
+    def __init__(self, rb, compiled: bool):
+        super().__init__(rb, compiled, ACT)
+
+    def _update(self, obs, act, next_obs, reward, alive):
+        with torch.no_grad():
+            noise = (torch.randn_like(act) * 0.2).clamp(-0.5, 0.5)
+            next_act = (torch.tanh(self.target_actor(next_obs)) + noise).clamp(-1, 1)
+            target = reward + 0.99 * alive * _q(self.target_critics, next_obs, next_act).amin(0)
+        q = _q(self.critics, obs, act)
+        loss_q = ((q - target) ** 2).mean(-1).sum()
+        pi = torch.tanh(self.actor(obs))
+        x = torch.cat([obs, pi], -1)
+        q_pi = torch.stack(
+            [
+                torch.func.functional_call(
+                    c, {n: p.detach() for n, p in c.named_parameters()}, (x,)
+                ).squeeze(-1)
+                for c in self.critics
+            ]
+        )[0]
+        lmbd = 2.5 / q_pi.abs().mean().detach()
+        loss_actor = (-lmbd * q_pi).mean() + nn.functional.mse_loss(pi, act)
+        return self._step(loss_q + loss_actor)
+
+
+PLAIN = {"plain CRR": PlainCRRStep, "plain TD3BC": PlainTD3BCStep}
 
 _memoized_find_spec = functools.lru_cache(maxsize=None)(importlib.util.find_spec)
 
@@ -216,11 +261,12 @@ def configurations(
     """(loss, mode) pairs; modes: eager (vmap over critics), loop (no vmap), loop+spec (loop,
     find_spec memoized), compiled."""
     losses = ("CRRLoss", *([f"CRRLoss@{baseline}"] if baseline else []), "TD3BCLoss", "IQLLoss")
-    configs = [(n, "eager") for n in (*losses, "plain CRR")] + [(n, "loop") for n in losses]
+    plain = ("plain CRR", "plain TD3BC")
+    configs = [(n, "eager") for n in (*losses, *plain)] + [(n, "loop") for n in losses]
     if find_spec:
         configs += [(n, "loop+spec") for n in losses]
     if compile_too:
-        configs += [(n, "compiled") for n in (*losses, "plain CRR")]
+        configs += [(n, "compiled") for n in (*losses, *plain)]
     return configs
 
 
@@ -245,8 +291,8 @@ def main() -> None:
     nets = networks()
     steps = {}
     for name, mode in configurations(args.compile, args.baseline, args.find_spec):
-        if name == "plain CRR":
-            steps[name, mode] = PlainCRRStep(rb, mode == "compiled")
+        if name in PLAIN:
+            steps[name, mode] = PLAIN[name](rb, mode == "compiled")
         else:
             step = TorchRLStep(name, nets, rb, mode == "compiled", mode.startswith("loop"))
             steps[name, mode] = FindSpecMemoized(step) if mode == "loop+spec" else step
@@ -272,8 +318,11 @@ def main() -> None:
             others = [n for n, m in steps if m == mode and n != "CRRLoss"]
             ratios = ", ".join(f"{crr / med[o, mode]:.2f}x {o}" for o in others)
             print(f"  CRRLoss {mode}: {ratios}")
-        plain = med["plain CRR", "eager"]
-        print(f"  CRRLoss loop / plain CRR eager: {med['CRRLoss', 'loop'] / plain:.2f}x")
+        for loss, plain in (("CRRLoss", "plain CRR"), ("TD3BCLoss", "plain TD3BC")):
+            ratios = ", ".join(
+                f"{mode} {med[loss, mode] / med[plain, 'eager']:.2f}x" for mode in ("eager", "loop")
+            )
+            print(f"  {loss} / {plain} eager: {ratios}")
     print(f"load average at end: {os.getloadavg()} (other engineers share this machine)")
 
 

@@ -2,12 +2,14 @@
 accurate dynamics model or a smaller lambda_e narrows it.
 
 The paper (Fig. 4) translates only the shoulder angle. For each seed, dynamics budget and
-``lambda_e``, fits a DynamicsModel and BoundLearner (Eq. 2) on the 100-trajectory dataset and
-prints each angle's width against its range in the data and the wrist against the shoulder.
-Writes ``reacher_bounds.json`` and ``reacher_bounds.png`` to ``--out``.
+``lambda_e``, fits a DynamicsModel and BoundLearner (Eq. 2 by default; ``--objective
+relative`` for Eq. 4, with ``--tolerance``) on the 100-trajectory dataset and prints each
+angle's width against its range in the data and the wrist against the shoulder. Writes
+``<stem>.json`` and ``<stem>.png`` to ``--out``.
 
     python benchmarks/reacher_bounds.py [--seeds 0] [--dynamics-steps 3000 10000]
-        [--lambda-e 3e-3] [--threads 1] [--out benchmarks/results]
+        [--lambda-e 3e-3] [--objective equivariance] [--tolerance shared] [--threads 1]
+        [--out benchmarks/results] [--stem reacher_bounds]
 """
 
 from __future__ import annotations
@@ -31,8 +33,11 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--dynamics-steps", type=int, nargs="+", default=[3000, 10000])
     parser.add_argument("--lambda-e", type=float, nargs="+", default=[3e-3])
+    parser.add_argument("--objective", choices=["equivariance", "relative"], default="equivariance")
+    parser.add_argument("--tolerance", choices=["shared", "per_dim"], default="shared")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="benchmarks/results")
+    parser.add_argument("--stem", default="reacher_bounds", help="output file name, no suffix")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -46,7 +51,10 @@ def main() -> None:
             model = DynamicsModel(state_keys=KEYS)
             fit = model.fit(data, steps=steps, seed=seed, progress=False)
             for lambda_e in args.lambda_e:
-                learner = BoundLearner(state_keys=KEYS, lambda_e=lambda_e)
+                tolerance = {"tolerance": args.tolerance} if args.objective == "relative" else {}
+                learner = BoundLearner(
+                    state_keys=KEYS, objective=args.objective, lambda_e=lambda_e, **tolerance
+                )
                 bounds = learner.fit(data, model, seed=seed, progress=False)
                 shoulder, wrist = bounds.width["position"].tolist()
                 row = {
@@ -73,11 +81,12 @@ def main() -> None:
                     f"{row['wrist_over_shoulder']:.1%} of the shoulder's width",
                     flush=True,
                 )
-    png, js = save_figure(plot(rows), out / "reacher_bounds", {"command": vars(args), "rows": rows})
+    title = "Eq. 2" if args.objective == "equivariance" else f"Eq. 4, {args.tolerance} tolerance"
+    png, js = save_figure(plot(rows, title), out / args.stem, {"command": vars(args), "rows": rows})
     print(f"wrote {js} and {png}")
 
 
-def plot(rows: list[dict]) -> Figure:
+def plot(rows: list[dict], objective: str) -> Figure:
     fig = Figure(figsize=(7.5, 3.4))
     ax = fig.subplots()
     # seed, dynamics steps (thousands), lambda_e: short, so a dozen bars stay readable.
@@ -89,7 +98,7 @@ def plot(rows: list[dict]) -> Figure:
     ax.set_xticks(range(len(rows)), labels, fontsize=7)
     ax.set_xlabel("seed / dynamics steps / lambda_e")
     ax.set_ylabel("learned wrist width (fraction)")
-    ax.set_title("Planar Reacher hard: the wrist bound (Eq. 2)", fontsize=9)
+    ax.set_title(f"Planar Reacher hard: the wrist bound ({objective})", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig

@@ -322,6 +322,7 @@ def test_inside_an_env_is_a_clear_error():
     [
         ("velocity", "'velocity' not found"),
         (("next", "position"), "'next.position' not found"),
+        ("next", "'next.position' not found"),
         ("goal", "'goal' not found"),
     ],
 )
@@ -572,4 +573,32 @@ def test_goal_dims_need_a_flat_state_and_the_right_goal_shape():
         {"s": torch.zeros(5, 3), "goal": torch.zeros(5, 3), "next": {"s": torch.zeros(5, 3)}}, [5]
     )
     with pytest.raises(ValueError, match=r"'goal' \(it moves with 's'\) has shape \(5, 3\)"):
+        t(data)
+
+
+def test_nested_state_and_goal_keys_move_together():
+    n = 6
+    pos = torch.randn(n, 2)
+    data = TensorDict(
+        {
+            ("agent", "pos"): pos,
+            ("task", "goal"): torch.ones(n, 2),
+            ("next", "agent", "pos"): pos + 0.5,
+        },
+        [n],
+    )
+    t = EquivariantAugment(
+        TranslationBounds({("agent", "pos"): ([-1.0, -1.0], [1.0, 1.0])}),
+        goal_keys={("task", "goal"): ("agent", "pos")},
+    )
+    out = t(data.clone())
+    u = t.last_offsets["agent", "pos"]
+    assert (u != 0).all()
+    torch.testing.assert_close(out["agent", "pos"], pos + u)
+    torch.testing.assert_close(
+        out["next", "agent", "pos"] - out["agent", "pos"], torch.full((n, 2), 0.5)
+    )
+    torch.testing.assert_close(out["task", "goal"] - out["agent", "pos"], 1 - pos)
+    del data["next", "agent"]
+    with pytest.raises(KeyError, match=r"'next\.agent\.pos' not found"):
         t(data)

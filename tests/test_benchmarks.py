@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -39,3 +40,27 @@ def test_paired_gain_reproduces_the_runs_returns(tmp_path):
         assert row["gain"] == pytest.approx(expected, abs=1e-9)
         assert row["ci95"][0] <= row["gain"] <= row["ci95"][1]
         assert row["episodes"] == 4 and 0 <= row["better_share"] + row["worse_share"] <= 1
+
+
+def test_augment_overhead_prints_every_configuration():
+    out = script("benchmarks/augment_overhead.py", "--repeats", "1", "--calls", "2",
+                 "--size", "5000", "--copies", "2").stdout  # fmt: skip
+    rows = [line.split() for line in out.splitlines() if line.strip()[:1].isdigit()]
+    assert [(r[0], r[1]) for r in rows] == [("256", "4"), ("256", "64"), ("4096", "4"),
+                                            ("4096", "64")]  # fmt: skip
+    # none, identity, draw, arith, naive, edas times, then 4 ratios to identity and 2 to refs.
+    assert all(len(r) == 2 + 6 + 4 + 2 and all(float(x) > 0 for x in r[2:]) for r in rows)
+    assert "augment(copies=2) holds" in out and "(2.0x the dataset)" in out
+
+
+def test_crr_throughput_times_every_loss_and_its_plain_reference():
+    out = script("benchmarks/crr_throughput.py", "--threads", "1", "--repeats", "1",
+                 "--steps", "1", "--warmup", "1").stdout  # fmt: skip
+    rate = re.compile(r"^  (\S.*?)\s+(eager|loop)\s+([\d.]+)  \(")
+    rates = {(m[1], m[2]): float(m[3]) for m in map(rate.match, out.splitlines()) if m is not None}
+    names = ["CRRLoss", "TD3BCLoss", "IQLLoss"]
+    expected = {(n, "eager") for n in [*names, "plain CRR", "plain TD3BC"]}
+    expected |= {(n, "loop") for n in names}
+    assert set(rates) == expected and all(r > 0 for r in rates.values())
+    assert "CRRLoss / plain CRR eager: eager" in out
+    assert "TD3BCLoss / plain TD3BC eager: eager" in out

@@ -118,6 +118,10 @@ class EquivariantAugment(Transform):
             self._shapes[i] if dims is None else torch.Size([_count(dims)])
             for _, _, dims, i in self._targets
         ]
+        # Each target is read and written in the tensordict that holds it (the root, "next"),
+        # found once per call: a nested key looked up from the root costs a lookup per level.
+        self._parents = list(dict.fromkeys(t[0][:-1] for t in self._targets))
+        self._parent_of = [self._parents.index(t[0][:-1]) for t in self._targets]
         # Flat buffers: one random draw per call covers every dimension of every key, and
         # rb.dumps()/loads() save and restore them with the transform's state_dict.
         self.register_buffer("low", torch.cat([bounds.low.get(k).reshape(-1) for k in state_keys]))
@@ -126,6 +130,8 @@ class EquivariantAugment(Transform):
         )
         self._last: tuple[torch.Tensor, torch.Size] | None = None
         self._cache: dict = {}
+        # The expected shape of every target for the last batch shape seen.
+        self._expected: tuple[torch.Size, list[torch.Size]] | None = None
         # One state key with a flat feature shape: the flat draw is already its offset.
         self._flat_is_key = len(state_keys) == 1 and len(self._shapes[0]) == 1
 
@@ -197,7 +203,9 @@ class EquivariantAugment(Transform):
         gen = self.generator
         device = gen.device if gen is not None else like.device
         low, high = self._bounds_as(device, like.dtype)
-        eps = torch.rand((n, low.shape[0]), generator=gen, device=device, dtype=like.dtype)
+        # Sizes as separate ints: a size tuple costs torch's argument parser more than the
+        # draw of a Point Mass batch.
+        eps = torch.rand(n, low.shape[0], generator=gen, device=device, dtype=like.dtype)
         # lerp computes high - (high - low) * (1 - eps) for eps >= 0.5, so draws never
         # round past high (low + width * eps can, by one ulp).
         flat = torch.lerp(low, high, eps)
@@ -206,7 +214,7 @@ class EquivariantAugment(Transform):
             flat = flat * keep
         if groups is not None:
             flat = flat[groups.to(device)]
-        if flat.device != like.device:
+        if gen is not None and flat.device != like.device:
             flat = flat.to(like.device)
         return flat if len(batch_shape) == 1 else flat.view(batch_shape + low.shape)
 
@@ -215,20 +223,27 @@ class EquivariantAugment(Transform):
     ) -> TensorDictBase:
         """Translates ``tensordict`` by fresh offsets, or by ``offsets`` when given."""
         batch_shape = tensordict.batch_size
+        if self._expected is None or self._expected[0] != batch_shape:
+            self.__dict__["_expected"] = (
+                batch_shape,
+                [batch_shape + shape for shape in self._target_shapes],
+            )
+        parents = [_parent(tensordict, path) for path in self._parents]
         # Read and check every target before anything is written: a bad batch fails whole.
         # tensordict's private getters and setters skip the checks that ours make redundant
         # (the sum of a batch entry and its offset has the entry's shape and device); TorchRL's
         # step_mdp takes the same route. The public ones cost more than the translation.
         values = []
-        for (key, required, _, i), shape in zip(self._targets, self._target_shapes):
-            x = tensordict._get_tuple(key, None)
+        for (key, required, _, i), j, expected in zip(
+            self._targets, self._parent_of, self._expected[1]
+        ):
+            parent = parents[j]
+            x = None if parent is None else parent._get_str(key[-1], None)
             if x is None:
                 if required:
                     self._missing(tensordict, key)
-            else:
-                expected = batch_shape + shape
-                if x.shape != expected or not x.is_floating_point():
-                    self._check(tensordict, key, x, expected, self.state_keys[i])
+            elif x.shape != expected or not x.is_floating_point():
+                self._check(tensordict, key, x, expected, self.state_keys[i])
             values.append(x)
         if offsets is None:
             flat = self._draw(tensordict, values[0])
@@ -239,12 +254,12 @@ class EquivariantAugment(Transform):
                 for k, s in zip(self.state_keys, self._shapes)
             ]
             flat = torch.cat([u.reshape(*batch_shape, -1) for u in per_key], dim=-1)
-        for (key, _, dims, i), x in zip(self._targets, values):
+        for (key, _, dims, i), j, x in zip(self._targets, self._parent_of, values):
             if x is not None:
                 u = per_key[i] if dims is None else per_key[i][..., dims]
                 if u.dtype != x.dtype:
                     u = u.to(x.dtype)
-                tensordict._set_tuple(key, x + u, inplace=False, validated=True)
+                parents[j]._set_str(key[-1], x + u, inplace=False, validated=True)
         # Straight into __dict__: nn.Module.__setattr__ costs more than the rest of this line.
         self.__dict__["_last"] = (flat, batch_shape)
         return tensordict
@@ -356,6 +371,15 @@ def _count(dims) -> int:
 
 def _dims_list(dims) -> list[int]:
     return list(range(dims.start, dims.stop)) if isinstance(dims, slice) else dims.tolist()
+
+
+def _parent(tensordict: TensorDictBase, path: tuple[str, ...]) -> TensorDictBase | None:
+    """The tensordict at ``path`` inside ``tensordict``, or None where there is none."""
+    for part in path:
+        tensordict = tensordict._get_str(part, None)
+        if not isinstance(tensordict, TensorDictBase):
+            return None
+    return tensordict
 
 
 def _tuple(key: NestedKey) -> tuple[str, ...]:
