@@ -33,6 +33,7 @@ STATE_KEYS = ["position", "velocity"]  # position = (shoulder, wrist) angles
 GOAL_KEYS = {"goal": "position"}
 OBS_KEYS = ["position", "velocity", "goal"]
 VARIANTS = ("none", "edas", "oracle", "bc_none", "bc_edas")
+OBJECTIVES = {"equivariance": "Eq. 2", "relative": "Eq. 4"}
 
 
 @dataclasses.dataclass
@@ -52,11 +53,16 @@ class Config(EDASConfig):
     relabelled goals would ask BC to imitate moving actions at the goal itself)."""
     variants: tuple[str, ...] = VARIANTS
     """Which of none, edas, oracle, bc_none, bc_edas to train."""
+    objective: str = "equivariance"
+    """Bound objective: equivariance (Eq. 2, the default) or relative (Eq. 4, one shared
+    tolerance); docs/results.md compares the wrist widths they give."""
 
 
 def main(cfg: Config) -> dict:
     if unknown := set(cfg.variants) - set(VARIANTS):
         raise ValueError(f"unknown variants {sorted(unknown)}; choose from {VARIANTS}")
+    if cfg.objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {list(OBJECTIVES)}, got {cfg.objective!r}")
     stages, logger = start_run(cfg, "crr_reacher")  # threads, seeds, cache, logger
     out = Path(cfg.output_dir)
     task = ReacherTask()
@@ -68,8 +74,11 @@ def main(cfg: Config) -> dict:
         kind="tensordict",
     )
 
-    # Steps 1 and 2: dynamics model, then bounds (Eq. 2) and the entropy-only ablation.
-    edas = learn_bounds(stages, data, state_keys=STATE_KEYS, logger=logger, **cfg.bound_kwargs())
+    # Steps 1 and 2: dynamics model, then bounds and the entropy-only ablation.
+    edas = learn_bounds(
+        stages, data, state_keys=STATE_KEYS, objective=cfg.objective, logger=logger,
+        **cfg.bound_kwargs(),
+    )  # fmt: skip
     bounds = edas["bounds"]
     print(bounds)
     report = symmetry_report(bounds, data)
@@ -101,7 +110,7 @@ def main(cfg: Config) -> dict:
     # Figures: Fig. 4 (bounds over iterations), Fig. 5d (returns).
     plot_bounds_history(
         {
-            "equivariance objective (Eq. 2)": edas["history"],
+            f"{cfg.objective} objective ({OBJECTIVES[cfg.objective]})": edas["history"],
             "entropy only (ablation)": edas["ablation_history"],
         },
         out / "fig4_bounds",

@@ -100,6 +100,19 @@ def test_changed_config_is_refused_in_the_same_folder(tmp_path):
     assert proc.returncode != 0 and "crr_steps" in proc.stderr
 
 
+def test_reacher_learns_its_bounds_with_either_objective(tmp_path):
+    args = ["--quick", "--no-progress", "--variants", "none", "edas", "--objective"]
+    run("crr_reacher.py", tmp_path, *args, "relative")
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["config"]["objective"] == "relative"
+    assert "relative objective (Eq. 4)" in (tmp_path / "fig4_bounds.json").read_text()
+    script = str(ROOT / "examples" / "crr_reacher.py")
+    cmd = [sys.executable, script, "--output-dir", str(tmp_path / "bad"), *args, "entropy"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode != 0 and "objective must be one of" in proc.stderr
+    assert "'entropy'" in proc.stderr
+
+
 def test_help_comes_from_the_config_docstrings():
     proc = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "crr_point_mass.py"), "--help"],
