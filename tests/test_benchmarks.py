@@ -64,3 +64,14 @@ def test_crr_throughput_times_every_loss_and_its_plain_reference():
     assert set(rates) == expected and all(r > 0 for r in rates.values())
     assert "CRRLoss / plain CRR eager: eager" in out
     assert "TD3BCLoss / plain TD3BC eager: eager" in out
+
+
+@pytest.mark.slow
+def test_reacher_bounds_reports_the_wrist_against_its_range_and_the_shoulder(tmp_path):
+    script("benchmarks/reacher_bounds.py", "--dynamics-steps", "20", "--lambda-e", "1e-3",
+           "--objective", "relative", "--out", str(tmp_path), "--stem", "rb")  # fmt: skip
+    report = json.loads((tmp_path / "rb.json").read_text())
+    assert report["command"]["objective"] == "relative" and (tmp_path / "rb.png").exists()
+    (row,) = report["rows"]
+    assert row["wrist_over_range"] == pytest.approx(row["wrist_width"] / row["angle_ranges"][1])
+    assert row["wrist_over_shoulder"] == pytest.approx(row["wrist_width"] / row["shoulder_width"])
