@@ -14,7 +14,7 @@ materialized ``augment(copies=M)`` is compared with on-the-fly augmentation, whi
 (``edas@REV``), so a change is timed before and after in the same run.
 
     python benchmarks/augment_overhead.py [--repeats 30] [--calls 200] [--threads 1]
-        [--baseline REV]
+        [--batches 256 4096] [--dims 4 64] [--baseline REV]
 """
 
 from __future__ import annotations
@@ -123,6 +123,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--calls", type=int, default=200)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--batches", type=int, nargs="+", default=[256, 4096])
+    parser.add_argument("--dims", type=int, nargs="+", default=[4, 64], help="state sizes")
     parser.add_argument("--size", type=int, default=100_000, help="transitions in the buffer")
     parser.add_argument("--copies", type=int, default=10, help="M for augment(copies=M)")
     parser.add_argument("--baseline", metavar="REV", help="also time augment.py at revision REV")
@@ -153,8 +155,8 @@ def main() -> None:
         + "".join(f"{n + '/ident':>15}" for n in names[2:])
         + f"{'edas/naive':>12}{'edas/arith':>12}"
     )
-    for batch in (256, 4096):
-        for dim in (4, 64):
+    for batch in args.batches:
+        for dim in args.dims:
             data = dataset(args.size, dim)
             rbs = {
                 "none": buffer(data, batch, None),
