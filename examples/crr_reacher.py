@@ -33,6 +33,9 @@ STATE_KEYS = ["position", "velocity"]  # position = (shoulder, wrist) angles
 GOAL_KEYS = {"goal": "position"}
 OBS_KEYS = ["position", "velocity", "goal"]
 VARIANTS = ("none", "edas", "oracle", "bc_none", "bc_edas")
+# On request only: EDAS with its learned shoulder bound alone, which tells the shoulder's share
+# of EDAS's test return from that of the small wrist and velocity offsets Eq. 2 lets through.
+DIAGNOSTICS = ("edas_shoulder",)
 OBJECTIVES = {"equivariance": "Eq. 2", "relative": "Eq. 4"}
 
 
@@ -52,15 +55,18 @@ class Config(EDASConfig):
     """Hindsight relabelling share of the behaviour-cloning variants (0: the data's own goals;
     relabelled goals would ask BC to imitate moving actions at the goal itself)."""
     variants: tuple[str, ...] = VARIANTS
-    """Which of none, edas, oracle, bc_none, bc_edas to train."""
+    """Which of none, edas, oracle, bc_none, bc_edas (and edas_shoulder: the learned shoulder
+    bound alone) to train."""
     objective: str = "equivariance"
     """Bound objective: equivariance (Eq. 2, the default) or relative (Eq. 4, one shared
     tolerance); docs/results.md compares the wrist widths they give."""
 
 
 def main(cfg: Config) -> dict:
-    if unknown := set(cfg.variants) - set(VARIANTS):
-        raise ValueError(f"unknown variants {sorted(unknown)}; choose from {VARIANTS}")
+    if unknown := set(cfg.variants) - set(VARIANTS + DIAGNOSTICS):
+        raise ValueError(
+            f"unknown variants {sorted(unknown)}; choose from {VARIANTS + DIAGNOSTICS}"
+        )
     if cfg.objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {list(OBJECTIVES)}, got {cfg.objective!r}")
     stages, logger = start_run(cfg, "crr_reacher")  # threads, seeds, cache, logger
@@ -94,6 +100,7 @@ def main(cfg: Config) -> dict:
         "none": {"bounds": None},
         "edas": {"bounds": bounds},
         "oracle": {"bounds": oracle},
+        "edas_shoulder": {"bounds": shoulder_only(bounds)},
         "bc_none": {"bounds": None, **bc},
         "bc_edas": {"bounds": bounds, **bc},
     }
@@ -130,6 +137,15 @@ def main(cfg: Config) -> dict:
     )
     write_results(out, results)
     return results
+
+
+def shoulder_only(bounds: TranslationBounds) -> TranslationBounds:
+    """``bounds`` with every dimension but the shoulder angle fixed at 0."""
+    low, high = bounds.low.clone(), bounds.high.clone()
+    for td in (low, high):
+        td["position"][1:] = 0.0  # the wrist
+        td["velocity"][:] = 0.0
+    return TranslationBounds(low=low, high=high)
 
 
 def reacher_claims(variants, bounds, data) -> dict:

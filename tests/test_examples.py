@@ -101,16 +101,36 @@ def test_changed_config_is_refused_in_the_same_folder(tmp_path):
 
 
 def test_reacher_learns_its_bounds_with_either_objective(tmp_path):
-    args = ["--quick", "--no-progress", "--variants", "none", "edas", "--objective"]
-    run("crr_reacher.py", tmp_path, *args, "relative")
+    args = ["--quick", "--no-progress", "--variants", "none", "edas", "edas_shoulder"]
+    run("crr_reacher.py", tmp_path, *args, "--objective", "relative")
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["config"]["objective"] == "relative"
+    assert list(results["variants"]) == ["none", "edas", "edas_shoulder"]
     assert "relative objective (Eq. 4)" in (tmp_path / "fig4_bounds.json").read_text()
     script = str(ROOT / "examples" / "crr_reacher.py")
-    cmd = [sys.executable, script, "--output-dir", str(tmp_path / "bad"), *args, "entropy"]
+    cmd = [sys.executable, script, "--output-dir", str(tmp_path / "bad"), *args, "--objective"]
+    cmd.append("entropy")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode != 0 and "objective must be one of" in proc.stderr
     assert "'entropy'" in proc.stderr
+
+
+def test_shoulder_only_bounds_keep_the_shoulder_and_fix_the_rest():
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        from crr_reacher import shoulder_only
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    from torchrl_edas import TranslationBounds
+
+    bounds = TranslationBounds(
+        {"position": ([-4.5, -0.3], [4.8, 0.2]), "velocity": ([-0.1, -0.2], [0.1, 0.3])}
+    )
+    only = shoulder_only(bounds)
+    assert only.low["position"].tolist() == [-4.5, 0.0]
+    assert only.high["position"].tolist() == pytest.approx([4.8, 0.0])
+    assert only.width["velocity"].tolist() == [0.0, 0.0]
+    assert bounds.width["velocity"].tolist() != [0.0, 0.0]  # the input is left as it was
 
 
 def test_help_comes_from_the_config_docstrings():
