@@ -51,9 +51,12 @@ def main() -> None:
             model = DynamicsModel(state_keys=KEYS)
             fit = model.fit(data, steps=steps, seed=seed, progress=False)
             for lambda_e in args.lambda_e:
-                tolerance = {"tolerance": args.tolerance} if args.objective == "relative" else {}
+                # BoundLearner refuses per_dim without the relative objective.
                 learner = BoundLearner(
-                    state_keys=KEYS, objective=args.objective, lambda_e=lambda_e, **tolerance
+                    state_keys=KEYS,
+                    objective=args.objective,
+                    lambda_e=lambda_e,
+                    tolerance=args.tolerance,
                 )
                 bounds = learner.fit(data, model, seed=seed, progress=False)
                 shoulder, wrist = bounds.width["position"].tolist()

@@ -130,8 +130,6 @@ class EquivariantAugment(Transform):
         )
         self._last: tuple[torch.Tensor, torch.Size] | None = None
         self._cache: dict = {}
-        # The expected shape of every target for the last batch shape seen.
-        self._expected: tuple[torch.Size, list[torch.Size]] | None = None
         # One state key with a flat feature shape: the flat draw is already its offset.
         self._flat_is_key = len(state_keys) == 1 and len(self._shapes[0]) == 1
 
@@ -223,27 +221,24 @@ class EquivariantAugment(Transform):
     ) -> TensorDictBase:
         """Translates ``tensordict`` by fresh offsets, or by ``offsets`` when given."""
         batch_shape = tensordict.batch_size
-        if self._expected is None or self._expected[0] != batch_shape:
-            self.__dict__["_expected"] = (
-                batch_shape,
-                [batch_shape + shape for shape in self._target_shapes],
-            )
         parents = [_parent(tensordict, path) for path in self._parents]
         # Read and check every target before anything is written: a bad batch fails whole.
         # tensordict's private getters and setters skip the checks that ours make redundant
         # (the sum of a batch entry and its offset has the entry's shape and device); TorchRL's
         # step_mdp takes the same route. The public ones cost more than the translation.
         values = []
-        for (key, required, _, i), j, expected in zip(
-            self._targets, self._parent_of, self._expected[1]
+        for (key, required, _, i), j, shape in zip(
+            self._targets, self._parent_of, self._target_shapes
         ):
             parent = parents[j]
             x = None if parent is None else parent._get_str(key[-1], None)
             if x is None:
                 if required:
                     self._missing(tensordict, key)
-            elif x.shape != expected or not x.is_floating_point():
-                self._check(tensordict, key, x, expected, self.state_keys[i])
+            else:
+                expected = batch_shape + shape
+                if x.shape != expected or not x.is_floating_point():
+                    self._check(tensordict, key, x, expected, self.state_keys[i])
             values.append(x)
         if offsets is None:
             flat = self._draw(tensordict, values[0])
