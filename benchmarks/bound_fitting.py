@@ -26,7 +26,7 @@ import torch
 
 from torchrl_edas import BoundLearner, DynamicsModel, symmetry_report
 from torchrl_edas.bounds import key_str
-from torchrl_edas.tasks import noisy_point_mass_dataset, point_mass_dataset
+from torchrl_edas.experiments.tasks import noisy_point_mass_dataset, point_mass_dataset
 
 KEYS = ["position", "velocity"]
 

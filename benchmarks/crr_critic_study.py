@@ -44,7 +44,7 @@ from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
 from torchrl_edas import CRRLoss
-from torchrl_edas.tasks import (
+from torchrl_edas.experiments.tasks import (
     Evaluator,
     GoalEnv,
     PointMassTask,

@@ -23,7 +23,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import SoftUpdate
 
 from torchrl_edas import CRRLoss
-from torchrl_edas.tasks import Evaluator, PointMassTask, point_mass_dataset
+from torchrl_edas.experiments.tasks import Evaluator, PointMassTask, point_mass_dataset
 
 WEIGHTINGS = {
     "exp": {"beta": 1.0},

@@ -16,7 +16,7 @@ import time
 import torch
 from torchrl.envs import DMControlEnv, SerialEnv, TransformedEnv
 
-from torchrl_edas.tasks import GoalConditioning, GoalEnv, PointMassTask, scripted_policy
+from torchrl_edas.experiments.tasks import GoalConditioning, GoalEnv, PointMassTask, scripted_policy
 
 
 def timed(fn):

@@ -29,8 +29,8 @@ import torch
 from matplotlib.figure import Figure
 
 from torchrl_edas import BoundLearner, DynamicsModel
-from torchrl_edas.plots import save_figure
-from torchrl_edas.tasks import noisy_point_mass_dataset
+from torchrl_edas.experiments.plots import save_figure
+from torchrl_edas.experiments.tasks import noisy_point_mass_dataset
 
 KEYS = ["position", "velocity"]
 

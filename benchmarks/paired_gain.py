@@ -22,8 +22,8 @@ from pathlib import Path
 
 import torch
 
-from torchrl_edas.pipeline import split_evaluators
-from torchrl_edas.tasks import PointMassTask, ReacherTask
+from torchrl_edas.experiments.pipeline import split_evaluators
+from torchrl_edas.experiments.tasks import PointMassTask, ReacherTask
 
 TASKS = {"crr_reacher": ReacherTask, "crr_point_mass": PointMassTask}
 

@@ -22,8 +22,8 @@ import torch
 from matplotlib.figure import Figure
 
 from torchrl_edas import BoundLearner, DynamicsModel
-from torchrl_edas.plots import save_figure
-from torchrl_edas.tasks import reacher_dataset
+from torchrl_edas.experiments.plots import save_figure
+from torchrl_edas.experiments.tasks import reacher_dataset
 
 KEYS = ["position", "velocity"]
 

@@ -6,7 +6,7 @@
 Dataset (100 noisy scripted trajectories, all ending at rest at (0, 0)) -> dynamics model ->
 learned translation bounds -> offline goal-conditioned CRR trained four ways on the same data
 and seed -> evaluation on train goals (the centre) and test goals (elsewhere in the arena) ->
-figures and ``results.json`` (layout: ``torchrl_edas.results.results_document``). Every
+figures and ``results.json`` (layout: ``torchrl_edas.experiments.results.results_document``). Every
 stage is cached in ``--output-dir``: a re-run, or a run killed midway, resumes.
 
 Variants: ``none`` (no augmentation), ``edas`` (translations from the learned bounds,
@@ -21,17 +21,21 @@ by construction and hide what EDAS does. Results: docs/results.md.
 from __future__ import annotations
 
 import dataclasses
-import time
-from pathlib import Path
 
 import torch
 
 from torchrl_edas import TranslationBounds, symmetry_report
-from torchrl_edas.experiment import EDASConfig, parse_config, start_run
-from torchrl_edas.pipeline import learn_bounds, split_evaluators, train_variants
-from torchrl_edas.plots import plot_bounds_history, plot_point_mass_augmentation, plot_returns
-from torchrl_edas.results import claim, results_document, write_results
-from torchrl_edas.tasks import PointMassTask, point_mass_dataset
+from torchrl_edas.experiments.config import EDASConfig, parse_config
+from torchrl_edas.experiments.evaluation import split_evaluators
+from torchrl_edas.experiments.example import ExampleRun
+from torchrl_edas.experiments.pipeline import Variant
+from torchrl_edas.experiments.plots import (
+    plot_bounds_history,
+    plot_point_mass_augmentation,
+    plot_returns,
+)
+from torchrl_edas.experiments.results import claim
+from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
 
 STATE_KEYS = ["position", "velocity"]
 GOAL_KEYS = {"goal": "position"}
@@ -48,9 +52,7 @@ class Config(EDASConfig):
     num_trajectories: int = 100
     """Trajectories in the dataset (300 steps each, all ending at rest at (0, 0))."""
     crr_steps: int = 1500
-    """Gradient steps of each offline policy. With standardized inputs 1,500 give the same
-    returns as 3,000 on seed 0 (train / test EDAS 0.97 / 0.96 against 0.97 / 0.97,
-    docs/results.md) in half the time."""
+    """Gradient steps of each offline policy (docs/design-notes.md says why 1,500)."""
     bc_relabel_ratio: float = 0.0
     """Hindsight relabelling share of the behaviour-cloning control. 0: plain BC of the data's
     actions toward the data's (translated) goals; relabelled goals would ask BC to imitate
@@ -65,23 +67,17 @@ class Config(EDASConfig):
 
 
 def main(cfg: Config) -> dict:
-    if unknown := set(cfg.variants) - set(VARIANTS):
-        raise ValueError(f"unknown variants {sorted(unknown)}; choose from {VARIANTS}")
-    stages, logger = start_run(cfg, "crr_point_mass")  # threads, seeds, cache, logger
-    out = Path(cfg.output_dir)
+    run = ExampleRun(cfg, "crr_point_mass", known=VARIANTS)  # threads, seeds, cache, logger
     task = PointMassTask()
-    start = time.perf_counter()
 
     # The offline dataset: every trajectory ends at rest at (0, 0), the only train goal.
-    data = stages.run(
-        "dataset",
-        lambda: point_mass_dataset(cfg.num_trajectories, seed=cfg.seed, progress=cfg.progress),
-        kind="tensordict",
+    data = run.dataset(
+        lambda: point_mass_dataset(cfg.num_trajectories, seed=cfg.seed, progress=cfg.progress)
     )
 
     # Steps 1 and 2: a dynamics model f(s, a) -> s', then the largest translations under
     # which it stays equivariant (Eq. 2), and the entropy-only ablation (Fig. 3a).
-    edas = learn_bounds(stages, data, state_keys=STATE_KEYS, logger=logger, **cfg.bound_kwargs())
+    edas = run.learn_bounds(data, state_keys=STATE_KEYS)
     bounds = edas["bounds"]
     print(bounds)
     report = symmetry_report(bounds, data)
@@ -91,27 +87,26 @@ def main(cfg: Config) -> dict:
         {"position": ([-task.arena] * 2, [task.arena] * 2), "velocity": ([0.0] * 2, [0.0] * 2)}
     )
 
-    # Step 3: offline goal-conditioned CRR on the same data and seed, four ways:
-    settings = {  # what sets each variant apart
-        "none": {"bounds": None},
-        "edas": {"bounds": bounds},
-        "oracle": {"bounds": oracle},
-        # Behaviour cloning (beta = inf: CRR with every weight 1, TorchRL's BCLoss), no critic.
-        "bc_edas": {"bounds": bounds, "beta": float("inf"), "relabel_ratio": cfg.bc_relabel_ratio},
-        "bc_none": {"bounds": None, "beta": float("inf"), "relabel_ratio": cfg.bc_relabel_ratio},
+    # Step 3: offline goal-conditioned CRR on the same data and seed, four ways, and
+    # behaviour cloning (TorchRL's BCLoss, no critic) on the EDAS batches.
+    variants = {
+        "none": Variant(),
+        "edas": Variant(bounds=bounds),
+        "oracle": Variant(bounds=oracle),
+        "bc_edas": Variant(bounds=bounds, learner="bc", relabel_ratio=cfg.bc_relabel_ratio),
+        "bc_none": Variant(learner="bc", relabel_ratio=cfg.bc_relabel_ratio),
     }
     evaluators = split_evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed,
         test_starts=cfg.test_starts,
     )  # fmt: skip
-    variants = train_variants(
-        stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
-        seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,
-        goal_keys=GOAL_KEYS, reward_fn=task.reward, workers=cfg.variant_workers(),
-        **cfg.crr_kwargs(),
+    returns = run.train(
+        data, variants, evaluators, in_keys=OBS_KEYS, goal_keys=GOAL_KEYS,
+        reward_fn=task.reward, distance_bins=(0.2, 0.35),
     )  # fmt: skip
 
     # Figures: Fig. 2 (augmentation), Fig. 3 (bounds over iterations), Fig. 5c (returns).
+    out = run.output_dir
     plot_point_mass_augmentation(data, bounds, out / "fig2_augmentation",
                                  generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
     plot_bounds_history(
@@ -121,21 +116,15 @@ def main(cfg: Config) -> dict:
         },
         out / "fig3_bounds",
     )
-    plot_returns(variants, out / "fig5c_returns")
+    plot_returns(returns, out / "fig5c_returns")
 
-    results = results_document(
-        variants=variants,
-        bounds=bounds.to_dict(),
-        timings={**stages.timings, "total": time.perf_counter() - start},
-        config=dataclasses.asdict(cfg),
-        seed=cfg.seed,
-        resumed=stages.resumed,
+    return run.finish(
+        variants=returns,
+        bounds=bounds,
         entropy_only_bounds=edas["ablation_bounds"].to_dict(),
         symmetry_report=report.splitlines(),
-        claims=point_mass_claims(variants, bounds, data, task),
+        claims=point_mass_claims(returns, bounds, data, task),
     )
-    write_results(out, results)
-    return results
 
 
 def point_mass_claims(variants, bounds, data, task) -> dict:

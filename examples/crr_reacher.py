@@ -19,15 +19,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
-from pathlib import Path
 
 from torchrl_edas import TranslationBounds, symmetry_report
-from torchrl_edas.experiment import EDASConfig, parse_config, start_run
-from torchrl_edas.pipeline import learn_bounds, split_evaluators, train_variants
-from torchrl_edas.plots import plot_bounds_history, plot_returns
-from torchrl_edas.results import claim, results_document, write_results
-from torchrl_edas.tasks import ReacherTask, reacher_dataset
+from torchrl_edas.experiments.config import EDASConfig, parse_config
+from torchrl_edas.experiments.evaluation import split_evaluators
+from torchrl_edas.experiments.example import ExampleRun
+from torchrl_edas.experiments.pipeline import Variant
+from torchrl_edas.experiments.plots import plot_bounds_history, plot_returns
+from torchrl_edas.experiments.results import claim
+from torchrl_edas.experiments.tasks import ReacherTask, reacher_dataset
 
 STATE_KEYS = ["position", "velocity"]  # position = (shoulder, wrist) angles
 GOAL_KEYS = {"goal": "position"}
@@ -63,28 +63,17 @@ class Config(EDASConfig):
 
 
 def main(cfg: Config) -> dict:
-    if unknown := set(cfg.variants) - set(VARIANTS + DIAGNOSTICS):
-        raise ValueError(
-            f"unknown variants {sorted(unknown)}; choose from {VARIANTS + DIAGNOSTICS}"
-        )
     if cfg.objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {list(OBJECTIVES)}, got {cfg.objective!r}")
-    stages, logger = start_run(cfg, "crr_reacher")  # threads, seeds, cache, logger
-    out = Path(cfg.output_dir)
+    run = ExampleRun(cfg, "crr_reacher", known=VARIANTS + DIAGNOSTICS)
     task = ReacherTask()
-    start = time.perf_counter()
 
-    data = stages.run(
-        "dataset",
-        lambda: reacher_dataset(cfg.num_trajectories, seed=cfg.seed, progress=cfg.progress),
-        kind="tensordict",
+    data = run.dataset(
+        lambda: reacher_dataset(cfg.num_trajectories, seed=cfg.seed, progress=cfg.progress)
     )
 
     # Steps 1 and 2: dynamics model, then bounds and the entropy-only ablation.
-    edas = learn_bounds(
-        stages, data, state_keys=STATE_KEYS, objective=cfg.objective, logger=logger,
-        **cfg.bound_kwargs(),
-    )  # fmt: skip
+    edas = run.learn_bounds(data, state_keys=STATE_KEYS, objective=cfg.objective)
     bounds = edas["bounds"]
     print(bounds)
     report = symmetry_report(bounds, data)
@@ -94,24 +83,23 @@ def main(cfg: Config) -> dict:
         {"position": ([-math.pi, 0.0], [math.pi, 0.0]), "velocity": ([0.0] * 2, [0.0] * 2)}
     )
 
-    # Step 3: offline goal-conditioned CRR, same data and seed, per variant.
-    bc = {"beta": float("inf"), "relabel_ratio": cfg.bc_relabel_ratio}  # BCLoss, no critic
-    settings = {
-        "none": {"bounds": None},
-        "edas": {"bounds": bounds},
-        "oracle": {"bounds": oracle},
-        "edas_shoulder": {"bounds": shoulder_only(bounds)},
-        "bc_none": {"bounds": None, **bc},
-        "bc_edas": {"bounds": bounds, **bc},
+    # Step 3: offline goal-conditioned CRR and behaviour cloning (BCLoss, no critic), same
+    # data and seed, per variant.
+    bc = {"learner": "bc", "relabel_ratio": cfg.bc_relabel_ratio}
+    variants = {
+        "none": Variant(),
+        "edas": Variant(bounds=bounds),
+        "oracle": Variant(bounds=oracle),
+        "edas_shoulder": Variant(bounds=shoulder_only(bounds)),
+        "bc_none": Variant(**bc),
+        "bc_edas": Variant(bounds=bounds, **bc),
     }
     evaluators = split_evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
     )
-    variants = train_variants(
-        stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
-        seed=cfg.seed, logger=logger, distance_bins=(1.5, 3.0), in_keys=OBS_KEYS,
-        goal_keys=GOAL_KEYS, reward_fn=task.reward, workers=cfg.variant_workers(),
-        **cfg.crr_kwargs(),
+    returns = run.train(
+        data, variants, evaluators, in_keys=OBS_KEYS, goal_keys=GOAL_KEYS,
+        reward_fn=task.reward, distance_bins=(1.5, 3.0),
     )  # fmt: skip
 
     # Figures: Fig. 4 (bounds over iterations), Fig. 5d (returns).
@@ -120,23 +108,17 @@ def main(cfg: Config) -> dict:
             f"{cfg.objective} objective ({OBJECTIVES[cfg.objective]})": edas["history"],
             "entropy only (ablation)": edas["ablation_history"],
         },
-        out / "fig4_bounds",
+        run.output_dir / "fig4_bounds",
     )
-    plot_returns(variants, out / "fig5d_returns")
+    plot_returns(returns, run.output_dir / "fig5d_returns")
 
-    results = results_document(
-        variants=variants,
-        bounds=bounds.to_dict(),
-        timings={**stages.timings, "total": time.perf_counter() - start},
-        config=dataclasses.asdict(cfg),
-        seed=cfg.seed,
-        resumed=stages.resumed,
+    return run.finish(
+        variants=returns,
+        bounds=bounds,
         entropy_only_bounds=edas["ablation_bounds"].to_dict(),
         symmetry_report=report.splitlines(),
-        claims=reacher_claims(variants, bounds, data),
+        claims=reacher_claims(returns, bounds, data),
     )
-    write_results(out, results)
-    return results
 
 
 def shoulder_only(bounds: TranslationBounds) -> TranslationBounds:

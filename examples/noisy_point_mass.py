@@ -28,15 +28,15 @@ suppressed x bounds allow (docs/results.md).
 from __future__ import annotations
 
 import dataclasses
-import time
-from pathlib import Path
 
 from torchrl_edas import symmetry_report
-from torchrl_edas.experiment import EDASConfig, parse_config, start_run
-from torchrl_edas.pipeline import learn_bounds, split_evaluators, train_variants
-from torchrl_edas.plots import plot_bounds_history, plot_returns
-from torchrl_edas.results import claim, results_document, write_results
-from torchrl_edas.tasks import PointMassTask, noisy_point_mass_dataset
+from torchrl_edas.experiments.config import EDASConfig, parse_config
+from torchrl_edas.experiments.evaluation import split_evaluators
+from torchrl_edas.experiments.example import ExampleRun
+from torchrl_edas.experiments.pipeline import Variant
+from torchrl_edas.experiments.plots import plot_bounds_history, plot_returns
+from torchrl_edas.experiments.results import claim
+from torchrl_edas.experiments.tasks import PointMassTask, noisy_point_mass_dataset
 
 STATE_KEYS = ["position", "velocity"]
 GOAL_KEYS = {"goal": "position"}
@@ -55,10 +55,10 @@ class Config(EDASConfig):
     trajectory_steps: int = 300
     """Steps per trajectory at most (see settle_steps)."""
     settle_steps: int | None = 30
-    """End each trajectory this many steps after it first reaches the goal. The controller
-    reaches (0, 0), the noise boundary, after 51 to 160 steps (10%-90%) and would then sit
-    still: with all 300 steps, 80% of the transitions lie within 0.05 of x = 0 and the bound
-    fit hinges on that one cluster (docs/design-notes.md). none keeps all 300."""
+    """End each trajectory this many steps after it first reaches the goal, (0, 0), the noise
+    boundary: a controller at rest there would otherwise fill most of the data with one
+    cluster at x = 0, and the bound fit hinges on it (docs/design-notes.md). None keeps
+    every step."""
     noise_scale: float = 0.01
     """Half-width of the uniform noise on the next state of transitions with x > 0."""
     lambda_e: float | None = None
@@ -77,62 +77,47 @@ class Config(EDASConfig):
 
 
 def main(cfg: Config) -> dict:
-    if unknown := set(cfg.variants) - set(VARIANTS):
-        raise ValueError(f"unknown variants {sorted(unknown)}; choose from {VARIANTS}")
-    stages, logger = start_run(cfg, "noisy_point_mass")  # threads, seeds, cache, logger
-    out = Path(cfg.output_dir)
+    run = ExampleRun(cfg, "noisy_point_mass", known=VARIANTS)  # threads, seeds, cache, logger
     task = PointMassTask()
-    start = time.perf_counter()
 
-    data = stages.run(
-        "dataset",
+    data = run.dataset(
         lambda: noisy_point_mass_dataset(
             cfg.num_trajectories,
             seed=cfg.seed,
             steps=cfg.trajectory_steps,
             settle_steps=cfg.settle_steps,
             noise_scale=cfg.noise_scale,
-        ),
-        kind="tensordict",
+        )
     )
 
     # Steps 1 and 2 with the relative objective (Eq. 4) and a model of the noise.
-    edas = learn_bounds(
-        stages,
+    edas = run.learn_bounds(
         data,
         state_keys=STATE_KEYS,
         objective="relative",
         scale_key=cfg.scale_key,
         tolerance=cfg.tolerance,
         ablation=None,
-        logger=logger,
-        **cfg.bound_kwargs(),
     )
     # For comparison, Eq. 2 with a model of the mean on the same data.
-    mean = learn_bounds(
-        stages,
-        data,
-        state_keys=STATE_KEYS,
-        objective="equivariance",
-        ablation=None,
-        prefix="mean_",
-        **cfg.bound_kwargs(),
-    )
+    mean = run.learn_bounds(
+        data, state_keys=STATE_KEYS, objective="equivariance", ablation=None, prefix="mean_",
+        log=False,
+    )  # fmt: skip
     bounds = edas["bounds"]
     print(bounds)
     report = symmetry_report(bounds, data)
     print(report)
 
-    settings = {"none": {"bounds": None}, "edas": {"bounds": bounds}}
+    # Step 3: offline goal-conditioned CRR with and without the learned translations.
+    variants = {"none": Variant(), "edas": Variant(bounds=bounds)}
     evaluators = split_evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed,
         test_starts=cfg.test_starts,
     )  # fmt: skip
-    variants = train_variants(
-        stages, data, {name: settings[name] for name in cfg.variants}, evaluators,
-        seed=cfg.seed, logger=logger, distance_bins=(0.2, 0.35), in_keys=OBS_KEYS,
-        goal_keys=GOAL_KEYS, reward_fn=task.reward, workers=cfg.variant_workers(),
-        **cfg.crr_kwargs(),
+    returns = run.train(
+        data, variants, evaluators, in_keys=OBS_KEYS, goal_keys=GOAL_KEYS,
+        reward_fn=task.reward, distance_bins=(0.2, 0.35),
     )  # fmt: skip
 
     # Figures: Fig. 6b (bounds over iterations, both objectives) and the returns.
@@ -141,13 +126,24 @@ def main(cfg: Config) -> dict:
             "relative objective (Eq. 4)": edas["history"],
             "equivariance objective (Eq. 2, model of the mean), same data": mean["history"],
         },
-        out / "fig6b_bounds",
+        run.output_dir / "fig6b_bounds",
     )
-    plot_returns(variants, out / "returns")
+    plot_returns(returns, run.output_dir / "returns")
 
+    return run.finish(
+        variants=returns,
+        bounds=bounds,
+        equivariance_objective_bounds=mean["bounds"].to_dict(),
+        symmetry_report=report.splitlines(),
+        claims=noisy_claims(bounds, mean["bounds"]),
+    )
+
+
+def noisy_claims(bounds, mean_bounds) -> dict:
+    """The paper's noisy Point Mass claim, and what Eq. 2 learns on the same data."""
     x, y = bounds.width["position"].tolist()
-    x2, y2 = mean["bounds"].width["position"].tolist()
-    claims = {
+    x2, y2 = mean_bounds.width["position"].tolist()
+    return {
         "x_suppressed": claim(
             "relative objective: learned x width <= half the y width",
             {"x_width": x, "y_width": y, "ratio": x / y if y > 0 else None},
@@ -160,19 +156,6 @@ def main(cfg: Config) -> dict:
             x2 <= 0.5 * y2,
         ),
     }
-    results = results_document(
-        variants=variants,
-        bounds=bounds.to_dict(),
-        timings={**stages.timings, "total": time.perf_counter() - start},
-        config=dataclasses.asdict(cfg),
-        seed=cfg.seed,
-        resumed=stages.resumed,
-        equivariance_objective_bounds=mean["bounds"].to_dict(),
-        symmetry_report=report.splitlines(),
-        claims=claims,
-    )
-    write_results(out, results)
-    return results
 
 
 if __name__ == "__main__":

@@ -294,7 +294,7 @@ def test_point_mass_fig_3():
     """The paper's Point Mass data, defaults throughout: position bounds cover the arena
     (+-0.3, walls included), velocity widths collapse (Fig. 3b); entropy alone explodes
     (Fig. 3a)."""
-    from torchrl_edas.tasks import point_mass_dataset
+    from torchrl_edas.experiments.tasks import point_mass_dataset
 
     data = point_mass_dataset(100, seed=0)
     model = DynamicsModel(state_keys=KEYS)

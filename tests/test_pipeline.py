@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from torchrl_edas.bounds import TranslationBounds
-from torchrl_edas.experiment import Stages
+from torchrl_edas.experiments.pipeline import learn_bounds, split_evaluators, train_variants
+from torchrl_edas.experiments.stages import Stages
+from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
 from torchrl_edas.learner import BoundLearner
-from torchrl_edas.pipeline import learn_bounds, split_evaluators, train_variants
-from torchrl_edas.tasks import PointMassTask, point_mass_dataset
 
 KEYS = ["position", "velocity"]
 

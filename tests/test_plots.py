@@ -7,13 +7,13 @@ import pytest
 import torch
 
 from torchrl_edas import TranslationBounds, augment
-from torchrl_edas.plots import (
+from torchrl_edas.experiments.plots import (
     coverage,
     plot_noisy_point_mass,
     plot_point_mass_augmentation,
     plot_reacher_goals,
 )
-from torchrl_edas.tasks import (
+from torchrl_edas.experiments.tasks import (
     PointMassTask,
     ReacherTask,
     noisy_point_mass_dataset,

@@ -10,7 +10,12 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
 from torchrl_edas import EquivariantAugment, HindsightRelabel, TranslationBounds
-from torchrl_edas.tasks import PointMassTask, ReacherTask, point_mass_dataset, reacher_dataset
+from torchrl_edas.experiments.tasks import (
+    PointMassTask,
+    ReacherTask,
+    point_mass_dataset,
+    reacher_dataset,
+)
 
 TRAJ, STEP = ("collector", "traj_ids"), "step_count"
 

@@ -9,7 +9,7 @@ from tensordict import MemoryMappedTensor, TensorDict
 from torchrl.envs import DMControlEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_edas.tasks import (
+from torchrl_edas.experiments.tasks import (
     BatchedPhysics,
     GoalConditioning,
     GoalEnv,

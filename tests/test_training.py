@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
-from torchrl_edas.training import (
+from torchrl_edas.experiments.training import (
     Standardized,
     goal_conditioned_actor,
     goal_conditioned_qvalue,

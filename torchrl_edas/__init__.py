@@ -1,9 +1,23 @@
-"""torchrl_edas: Equivariant Data Augmentation from State inputs (EDAS) for TorchRL."""
+"""torchrl_edas: Equivariant Data Augmentation from State inputs (EDAS) for TorchRL.
+
+The library, in the order of the algorithm: data (:mod:`.data`), step 1 (:mod:`.dynamics`),
+the offsets' bounds (:mod:`.bounds`), step 2 (:mod:`.learner`), step 3 (:mod:`.augment`,
+:mod:`.relabel`), networks for any TorchRL loss (:mod:`.networks`) and the losses TorchRL
+lacks (:mod:`.objectives`). It needs torch, torchrl, tensordict, tqdm and numpy only; the
+lab that reproduces the paper lives in :mod:`torchrl_edas.experiments` (extras).
+"""
 
 from torchrl_edas.augment import EquivariantAugment, augment
-from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.bounds import TranslationBounds, uniform_offsets
 from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.learner import BoundLearner, symmetry_report
+from torchrl_edas.networks import (
+    Standardized,
+    goal_conditioned_actor,
+    goal_conditioned_qvalue,
+    goal_conditioned_value,
+    input_statistics,
+)
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
 
@@ -13,8 +27,14 @@ __all__ = [
     "DynamicsModel",
     "EquivariantAugment",
     "HindsightRelabel",
+    "Standardized",
     "TranslationBounds",
     "augment",
+    "goal_conditioned_actor",
+    "goal_conditioned_qvalue",
+    "goal_conditioned_value",
+    "input_statistics",
     "symmetry_report",
+    "uniform_offsets",
 ]
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from torchrl.envs.transforms import Transform
 
-from torchrl_edas.bounds import TranslationBounds, key_str
+from torchrl_edas.bounds import TranslationBounds, uniform_offsets
+from torchrl_edas.data import flatten, unflatten
+from torchrl_edas.utils import key_str
 
-__all__ = ["EquivariantAugment", "augment"]
+__all__ = ["EquivariantAugment", "augment", "goal_source"]
 
 
 class EquivariantAugment(Transform):
@@ -91,9 +92,14 @@ class EquivariantAugment(Transform):
             raise ValueError(f"p must be a probability in [0, 1], got {p!r}")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator, got {type(generator)}")
+        if goal_keys is not None and not isinstance(goal_keys, Mapping):
+            raise TypeError(
+                f"goal_keys must be a mapping {{goal_key: state_key}}, e.g. "
+                f"{{'goal': 'position'}}, got {type(goal_keys).__name__} {goal_keys!r}"
+            )
         state_keys = bounds.keys
         goal_keys = {
-            unravel_key(g): _parse_goal(g, s, bounds) for g, s in (goal_keys or {}).items()
+            unravel_key(g): _checked_goal(g, s, bounds) for g, s in (goal_keys or {}).items()
         }
         # Every entry a draw moves, as (key, required, dims, index of its state key): the
         # state, its next value, then its goals; ("next", goal) is optional because offline
@@ -101,46 +107,29 @@ class EquivariantAugment(Transform):
         # shares, or None.
         self._targets = []
         for i, k in enumerate(state_keys):
-            self._targets += [(_tuple(k), True, None, i), (_next(k), True, None, i)]
+            self._targets += [(k, True, None, i), (_next(k), True, None, i)]
             for g, (s, dims) in goal_keys.items():
                 if s == k:
-                    self._targets += [(_tuple(g), True, dims, i), (_next(g), False, dims, i)]
-        keys = [unravel_key(t[0]) for t in self._targets]
+                    self._targets += [(g, True, dims, i), (_next(g), False, dims, i)]
+        keys = [t[0] for t in self._targets]
         super().__init__(in_keys=keys, out_keys=keys)
         self.state_keys = state_keys
         self.goal_keys = goal_keys
         self.p = float(p)
         self.traj_key = None if traj_key is None else unravel_key(traj_key)
         self.generator = generator
-        self._shapes = [bounds.low.get(k).shape for k in state_keys]
-        self._numels = [math.prod(s) for s in self._shapes]
-        self._target_shapes = [
-            self._shapes[i] if dims is None else torch.Size([_count(dims)])
-            for _, _, dims, i in self._targets
-        ]
-        # Each target is read and written in the tensordict that holds it (the root, "next"),
-        # found once per call: a nested key looked up from the root costs a lookup per level.
-        self._parents = list(dict.fromkeys(t[0][:-1] for t in self._targets))
-        self._parent_of = [self._parents.index(t[0][:-1]) for t in self._targets]
-        # Flat buffers: one random draw per call covers every dimension of every key, and
-        # rb.dumps()/loads() save and restore them with the transform's state_dict.
-        self.register_buffer("low", torch.cat([bounds.low.get(k).reshape(-1) for k in state_keys]))
-        self.register_buffer(
-            "high", torch.cat([bounds.high.get(k).reshape(-1) for k in state_keys])
-        )
+        self._shapes = bounds.shapes
+        # Flat buffers, so that rb.dumps()/loads() save and restore them with the state_dict.
+        low, high = bounds.flat()
+        self.register_buffer("low", low)
+        self.register_buffer("high", high)
         self._last: tuple[torch.Tensor, torch.Size] | None = None
-        self._cache: dict = {}
-        # One state key with a flat feature shape: the flat draw is already its offset.
-        self._flat_is_key = len(state_keys) == 1 and len(self._shapes[0]) == 1
 
     @property
     def bounds(self) -> TranslationBounds:
         """The bounds in use (restored from the state dict after ``rb.loads``)."""
-        lows = self.low.split(self._numels)
-        highs = self.high.split(self._numels)
-        return TranslationBounds(
-            low={k: v.reshape(s) for k, v, s in zip(self.state_keys, lows, self._shapes)},
-            high={k: v.reshape(s) for k, v, s in zip(self.state_keys, highs, self._shapes)},
+        return TranslationBounds.from_flat(
+            self.low, self.high, keys=self.state_keys, shapes=self._shapes
         )
 
     @property
@@ -150,33 +139,8 @@ class EquivariantAugment(Transform):
             return None
         flat, batch_shape = self._last
         return TensorDict(
-            dict(zip(self.state_keys, self._split(flat, batch_shape))), batch_size=batch_shape
+            dict(zip(self.state_keys, unflatten(flat, self._shapes))), batch_size=batch_shape
         )
-
-    def _split(self, flat: torch.Tensor, batch_shape: torch.Size) -> list[torch.Tensor]:
-        return [
-            u.reshape(batch_shape + shape)
-            for u, shape in zip(flat.split(self._numels, dim=-1), self._shapes)
-        ]
-
-    def _bounds_as(self, device: torch.device, dtype: torch.dtype):
-        # Cached per device and dtype: converting the bounds at every call would cost as much
-        # as the translation itself.
-        cached = self._cache.get((device, dtype))
-        if cached is None:
-            cached = self._cache[(device, dtype)] = (
-                self.low.to(device, dtype),
-                self.high.to(device, dtype),
-            )
-        return cached
-
-    def _apply(self, fn, recurse=True):
-        self._cache = {}
-        return super()._apply(fn, recurse)
-
-    def _load_from_state_dict(self, *args, **kwargs):
-        self._cache = {}
-        return super()._load_from_state_dict(*args, **kwargs)
 
     def _draw(self, tensordict: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
         """Flat offsets ``[*batch, D]`` in the dtype and on the device of ``like``."""
@@ -200,64 +164,68 @@ class EquivariantAugment(Transform):
             n = batch_shape.numel()
         gen = self.generator
         device = gen.device if gen is not None else like.device
-        low, high = self._bounds_as(device, like.dtype)
-        # Sizes as separate ints: a size tuple costs torch's argument parser more than the
-        # draw of a Point Mass batch.
-        eps = torch.rand(n, low.shape[0], generator=gen, device=device, dtype=like.dtype)
-        # lerp computes high - (high - low) * (1 - eps) for eps >= 0.5, so draws never
-        # round past high (low + width * eps can, by one ulp).
-        flat = torch.lerp(low, high, eps)
+        low, high = self.low.to(device, like.dtype), self.high.to(device, like.dtype)
+        flat = uniform_offsets(low, high, n, gen)
         if self.p < 1.0:
             keep = torch.rand((n, 1), generator=gen, device=device, dtype=like.dtype) < self.p
             flat = flat * keep
         if groups is not None:
             flat = flat[groups.to(device)]
-        if gen is not None and flat.device != like.device:
-            flat = flat.to(like.device)
-        return flat if len(batch_shape) == 1 else flat.view(batch_shape + low.shape)
+        return flat.to(like.device).reshape(*batch_shape, low.shape[0])
 
     def forward(
         self, tensordict: TensorDictBase, offsets: TensorDictBase | None = None
     ) -> TensorDictBase:
         """Translates ``tensordict`` by fresh offsets, or by ``offsets`` when given."""
         batch_shape = tensordict.batch_size
-        parents = [_parent(tensordict, path) for path in self._parents]
         # Read and check every target before anything is written: a bad batch fails whole.
-        # tensordict's private getters and setters skip the checks that ours make redundant
-        # (the sum of a batch entry and its offset has the entry's shape and device); TorchRL's
-        # step_mdp takes the same route. The public ones cost more than the translation.
-        values = []
-        for (key, required, _, i), j, shape in zip(
-            self._targets, self._parent_of, self._target_shapes
-        ):
-            parent = parents[j]
-            x = None if parent is None else parent._get_str(key[-1], None)
-            if x is None:
-                if required:
-                    self._missing(tensordict, key)
-            else:
-                expected = batch_shape + shape
-                if x.shape != expected or not x.is_floating_point():
-                    self._check(tensordict, key, x, expected, self.state_keys[i])
-            values.append(x)
+        values = [
+            self._read(tensordict, key, required, dims, i)
+            for key, required, dims, i in self._targets
+        ]
         if offsets is None:
             flat = self._draw(tensordict, values[0])
-            per_key = [flat] if self._flat_is_key else self._split(flat, batch_shape)
         else:
-            per_key = [
-                self._offset(offsets, k, batch_shape + s)
-                for k, s in zip(self.state_keys, self._shapes)
-            ]
-            flat = torch.cat([u.reshape(*batch_shape, -1) for u in per_key], dim=-1)
-        for (key, _, dims, i), j, x in zip(self._targets, self._parent_of, values):
+            flat = flatten(
+                [
+                    self._offset(offsets, k, batch_shape + s)
+                    for k, s in zip(self.state_keys, self._shapes)
+                ],
+                batch_shape,
+            )
+        per_key = unflatten(flat, self._shapes)
+        for (key, _, dims, i), x in zip(self._targets, values):
             if x is not None:
                 u = per_key[i] if dims is None else per_key[i][..., dims]
-                if u.dtype != x.dtype:
-                    u = u.to(x.dtype)
-                parents[j]._set_str(key[-1], x + u, inplace=False, validated=True)
-        # Straight into __dict__: nn.Module.__setattr__ costs more than the rest of this line.
-        self.__dict__["_last"] = (flat, batch_shape)
+                # Replaced, never written into: the replay buffer's storage stays untouched.
+                tensordict.set(key, x + u.to(x.dtype))
+        self._last = (flat, batch_shape)
         return tensordict
+
+    def _read(self, tensordict, key, required, dims, i) -> torch.Tensor | None:
+        x = tensordict.get(key, None)
+        if x is None:
+            if required:
+                raise KeyError(
+                    f"EquivariantAugment: {key_str(key)!r} not found in the sampled batch "
+                    f"(keys: {_keys(tensordict)})"
+                )
+            return None
+        shape = self._shapes[i] if dims is None else torch.Size([_count(dims)])
+        expected = tensordict.batch_size + shape
+        if x.shape != expected:
+            state = self.state_keys[i]
+            what = "" if state == key else f" (it moves with {key_str(state)!r})"
+            raise ValueError(
+                f"EquivariantAugment: {key_str(key)!r}{what} has shape {tuple(x.shape)}, "
+                f"expected {tuple(expected)} (batch {tuple(tensordict.batch_size)} + the "
+                "bounds' feature shape)"
+            )
+        if not x.is_floating_point():
+            raise TypeError(
+                f"EquivariantAugment: {key_str(key)!r} is {x.dtype}; translations need floats"
+            )
+        return x
 
     def _offset(self, offsets: TensorDictBase, key: NestedKey, expected: torch.Size):
         u = offsets.get(key, None) if isinstance(offsets, TensorDictBase) else None
@@ -268,31 +236,6 @@ class EquivariantAugment(Transform):
                 f"offsets[{key_str(key)!r}] has shape {tuple(u.shape)}, expected {tuple(expected)}"
             )
         return u
-
-    def _missing(self, tensordict: TensorDictBase, key: tuple[str, ...]) -> None:
-        raise KeyError(
-            f"EquivariantAugment: {key_str(key)!r} not found in the sampled batch "
-            f"(keys: {_keys(tensordict)})"
-        )
-
-    def _check(
-        self,
-        tensordict: TensorDictBase,
-        key: tuple[str, ...],
-        x: torch.Tensor,
-        expected: torch.Size,
-        state: NestedKey,
-    ) -> None:
-        if x.shape != expected:
-            what = "" if _tuple(state) == key else f" (it moves with {key_str(state)!r})"
-            raise ValueError(
-                f"EquivariantAugment: {key_str(key)!r}{what} has shape {tuple(x.shape)}, "
-                f"expected {tuple(expected)} (batch {tuple(tensordict.batch_size)} + the "
-                "bounds' feature shape)"
-            )
-        raise TypeError(
-            f"EquivariantAugment: {key_str(key)!r} is {x.dtype}; translations need floats"
-        )
 
     def _env_error(self, *args, **kwargs):
         raise RuntimeError(
@@ -318,18 +261,27 @@ class EquivariantAugment(Transform):
         )
 
 
-def _goal_source(value) -> tuple[NestedKey, list[int] | slice | None]:
-    """A ``goal_keys`` value as (state key, dims): ``"position"`` -> (``"position"``, None),
-    ``("observation", [0, 1])`` -> (``"observation"``, [0, 1]); a tuple of strings is a
-    nested key."""
+def goal_source(value) -> tuple[NestedKey, list[int] | slice | None]:
+    """One ``goal_keys`` value as ``(state key, dims)``, the coordinates a goal lives in.
+
+    ``"position"`` -> ``("position", None)`` (all of its coordinates);
+    ``("observation", [0, 1])`` -> ``("observation", [0, 1])`` (some coordinates of a flat
+    state, a list of indices or a ``slice``). A tuple of strings is a nested key.
+
+    Examples:
+        >>> goal_source("position"), goal_source(("observation", [0, 1]))
+        (('position', None), ('observation', [0, 1]))
+        >>> goal_source(("agent", "position"))
+        (('agent', 'position'), None)
+    """
     if isinstance(value, tuple) and len(value) == 2 and not isinstance(value[1], str):
         return unravel_key(value[0]), value[1]
     return unravel_key(value), None
 
 
-def _parse_goal(goal, value, bounds: TranslationBounds):
+def _checked_goal(goal, value, bounds: TranslationBounds):
     """The checked (state key, dims) of one ``goal_keys`` entry; dims a slice or an index."""
-    state, dims = _goal_source(value)
+    state, dims = goal_source(value)
     if state not in bounds.keys:
         raise ValueError(
             f"goal_keys maps {key_str(goal)!r} to {key_str(state)!r}, which has no "
@@ -368,21 +320,8 @@ def _dims_list(dims) -> list[int]:
     return list(range(dims.start, dims.stop)) if isinstance(dims, slice) else dims.tolist()
 
 
-def _parent(tensordict: TensorDictBase, path: tuple[str, ...]) -> TensorDictBase | None:
-    """The tensordict at ``path`` inside ``tensordict``, or None where there is none."""
-    for part in path:
-        tensordict = tensordict._get_str(part, None)
-        if not isinstance(tensordict, TensorDictBase):
-            return None
-    return tensordict
-
-
-def _tuple(key: NestedKey) -> tuple[str, ...]:
-    return (key,) if isinstance(key, str) else tuple(key)
-
-
-def _next(key: NestedKey) -> tuple[str, ...]:
-    return ("next", *_tuple(key))
+def _next(key: NestedKey) -> NestedKey:
+    return unravel_key(("next", key))
 
 
 def _keys(tensordict: TensorDictBase) -> list[str]:

@@ -10,15 +10,36 @@ from pathlib import Path
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 
-__all__ = ["TranslationBounds"]
+from torchrl_edas.data import flatten, unflatten
+from torchrl_edas.utils import key_str
+
+__all__ = ["TranslationBounds", "uniform_offsets"]
 
 _FORMAT_VERSION = 1
 
 
-def key_str(key: NestedKey) -> str:
-    """Writes a (possibly nested) key the way people read it: ``"a"`` or ``"a.b"``."""
-    key = unravel_key(key)
-    return key if isinstance(key, str) else ".".join(key)
+def uniform_offsets(
+    low: torch.Tensor, high: torch.Tensor, n: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """``n`` offsets ``u ~ U[low, high]``, independent per row and dimension: ``[n, D]``.
+
+    The one draw of EDAS: the bound learner (reparameterized, so ``u`` is differentiable in
+    ``low`` and ``high``), :class:`~torchrl_edas.EquivariantAugment` and
+    :meth:`TranslationBounds.sample` all call it. ``low`` and ``high`` are flat ``[D]``; the
+    offsets are drawn from ``generator`` on its device (or on ``low``'s device without one),
+    in ``low``'s dtype.
+    ``torch.lerp`` computes ``high - (high - low) * (1 - eps)`` for ``eps >= 0.5``, so an
+    offset never rounds past ``high`` (``low + (high - low) * eps`` can, by one ulp).
+
+    Examples:
+        >>> u = uniform_offsets(torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 0.0]), 500,
+        ...                     torch.Generator().manual_seed(0))
+        >>> u.shape, bool(u[:, 0].abs().le(1).all()), bool((u[:, 1] == 0).all())
+        (torch.Size([500, 2]), True, True)
+    """
+    device = generator.device if generator is not None else low.device
+    eps = torch.rand(n, low.shape[-1], generator=generator, device=device, dtype=low.dtype)
+    return torch.lerp(low.to(device), high.to(device), eps)
 
 
 def _dim_str(key: NestedKey, index: Sequence[int]) -> str:
@@ -244,15 +265,43 @@ class TranslationBounds:
         if isinstance(batch_shape, int):
             batch_shape = (batch_shape,)
         batch_shape = torch.Size(batch_shape)
-        out = TensorDict({}, batch_size=batch_shape, device=self.device)
-        for key in self.keys:
-            lo, hi = self._low.get(key), self._high.get(key)
-            eps = torch.rand(
-                batch_shape + lo.shape, generator=generator, dtype=lo.dtype, device=lo.device
-            )
-            # low + width * eps can round one ulp past high; the bound is a promise.
-            out.set(key, torch.minimum(torch.addcmul(lo, hi - lo, eps), hi))
-        return out
+        low, high = self.flat()
+        flat = uniform_offsets(low, high, batch_shape.numel(), generator).to(self.device)
+        shapes = self.shapes
+        parts = unflatten(flat.reshape(*batch_shape, -1), shapes)
+        return TensorDict(dict(zip(self.keys, parts)), batch_size=batch_shape, device=self.device)
+
+    @property
+    def shapes(self) -> list[torch.Size]:
+        """The feature shape of each state key, in the order of :attr:`keys`."""
+        return [self._low.get(k).shape for k in self.keys]
+
+    def flat(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(low, high)`` as flat ``[D]`` vectors, the keys in the order of :attr:`keys`.
+
+        Examples:
+            >>> b = TranslationBounds({"v": ([0.0], [0.0]), "p": ([-1.0, -2.0], [1.0, 2.0])})
+            >>> b.flat()
+            (tensor([-1., -2.,  0.]), tensor([1., 2., 0.]))
+            >>> TranslationBounds.from_flat(*b.flat(), keys=b.keys, shapes=b.shapes) == b
+            True
+        """
+        return tuple(flatten([td.get(k) for k in self.keys], ()) for td in (self._low, self._high))
+
+    @classmethod
+    def from_flat(
+        cls,
+        low: torch.Tensor,
+        high: torch.Tensor,
+        *,
+        keys: Sequence[NestedKey],
+        shapes: Sequence[Sequence[int]],
+    ) -> TranslationBounds:
+        """The inverse of :meth:`flat`: bounds from flat ``[D]`` vectors and each key's shape."""
+        return cls(
+            low=dict(zip(keys, unflatten(low, shapes), strict=True)),
+            high=dict(zip(keys, unflatten(high, shapes), strict=True)),
+        )
 
     def to(self, *args, **kwargs) -> TranslationBounds:
         """A copy on another device and/or dtype (``torch.Tensor.to`` arguments)."""

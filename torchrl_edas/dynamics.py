@@ -14,8 +14,8 @@ from torchrl.modules import MLP
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
-from torchrl_edas._data import check_positive, make_generator, split_indices, transitions
-from torchrl_edas.bounds import key_str
+from torchrl_edas.data import flatten, split_indices, transitions, unflatten
+from torchrl_edas.utils import check_positive, key_str, make_generator
 
 __all__ = ["DynamicsModel"]
 
@@ -58,9 +58,7 @@ class _ResidualMLP(nn.Module):
             self.register_buffer(name, value.to(torch.float32))
 
     def normalized_input(self, states: Sequence[torch.Tensor], action: torch.Tensor):
-        batch = action.shape[:-1]
-        flat = [s.reshape(*batch, -1) for s in states] + [action]
-        x = torch.cat([f.to(torch.float32) for f in flat], dim=-1)
+        x = flatten([*states, action], action.shape[:-1]).to(torch.float32)
         return (x - self.in_loc) / self.in_scale
 
     def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -70,19 +68,12 @@ class _ResidualMLP(nn.Module):
         x = self.normalized_input(states, action)
         delta = self.mlp(x) * self.out_scale + self.out_loc
         # The residual is added in the state's own dtype: float64 data keeps its precision.
-        out = [s + d.to(s.dtype) for s, d in zip(states, self._split(delta), strict=True)]
+        shapes = self.state_shapes
+        out = [s + d.to(s.dtype) for s, d in zip(states, unflatten(delta, shapes), strict=True)]
         if self.log_var is not None:
             std = (0.5 * self.log_var(x)).exp() * self.out_scale
-            out += [d.to(s.dtype) for s, d in zip(states, self._split(std), strict=True)]
+            out += [d.to(s.dtype) for s, d in zip(states, unflatten(std, shapes), strict=True)]
         return tuple(out)
-
-    def _split(self, flat: torch.Tensor) -> list[torch.Tensor]:
-        sizes = [math.prod(s) for s in self.state_shapes]
-        batch = flat.shape[:-1]
-        return [
-            part.reshape(*batch, *shape)
-            for part, shape in zip(flat.split(sizes, dim=-1), self.state_shapes, strict=True)
-        ]
 
 
 class DynamicsModel(TensorDictModule):
@@ -166,10 +157,10 @@ class DynamicsModel(TensorDictModule):
         self.next_keys = next_keys
 
     def _stats(self, data: TensorDictBase) -> dict[str, torch.Tensor]:
-        n = data.batch_size[0]
-        states = torch.cat([data.get(k).reshape(n, -1).double() for k in self.state_keys], -1)
-        nexts = torch.cat([data.get(k).reshape(n, -1).double() for k in self.next_keys], -1)
-        action = data.get(self.action_key).reshape(n, -1).double()
+        n = data.batch_size
+        states = flatten([data.get(k) for k in self.state_keys], n).double()
+        nexts = flatten([data.get(k) for k in self.next_keys], n).double()
+        action = data.get(self.action_key).reshape(*n, -1).double()
         inputs, delta = torch.cat([states, action], -1), nexts - states
         return {
             "in_loc": inputs.mean(0),
@@ -238,9 +229,8 @@ class DynamicsModel(TensorDictModule):
             )
         states = [data.get(k) for k in self.state_keys]
         x = net.normalized_input(states, action).detach()
-        delta = torch.cat(
-            [(data.get(o) - s).reshape(n, -1) for o, s in zip(self.next_keys, states, strict=True)],
-            -1,
+        delta = flatten(
+            [data.get(o) - s for o, s in zip(self.next_keys, states, strict=True)], (n,)
         )
         y = ((delta.to(torch.float32) - net.out_loc) / net.out_scale).detach()
         train, val = split_indices(n, val_fraction, gen)

@@ -3,7 +3,6 @@ equivariant, and report it."""
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -14,8 +13,9 @@ from torchrl.data import ReplayBuffer
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
-from torchrl_edas._data import check_positive, make_generator, transitions
-from torchrl_edas.bounds import TranslationBounds, key_str
+from torchrl_edas.bounds import TranslationBounds, uniform_offsets
+from torchrl_edas.data import flatten, transitions, unflatten
+from torchrl_edas.utils import check_positive, key_str, make_generator
 
 __all__ = ["BoundLearner", "symmetry_report"]
 
@@ -203,16 +203,7 @@ class BoundLearner(nn.Module):
         self.history = []
 
     def _flat(self, data: TensorDictBase, keys: Sequence[NestedKey]) -> torch.Tensor:
-        n = data.batch_size[0]
-        return torch.cat([data.get(k).reshape(n, -1) for k in keys], dim=-1)
-
-    def _split(self, flat: torch.Tensor) -> list[torch.Tensor]:
-        sizes = [math.prod(s) for s in self.shapes]
-        batch = flat.shape[:-1]
-        return [
-            part.reshape(*batch, *shape)
-            for part, shape in zip(flat.split(sizes, dim=-1), self.shapes, strict=True)
-        ]
+        return flatten([data.get(k) for k in keys], data.batch_size)
 
     def _require_reset(self) -> None:
         if self.shapes is None:
@@ -224,7 +215,7 @@ class BoundLearner(nn.Module):
         """The predicted delta ``f(s + u, a) - (s + u)`` and, with ``scale_key``, its variance
         plus the floor, both in units of the delta's spread."""
         inputs = batch.select(*model.in_keys, strict=False)
-        for key, offset in zip(self.state_keys, self._split(u), strict=True):
+        for key, offset in zip(self.state_keys, unflatten(u, self.shapes), strict=True):
             inputs.set(key, batch.get(key) + offset.to(batch.get(key).dtype))
         out = model(inputs)
         moved = self._flat(inputs, self.state_keys)
@@ -260,8 +251,7 @@ class BoundLearner(nn.Module):
         self._require_reset()
         _check_model(model, [*self.next_keys, *self.scale_keys])
         width = self.high - self.low
-        eps = torch.rand(len(batch), width.numel(), generator=generator)
-        u = (self.low + width * eps) * self.state_scale
+        u = uniform_offsets(self.low, self.high, len(batch), generator) * self.state_scale
         target = (self._flat(batch, self.next_keys) - self._flat(batch, self.state_keys)).to(
             torch.float32
         ) / self.delta_scale
@@ -318,9 +308,8 @@ class BoundLearner(nn.Module):
         crossed = low > high
         low, high = torch.where(crossed, mid, low), torch.where(crossed, mid, high)
         scale = self.state_scale
-        return TranslationBounds(
-            low=dict(zip(self.state_keys, self._split(low * scale), strict=True)),
-            high=dict(zip(self.state_keys, self._split(high * scale), strict=True)),
+        return TranslationBounds.from_flat(
+            low * scale, high * scale, keys=self.state_keys, shapes=self.shapes
         )
 
     def fit(

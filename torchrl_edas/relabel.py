@@ -9,7 +9,7 @@ from tensordict import NestedKey, TensorDictBase, unravel_key
 from torchrl.data.replay_buffers.her import HindsightStrategy
 from torchrl.envs.transforms import Transform
 
-from torchrl_edas.bounds import key_str
+from torchrl_edas.utils import key_str
 
 __all__ = ["HindsightRelabel"]
 
@@ -62,7 +62,7 @@ class HindsightRelabel(Transform):
     Examples:
         >>> import torch
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-        >>> from torchrl_edas.tasks import PointMassTask, point_mass_dataset
+        >>> from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
         >>> task = PointMassTask()
         >>> data = point_mass_dataset(2, steps=50)
         >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=16)

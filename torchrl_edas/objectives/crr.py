@@ -22,6 +22,8 @@ from torchrl.objectives.utils import (
 )
 from torchrl.objectives.value import ValueEstimatorBase
 
+from torchrl_edas.utils import floating_as
+
 _NETWORKS = (
     "actor_network_params",
     "qvalue_network_params",
@@ -506,11 +508,6 @@ class CRRLoss(LossModule):
             value_network=None,
             **hyperparams,
         )
-
-
-def floating_as(td: TensorDictBase, dtype: torch.dtype) -> TensorDictBase:
-    """``td`` with its floating-point entries cast to ``dtype`` (the others as they are)."""
-    return td.apply(lambda x: x.to(dtype) if x.is_floating_point() else x)
 
 
 def _check_hyperparameters(**hp) -> None:

@@ -9,7 +9,8 @@ from tensordict import NestedKey, TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_edas.tasks.base import GoalTask, seeded_generator
+from torchrl_edas.experiments.tasks.base import GoalTask
+from torchrl_edas.utils import make_generator
 
 __all__ = ["GoalConditioning"]
 
@@ -37,7 +38,7 @@ class GoalConditioning(Transform):
         >>> import torch
         >>> from torchrl.envs import DMControlEnv, TransformedEnv
         >>> from torchrl.envs.utils import check_env_specs
-        >>> from torchrl_edas.tasks import PointMassTask
+        >>> from torchrl_edas.experiments.tasks import PointMassTask
         >>> task = PointMassTask()
         >>> sampler = lambda n, generator: task.sample_goals(n, split="test", generator=generator)
         >>> env = TransformedEnv(
@@ -65,7 +66,7 @@ class GoalConditioning(Transform):
         self.goal_sampler = goal_sampler or task.sample_goals
         self.position_key, self.goal_key = position_key, goal_key
         self.success_key, self.reward_key = success_key, reward_key
-        self.rng = seeded_generator(seed)
+        self.rng = make_generator(seed=seed)
 
     def _score(self, td: TensorDictBase, goal: torch.Tensor) -> torch.Tensor:
         position = td.get(self.position_key)

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -13,11 +10,12 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from tqdm.auto import tqdm
 
-from torchrl_edas.tasks.base import GoalTask
-from torchrl_edas.tasks.env import GoalEnv
-from torchrl_edas.tasks.point_mass import PointMassTask
-from torchrl_edas.tasks.reacher import ReacherTask
-from torchrl_edas.tasks.scripted import scripted_policy
+from torchrl_edas.experiments.stages import atomic_folder
+from torchrl_edas.experiments.tasks.base import GoalTask
+from torchrl_edas.experiments.tasks.env import GoalEnv
+from torchrl_edas.experiments.tasks.point_mass import PointMassTask
+from torchrl_edas.experiments.tasks.reacher import ReacherTask
+from torchrl_edas.experiments.tasks.scripted import scripted_policy
 
 __all__ = ["collect", "noisy_point_mass_dataset", "point_mass_dataset", "reacher_dataset"]
 
@@ -61,7 +59,7 @@ def collect(
 
     Examples:
         >>> import torch
-        >>> from torchrl_edas.tasks import PointMassTask
+        >>> from torchrl_edas.experiments.tasks import PointMassTask
         >>> data = collect(PointMassTask(), torch.zeros(2, 2, dtype=torch.float64), steps=4)
         >>> data.batch_size, data["collector", "traj_ids"].tolist()
         (torch.Size([8]), [0, 0, 0, 0, 1, 1, 1, 1])
@@ -102,21 +100,10 @@ def _cached(name: str, cache_dir: str | Path | None, build: Callable[[], TensorD
     if cache_dir is None:
         return build()
     path = Path(cache_dir) / name
-    if path.exists():
-        return TensorDict.load_memmap(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # Written next to its final place, then renamed: a crash never leaves half a cache.
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=path.parent))
-    try:
-        build().memmap_(tmp)
-        try:
-            os.replace(tmp, path)
-        except OSError:
-            # Another process cached the same data first: keep theirs.
-            if not path.exists():
-                raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    if not path.exists():
+        # Another process may cache the same data first: then theirs is kept.
+        with atomic_folder(path, keep_existing=True) as tmp:
+            build().memmap_(tmp)
     return TensorDict.load_memmap(path)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_edas.tasks.base import GoalTask
+from torchrl_edas.experiments.tasks.base import GoalTask
 
 __all__ = ["PointMassTask"]
 

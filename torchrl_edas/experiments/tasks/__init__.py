@@ -1,4 +1,4 @@
-"""Goal-conditioned dm_control tasks, the paper's datasets, and evaluation."""
+"""Goal-conditioned dm_control tasks and the paper's datasets (evaluation: ``..evaluation``)."""
 
 import os
 import sys
@@ -9,24 +9,22 @@ import sys
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
-from torchrl_edas.tasks.base import GoalTask
-from torchrl_edas.tasks.conditioning import GoalConditioning
-from torchrl_edas.tasks.datasets import (
+from torchrl_edas.experiments.tasks.base import GoalTask
+from torchrl_edas.experiments.tasks.conditioning import GoalConditioning
+from torchrl_edas.experiments.tasks.datasets import (
     collect,
     noisy_point_mass_dataset,
     point_mass_dataset,
     reacher_dataset,
 )
-from torchrl_edas.tasks.env import GoalEnv
-from torchrl_edas.tasks.evaluation import Evaluator, evaluate
-from torchrl_edas.tasks.physics import BatchedPhysics
-from torchrl_edas.tasks.point_mass import PointMassTask
-from torchrl_edas.tasks.reacher import ReacherTask
-from torchrl_edas.tasks.scripted import ScriptedController, scripted_policy
+from torchrl_edas.experiments.tasks.env import GoalEnv
+from torchrl_edas.experiments.tasks.physics import BatchedPhysics
+from torchrl_edas.experiments.tasks.point_mass import PointMassTask
+from torchrl_edas.experiments.tasks.reacher import ReacherTask
+from torchrl_edas.experiments.tasks.scripted import ScriptedController, scripted_policy
 
 __all__ = [
     "BatchedPhysics",
-    "Evaluator",
     "GoalConditioning",
     "GoalEnv",
     "GoalTask",
@@ -34,7 +32,6 @@ __all__ = [
     "ReacherTask",
     "ScriptedController",
     "collect",
-    "evaluate",
     "noisy_point_mass_dataset",
     "point_mass_dataset",
     "reacher_dataset",

@@ -107,7 +107,7 @@ def plot_point_mass_augmentation(
 
     Examples:
         >>> import tempfile, torch
-        >>> from torchrl_edas.tasks import point_mass_dataset
+        >>> from torchrl_edas.experiments.tasks import point_mass_dataset
         >>> data = point_mass_dataset(5, steps=200)
         >>> bounds = TranslationBounds({"position": ([-0.29] * 2, [0.29] * 2)})
         >>> out = plot_point_mass_augmentation(
@@ -315,7 +315,7 @@ def plot_reacher_goals(
 
     Examples:
         >>> import math, tempfile, torch
-        >>> from torchrl_edas.tasks import ReacherTask, reacher_dataset
+        >>> from torchrl_edas.experiments.tasks import ReacherTask, reacher_dataset
         >>> task = ReacherTask()
         >>> test = task.sample_goals(50, split="test", generator=torch.Generator().manual_seed(0))
         >>> bounds = TranslationBounds({"position": ([-math.pi, 0.0], [math.pi, 0.0])})
@@ -368,7 +368,7 @@ def plot_noisy_point_mass(
 
     Examples:
         >>> import tempfile
-        >>> from torchrl_edas.tasks import noisy_point_mass_dataset, point_mass_dataset
+        >>> from torchrl_edas.experiments.tasks import noisy_point_mass_dataset, point_mass_dataset
         >>> clean, noisy = point_mass_dataset(3, steps=50), noisy_point_mass_dataset(3, steps=50)
         >>> out = plot_noisy_point_mass(clean, noisy, Path(tempfile.mkdtemp()) / "noisy")
         >>> out["noisy_fraction"] == out["x_positive_fraction"]

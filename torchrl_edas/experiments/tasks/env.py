@@ -9,8 +9,9 @@ from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_edas.tasks.base import GoalTask, seeded_generator
-from torchrl_edas.tasks.physics import BatchedPhysics
+from torchrl_edas.experiments.tasks.base import GoalTask
+from torchrl_edas.experiments.tasks.physics import BatchedPhysics
+from torchrl_edas.utils import make_generator
 
 __all__ = ["GoalEnv"]
 
@@ -48,7 +49,7 @@ class GoalEnv(EnvBase):
     Examples:
         >>> import torch
         >>> from torchrl.envs.utils import check_env_specs
-        >>> from torchrl_edas.tasks import GoalEnv, PointMassTask
+        >>> from torchrl_edas.experiments.tasks import GoalEnv, PointMassTask
         >>> env = GoalEnv(PointMassTask(), batch_size=(3,), max_steps=5, seed=0)
         >>> check_env_specs(env)
         >>> td = env.rollout(10)
@@ -111,7 +112,7 @@ class GoalEnv(EnvBase):
         )
 
     def _set_seed(self, seed: int | None) -> None:
-        self.rng = seeded_generator(seed)
+        self.rng = make_generator(seed=seed)
 
     def _flat(self, td: TensorDictBase, key: NestedKey, width: int) -> torch.Tensor:
         value = td.get(key).to(torch.float64).reshape(self.physics.batch, -1)

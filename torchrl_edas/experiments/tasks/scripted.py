@@ -7,7 +7,7 @@ from tensordict import NestedKey
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from torchrl_edas.tasks.base import GoalTask
+from torchrl_edas.experiments.tasks.base import GoalTask
 
 __all__ = ["ScriptedController", "scripted_policy"]
 
@@ -31,7 +31,7 @@ class ScriptedController(nn.Module):
 
     Examples:
         >>> import torch
-        >>> from torchrl_edas.tasks import PointMassTask
+        >>> from torchrl_edas.experiments.tasks import PointMassTask
         >>> controller = ScriptedController(PointMassTask())
         >>> controller(torch.tensor([[0.1, 0.0]]), torch.zeros(1, 2), torch.zeros(1, 2)).tolist()
         [[-1.0, 0.0]]
@@ -76,7 +76,7 @@ def scripted_policy(
     """The :class:`ScriptedController` as a TensorDictModule reading and writing env keys.
 
     Examples:
-        >>> from torchrl_edas.tasks import GoalEnv, PointMassTask
+        >>> from torchrl_edas.experiments.tasks import GoalEnv, PointMassTask
         >>> task = PointMassTask()
         >>> env = GoalEnv(task, batch_size=(2,), seed=0)
         >>> env.rollout(3, scripted_policy(task))["action"].shape

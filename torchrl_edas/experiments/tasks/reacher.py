@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from torchrl_edas.tasks.base import GoalTask
+from torchrl_edas.experiments.tasks.base import GoalTask
 
 __all__ = ["ReacherTask"]
 

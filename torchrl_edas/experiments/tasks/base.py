@@ -6,23 +6,7 @@ import math
 
 import torch
 
-__all__ = ["GoalTask", "seeded_generator"]
-
-
-def seeded_generator(seed: int | None) -> torch.Generator:
-    """A CPU generator seeded with ``seed``, or from fresh entropy when ``seed`` is None.
-
-    Examples:
-        >>> a, b = seeded_generator(0), seeded_generator(0)
-        >>> torch.equal(torch.rand(2, generator=a), torch.rand(2, generator=b))
-        True
-    """
-    generator = torch.Generator()
-    if seed is None:
-        generator.seed()
-    else:
-        generator.manual_seed(seed)
-    return generator
+__all__ = ["GoalTask"]
 
 
 class GoalTask:

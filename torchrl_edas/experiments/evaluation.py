@@ -1,0 +1,299 @@
+"""Evaluation of goal-conditioned policies: the evaluator, the train/test splits, their metrics.
+
+An :class:`Evaluator` runs a policy on fixed (start, goal) pairs; :func:`split_evaluators`
+builds the train and test splits the examples report; :func:`evaluate_splits` runs a policy
+on each and gathers success and normalized return, optionally by start-goal distance.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_edas.experiments.tasks.base import GoalTask
+from torchrl_edas.experiments.tasks.env import GoalEnv
+from torchrl_edas.experiments.tasks.scripted import scripted_policy
+
+__all__ = ["Evaluator", "evaluate", "evaluate_splits", "split_evaluators"]
+
+Policy = Callable[[TensorDictBase], TensorDictBase]
+
+
+class Evaluator:
+    """Runs policies on fixed (start, goal) pairs in one batched env built once.
+
+    One episode per goal, all in parallel in a :class:`GoalEnv` of ``batch_size =
+    len(goals)``, each reset to its start and goal before it runs (so no dm_control time
+    limit interferes), ``steps`` steps long, with deterministic actions
+    (``ExplorationType.DETERMINISTIC``) and no gradients.
+
+    Metrics, per episode then averaged:
+
+    - success: the last state is within ``task.success_radius`` of the goal;
+    - normalized return: ``min(1, R / R_ref)``, where ``R`` is the episode's return (sum of
+      the task's 0/1 rewards) and ``R_ref`` the return of the noise-free scripted PD
+      controller (``task.scripted_action``) from the same start to the same goal over the
+      same ``steps``. So 1 means "as good as the scripted controller" and 0 "never at the
+      goal"; the ``min`` caps a policy that beats the controller at 1, and the raw ``R``
+      and ``R_ref`` are returned too. ``R_ref`` is computed once, at construction; a goal
+      the controller cannot reach (``R_ref = 0``) is an error.
+
+    Args:
+        task: the :class:`GoalTask`.
+        goals: ``[B, d]`` goals, e.g. ``task.sample_goals(B, split="test")``.
+
+    Keyword Args:
+        starts: ``(position [B, d], velocity [B, nv])``; default ``task.sample_starts``.
+        steps: episode length.
+        seed: seeds the default starts.
+        dtype: observation and action dtype the policy sees (float32 for most networks).
+        keys: passed to :class:`GoalEnv` (``position_key``, ``goal_key``, ...).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_edas.experiments.tasks import PointMassTask, scripted_policy
+        >>> task = PointMassTask()
+        >>> goals = task.sample_goals(4, split="test", generator=torch.Generator().manual_seed(0))
+        >>> evaluator = Evaluator(task, goals, steps=200)
+        >>> result = evaluator(scripted_policy(task))
+        >>> result["success_rate"], result["normalized_return"]
+        (1.0, 1.0)
+    """
+
+    def __init__(
+        self,
+        task: GoalTask,
+        goals: torch.Tensor,
+        *,
+        starts: tuple[torch.Tensor, torch.Tensor] | None = None,
+        steps: int = 300,
+        seed: int = 0,
+        dtype: torch.dtype = torch.float32,
+        **keys,
+    ) -> None:
+        if goals.ndim != 2 or goals.shape[-1] != task.position_dim or len(goals) == 0:
+            raise ValueError(f"goals must be [B>0, {task.position_dim}], got {tuple(goals.shape)}")
+        n = len(goals)
+        if starts is None:
+            starts = task.sample_starts(n, generator=torch.Generator().manual_seed(seed))
+        position, velocity = starts
+        if position.shape != goals.shape or velocity.shape[0] != n:
+            raise ValueError(
+                f"starts must be ([{n}, {task.position_dim}], [{n}, nv]) like goals, got "
+                f"{tuple(position.shape)} and {tuple(velocity.shape)}"
+            )
+        self.task, self.steps = task, steps
+        self.env = GoalEnv(task, batch_size=(n,), max_steps=steps, dtype=dtype, seed=seed, **keys)
+        self.initial = TensorDict(
+            {self.env.position_key: position, self.env.velocity_key: velocity},
+            batch_size=[n],
+        ).set(self.env.goal_key, goals)
+        self.initial = self.initial.to(dtype)
+        self.reference_return = self._run(scripted_policy(task, **self._policy_keys()))["return"]
+        unreachable = (self.reference_return <= 0).nonzero().squeeze(-1)
+        if len(unreachable):
+            raise ValueError(
+                f"the scripted controller never reaches goals {unreachable.tolist()} "
+                f"(e.g. {goals[unreachable[0]].tolist()}) within {steps} steps"
+            )
+
+    def _policy_keys(self) -> dict:
+        env = self.env
+        return {
+            "position_key": env.position_key,
+            "velocity_key": env.velocity_key,
+            "goal_key": env.goal_key,
+            "action_key": env.action_key,
+        }
+
+    def _run(self, policy: Policy) -> dict[str, torch.Tensor]:
+        reset = self.env.reset(self.initial.clone(), set_state=True)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = self.env.rollout(
+                self.steps,
+                policy,
+                tensordict=reset,
+                auto_reset=False,
+                break_when_any_done=False,
+            )
+        last = rollout[:, -1]["next"]
+        return {
+            "return": rollout["next", self.env.reward_key].sum(dim=(1, 2)).to(torch.float64),
+            "success": last[self.env.success_key].squeeze(-1),
+            "final_distance": self.task.distance(
+                last[self.env.position_key].to(torch.float64),
+                last[self.env.goal_key].to(torch.float64),
+            ),
+        }
+
+    def __call__(self, policy: Policy) -> dict:
+        """Runs ``policy`` (a TensorDictModule, or any ``td -> td`` writing the action).
+
+        Returns:
+            ``{"success_rate": float, "normalized_return": float, "episodes": TensorDict}``,
+            ``episodes`` holding per-episode ``success``, ``return``, ``reference_return``,
+            ``normalized_return`` and ``final_distance`` (batch ``[B]``).
+        """
+        run = self._run(policy)
+        normalized = (run["return"] / self.reference_return).clamp(max=1.0)
+        episodes = TensorDict(
+            {**run, "reference_return": self.reference_return, "normalized_return": normalized},
+            batch_size=[len(normalized)],
+        )
+        return {
+            "success_rate": run["success"].double().mean().item(),
+            "normalized_return": normalized.mean().item(),
+            "episodes": episodes,
+        }
+
+
+def evaluate(policy: Policy, task: GoalTask, goals: torch.Tensor, **kwargs) -> dict:
+    """One-off :class:`Evaluator` call; build an ``Evaluator`` once to evaluate repeatedly.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_edas.experiments.tasks import PointMassTask, scripted_policy
+        >>> task = PointMassTask()
+        >>> evaluate(scripted_policy(task), task, task.sample_goals(3), steps=200)["success_rate"]
+        1.0
+    """
+    return Evaluator(task, goals, **kwargs)(policy)
+
+
+def split_evaluators(
+    task: GoalTask,
+    *,
+    episodes: int,
+    steps: int,
+    seed: int = 0,
+    test_starts: str = "uniform",
+) -> dict[str, Evaluator]:
+    """``{"train": Evaluator, "test": Evaluator}``: ``episodes`` seeded goals of each split.
+
+    Train episodes start from ``task.sample_starts``. With ``test_starts="uniform"`` so do
+    the test episodes, wherever their goals are; on Point Mass that makes them longer (the
+    train goal is the centre of the arena, test goals are off-centre, so uniform starts are
+    farther from them) and test returns then mix generalization with difficulty. With
+    ``"matched"`` test episode ``i`` starts at ``test_goal_i + (train_start_i -
+    train_goal_i)``, the train episode's displacement translated to the new goal, so both
+    splits ask for the same journeys. Where that start leaves ``[-task.start_range,
+    task.start_range]`` along an axis, the displacement is reflected along that axis: the
+    start moves to the other side of the goal, at the same distance. (Redrawing the
+    displacement from further train-like starts instead keeps only those that fit, short
+    ones and ones pointing at the centre: on Point Mass about 45 of 100 need it, and the
+    mean start-goal distance fell from 0.21 to 0.18, an easier test split.) The
+    uniform-start test episodes are then kept as a third split, ``"test_uniform"``, so
+    those numbers are still reported.
+
+    Keyword Args:
+        episodes: episodes (goals) per split.
+        steps: episode length.
+        seed: seeds goals and starts.
+        test_starts: ``"uniform"`` or ``"matched"`` (needs ``task.start_range``: positions
+            that start uniformly in a box, like :class:`~torchrl_edas.experiments.tasks.PointMassTask`).
+
+    Examples:
+        >>> from torchrl_edas.experiments.tasks import PointMassTask
+        >>> task = PointMassTask()
+        >>> evaluators = split_evaluators(task, episodes=3, steps=200)
+        >>> [len(e.reference_return) for e in evaluators.values()]
+        [3, 3]
+        >>> matched = split_evaluators(task, episodes=3, steps=200, test_starts="matched")
+        >>> list(matched)
+        ['train', 'test', 'test_uniform']
+        >>> train, test = (matched[s].initial for s in ("train", "test"))
+        >>> distance = [(e["position"] - e["goal"]).norm(dim=-1) for e in (train, test)]
+        >>> torch.allclose(*distance)
+        True
+    """
+    if test_starts not in ("uniform", "matched"):
+        raise ValueError(f"test_starts must be 'uniform' or 'matched', got {test_starts!r}")
+    if test_starts == "matched" and not hasattr(task, "start_range"):
+        raise ValueError(f"test_starts='matched' needs task.start_range; {task} has none")
+    goals = {
+        split: task.sample_goals(
+            episodes, split=split, generator=torch.Generator().manual_seed(seed + i)
+        )
+        for i, split in enumerate(("train", "test"))
+    }
+    starts = task.sample_starts(episodes, generator=torch.Generator().manual_seed(seed + 10))
+    out = {"train": Evaluator(task, goals["train"], starts=starts, steps=steps, seed=seed + 10)}
+    uniform = Evaluator(task, goals["test"], steps=steps, seed=seed + 11)
+    if test_starts == "uniform":
+        return {**out, "test": uniform}
+    displacement = starts[0] - goals["train"]
+    position = goals["test"] + displacement
+    outside = position.abs() > task.start_range
+    position = torch.where(outside, goals["test"] - displacement, position)
+    if (still := (position.abs() > task.start_range).any(-1)).any():
+        raise ValueError(
+            f"{int(still.sum())} matched test starts leave [-{task.start_range}, "
+            f"{task.start_range}] on both sides of their goal (e.g. goal "
+            f"{goals['test'][still][0].tolist()}, train displacement "
+            f"{displacement[still][0].tolist()})"
+        )
+    test = Evaluator(task, goals["test"], starts=(position, starts[1]), steps=steps, seed=seed + 11)
+    return {**out, "test": test, "test_uniform": uniform}
+
+
+def evaluate_splits(
+    policy, evaluators: Mapping[str, Callable], *, distance_bins: Sequence[float] = ()
+) -> dict[str, dict[str, Any]]:
+    """``{split: {"success", "normalized_return"}}`` of ``policy`` under each evaluator.
+
+    With ``distance_bins`` (edges, in the task's distance units) each split also gets
+    ``"by_start_distance"``: the episodes grouped by the distance from their start to their
+    goal, with each group's count, success and normalized return, so train and test goals
+    can be compared at equal distances.
+
+    Args:
+        policy: a TensorDictModule writing the action.
+        evaluators: ``{split: Evaluator}`` (see :class:`Evaluator`).
+
+    Keyword Args:
+        distance_bins: inner bin edges, increasing.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_edas.experiments.tasks import PointMassTask, scripted_policy
+        >>> task = PointMassTask()
+        >>> evaluators = {"train": Evaluator(task, task.sample_goals(2), steps=200)}
+        >>> evaluate_splits(scripted_policy(task), evaluators)
+        {'train': {'success': 1.0, 'normalized_return': 1.0}}
+        >>> out = evaluate_splits(scripted_policy(task), evaluators, distance_bins=[0.2])
+        >>> out["train"]["by_start_distance"]["bins"]
+        ['[0, 0.2)', '[0.2, inf)']
+    """
+    edges = [0.0, *map(float, distance_bins), float("inf")]
+    if any(b <= a for a, b in itertools.pairwise(edges)):
+        raise ValueError(f"distance_bins must be increasing and > 0, got {list(distance_bins)}")
+    out = {}
+    for split, evaluator in evaluators.items():
+        result = evaluator(policy)
+        out[split] = {
+            "success": result["success_rate"],
+            "normalized_return": result["normalized_return"],
+        }
+        if len(edges) > 2:
+            episodes, start = result["episodes"], evaluator.initial
+            position, goal = evaluator.env.position_key, evaluator.env.goal_key
+            distance = evaluator.task.distance(
+                start[position].to(torch.float64), start[goal].to(torch.float64)
+            )
+            groups = [(distance >= lo) & (distance < hi) for lo, hi in itertools.pairwise(edges)]
+            out[split]["by_start_distance"] = {
+                "bins": [f"[{lo:g}, {hi:g})" for lo, hi in itertools.pairwise(edges)],
+                "count": [int(m.sum()) for m in groups],
+                "success": [_mean(episodes["success"], m) for m in groups],
+                "normalized_return": [_mean(episodes["normalized_return"], m) for m in groups],
+            }
+    return out
+
+
+def _mean(values: torch.Tensor, mask: torch.Tensor) -> float | None:
+    return values[mask].double().mean().item() if mask.any() else None

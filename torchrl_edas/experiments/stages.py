@@ -1,0 +1,227 @@
+"""Cached stages of an experiment: run once, saved atomically, loaded on a re-run.
+
+A killed or repeated run resumes where the last one stopped; everything the examples cache
+(stages, datasets) is written by :func:`atomic_folder`, so a crash never leaves half a file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import os
+import random
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.record.loggers import Logger, get_logger
+
+__all__ = ["Stages", "atomic_folder", "seed_everything", "start_run"]
+
+T = TypeVar("T")
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | Path, *, keep_existing: bool = False) -> Iterator[Path]:
+    """A temporary folder next to ``path``, renamed to ``path`` when the block succeeds.
+
+    What the block writes appears at ``path`` whole or not at all: a crash leaves only the
+    temporary folder, which is removed. An older ``path`` is replaced; with
+    ``keep_existing``, a ``path`` that another process finished first is kept instead.
+
+    Examples:
+        >>> import tempfile
+        >>> target = Path(tempfile.mkdtemp()) / "stage"
+        >>> with atomic_folder(target) as tmp:
+        ...     _ = (tmp / "result.json").write_text("{}")
+        >>> sorted(p.name for p in target.iterdir())
+        ['result.json']
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        yield tmp
+        if keep_existing:
+            try:
+                os.replace(tmp, path)
+            except OSError:
+                if not path.exists():
+                    raise
+        else:
+            shutil.rmtree(path, ignore_errors=True)
+            os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    """Seeds Python, NumPy and torch; returns a ``torch.Generator`` seeded with ``seed``.
+
+    Examples:
+        >>> g = seed_everything(3); x = torch.rand(1); _ = seed_everything(3)
+        >>> torch.equal(x, torch.rand(1)), g.initial_seed()
+        (True, 3)
+    """
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - the global state is what libraries draw from
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+class Stages:
+    """Runs named stages once: each result is saved in ``output_dir/stages/<name>``.
+
+    A stage that finished in an earlier run is loaded instead of recomputed, so a re-run,
+    or a run killed midway, resumes without redoing finished stages. Results are written
+    to a temporary folder and renamed into place, so a killed stage leaves nothing behind.
+    The config of the first run is kept in ``output_dir/config.json``; a later run with a
+    different config in the same folder is refused (naming the fields that differ) rather
+    than mixing results of two configs.
+
+    Seeding happens here: before a stage computes, torch's global generator is seeded from
+    ``seed`` and the stage's ``seed_key`` (its name by default), so a stage draws the same
+    numbers whether the stages before it were computed or loaded. Stages that must start
+    from the same initialization (variants trained on the same data and seed) share a
+    ``seed_key``.
+
+    Args:
+        output_dir: the run's folder.
+        config: the run's settings, a JSON-able dict.
+
+    Keyword Args:
+        seed: the run's seed.
+        ignore: config entries that may change between runs (output folder, logger...).
+
+    Examples:
+        >>> import tempfile
+        >>> stages = Stages(tempfile.mkdtemp(), {"seed": 0})
+        >>> stages.run("answer", lambda: {"x": 42})
+        {'x': 42}
+        >>> stages.run("answer", lambda: {"x": 0}), stages.resumed
+        ({'x': 42}, ['answer'])
+    """
+
+    KINDS = ("json", "torch", "tensordict")
+
+    def __init__(
+        self,
+        output_dir: str | Path,
+        config: dict,
+        *,
+        seed: int = 0,
+        ignore: Sequence[str] = (),
+    ) -> None:
+        self.output_dir = Path(output_dir)
+        self.root = self.output_dir / "stages"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.seed = seed
+        self.timings: dict[str, float] = {}
+        self.resumed: list[str] = []
+        # Through JSON and back, so tuples compare equal to the lists a file gives back.
+        kept = json.loads(json.dumps({k: v for k, v in config.items() if k not in ignore}))
+        path = self.output_dir / "config.json"
+        if path.exists() and any(self.root.iterdir()):
+            old = json.loads(path.read_text())
+            differ = sorted(k for k in set(old) | set(kept) if old.get(k) != kept.get(k))
+            if differ:
+                raise ValueError(
+                    f"{self.output_dir} holds stages of a run with another config (fields "
+                    f"{differ} differ); choose another --output-dir or delete that folder"
+                )
+        path.write_text(json.dumps(kept, indent=2))
+
+    def seed_of(self, key: str) -> int:
+        """The seed of stages with ``seed_key=key``: a hash of the run's seed and ``key``."""
+        digest = hashlib.sha256(f"{self.seed}/{key}".encode()).hexdigest()
+        return int(digest[:15], 16)
+
+    def run(
+        self,
+        name: str,
+        compute: Callable[[], T],
+        *,
+        kind: str = "json",
+        seed_key: str | None = None,
+    ) -> T:
+        """The result of stage ``name``: loaded if it finished before, else computed and saved.
+
+        Args:
+            name: the stage's name (and folder).
+            compute: makes the result.
+
+        Keyword Args:
+            kind: how the result is stored: ``"json"`` (JSON-able values), ``"torch"``
+                (anything ``torch.save`` pickles, e.g. a trained module) or
+                ``"tensordict"`` (a TensorDict, memory-mapped).
+            seed_key: seeds torch's global generator before ``compute`` (default ``name``).
+        """
+        if kind not in self.KINDS:
+            raise ValueError(f"kind must be one of {self.KINDS}, got {kind!r}")
+        path = self.root / name
+        timing = path / "seconds.json"
+        if timing.exists():
+            self.resumed.append(name)
+            self.timings[name] = json.loads(timing.read_text())
+            return _load(path, kind)
+        torch.manual_seed(self.seed_of(seed_key or name))
+        start = time.perf_counter()
+        result = compute()
+        seconds = time.perf_counter() - start
+        # What a killed run left of this stage (no seconds.json) makes way for the result.
+        with atomic_folder(path) as tmp:
+            _save(result, tmp, kind)
+            (tmp / "seconds.json").write_text(json.dumps(seconds))
+        self.timings[name] = seconds
+        return _load(path, kind) if kind == "tensordict" else result
+
+
+def _save(result: Any, folder: Path, kind: str) -> None:
+    if kind == "json":
+        (folder / "result.json").write_text(json.dumps(result, indent=2))
+    elif kind == "torch":
+        torch.save(result, folder / "result.pt")
+    else:
+        result.memmap(folder / "result")
+
+
+def _load(folder: Path, kind: str) -> Any:
+    if kind == "json":
+        return json.loads((folder / "result.json").read_text())
+    if kind == "torch":
+        # Our own files, written by _save: full unpickling is what restores a module.
+        return torch.load(folder / "result.pt", weights_only=False)
+    return TensorDict.load_memmap(folder / "result")
+
+
+def start_run(cfg: Any, name: str) -> tuple[Stages, Logger | None]:
+    """Threads, seeds, the cached stages of ``cfg.output_dir`` and the TorchRL logger.
+
+    ``cfg`` is an :class:`~torchrl_edas.experiments.config.ExperimentConfig` (or a dataclass
+    with its fields).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_edas.experiments.config import ExperimentConfig
+        >>> stages, logger = start_run(ExperimentConfig(output_dir=tempfile.mkdtemp()), "demo")
+        >>> type(logger).__name__, stages.seed
+        ('CSVLogger', 0)
+    """
+    torch.set_num_threads(cfg.num_threads)
+    seed_everything(cfg.seed)
+    stages = Stages(
+        cfg.output_dir,
+        dataclasses.asdict(cfg),
+        seed=cfg.seed,
+        ignore=("output_dir", "logger", "progress", "num_threads", "workers"),
+    )
+    logdir = str(Path(cfg.output_dir) / "logs")
+    return stages, get_logger(cfg.logger, logger_name=logdir, experiment_name=name)
