@@ -33,16 +33,23 @@ nav:
   - Design notes: design-notes.md
   - API reference:
       - api/index.md
-      - TranslationBounds: api/bounds.md
-      - EquivariantAugment, augment: api/augment.md
-      - DynamicsModel: api/dynamics.md
-      - BoundLearner, symmetry_report: api/learner.md
-      - HindsightRelabel: api/relabel.md
-      - CRRLoss: api/objectives.md
-      - Tasks and datasets: api/tasks.md
-      - Training helpers: api/training.md
-      - Evaluation: api/evaluation.md
-      - Plots: api/plots.md
+      - Library:
+          - TranslationBounds, uniform_offsets: api/bounds.md
+          - DynamicsModel: api/dynamics.md
+          - BoundLearner, symmetry_report: api/learner.md
+          - EquivariantAugment, augment: api/augment.md
+          - HindsightRelabel: api/relabel.md
+          - Networks: api/networks.md
+          - CRRLoss: api/objectives.md
+          - Data and utils: api/data.md
+      - Lab (torchrl_edas.experiments):
+          - Tasks and datasets: api/tasks.md
+          - Evaluation: api/evaluation.md
+          - Training: api/training.md
+          - Config and stages: api/config.md
+          - Pipeline and ExampleRun: api/pipeline.md
+          - Results: api/results.md
+          - Plots: api/plots.md
 
 markdown_extensions:
   - admonition

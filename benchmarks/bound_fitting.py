@@ -25,8 +25,8 @@ from pathlib import Path
 import torch
 
 from torchrl_edas import BoundLearner, DynamicsModel, symmetry_report
-from torchrl_edas.bounds import key_str
 from torchrl_edas.experiments.tasks import noisy_point_mass_dataset, point_mass_dataset
+from torchrl_edas.utils import key_str
 
 KEYS = ["position", "velocity"]
 

@@ -44,8 +44,8 @@ from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
 from torchrl_edas import CRRLoss
+from torchrl_edas.experiments.evaluation import Evaluator
 from torchrl_edas.experiments.tasks import (
-    Evaluator,
     GoalEnv,
     PointMassTask,
     point_mass_dataset,

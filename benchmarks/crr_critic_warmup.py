@@ -23,7 +23,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import SoftUpdate
 
 from torchrl_edas import CRRLoss
-from torchrl_edas.experiments.tasks import Evaluator, PointMassTask, point_mass_dataset
+from torchrl_edas.experiments.evaluation import Evaluator
+from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
 
 WEIGHTINGS = {
     "exp": {"beta": 1.0},

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_edas.experiments.pipeline import split_evaluators
+from torchrl_edas.experiments.evaluation import split_evaluators
 from torchrl_edas.experiments.tasks import PointMassTask, ReacherTask
 
 TASKS = {"crr_reacher": ReacherTask, "crr_point_mass": PointMassTask}

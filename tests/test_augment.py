@@ -237,19 +237,17 @@ def test_extend_through_the_transform_is_the_identity():
 
 
 def test_inside_compose_and_with_slice_sampler():
+    t = transform(traj_key=TRAJ, generator=torch.Generator().manual_seed(0))
     rb = TensorDictReplayBuffer(
         storage=LazyTensorStorage(200),
         sampler=SliceSampler(slice_len=10, traj_key=TRAJ),
         batch_size=40,
-        transform=Compose(
-            transform(traj_key=TRAJ, generator=torch.Generator().manual_seed(0)),
-            RenameTransform(["goal"], ["desired_goal"]),
-        ),
+        transform=Compose(t, RenameTransform(["goal"], ["desired_goal"])),
     )
     raw = make_data(n=200)
     rb.extend(raw)
     batch = rb.sample()
-    t = rb._transform[0]
+    assert rb.transform[0] is t
     ids = batch[TRAJ]
     u = t.last_offsets["position"]
     for traj in ids.unique():

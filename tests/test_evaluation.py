@@ -7,7 +7,8 @@ from torch import nn
 from torchrl.collectors import RandomPolicy
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
-from torchrl_edas.experiments.tasks import Evaluator, PointMassTask, ReacherTask, scripted_policy
+from torchrl_edas.experiments.evaluation import Evaluator
+from torchrl_edas.experiments.tasks import PointMassTask, ReacherTask, scripted_policy
 
 TASKS = [PointMassTask(), ReacherTask()]
 

@@ -133,21 +133,36 @@ def test_shoulder_only_bounds_keep_the_shoulder_and_fix_the_rest():
     assert bounds.width["velocity"].tolist() != [0.0, 0.0]  # the input is left as it was
 
 
-def test_help_comes_from_the_config_docstrings():
+def _help(script: str) -> str:
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "crr_point_mass.py"), "--help"],
+        [sys.executable, str(ROOT / "examples" / script), "--help"],
         capture_output=True, text=True, timeout=120, cwd=ROOT,
-    )  # fmt: skip
-    assert proc.returncode == 0
-    assert "Gradient steps of each offline policy" in proc.stdout
-    assert "--quick" in proc.stdout and "--output-dir" in proc.stdout
-    # A literal % in a field docstring (noisy_point_mass.py has some) reaches --help intact.
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "noisy_point_mass.py"), "--help"],
-        capture_output=True, text=True, timeout=120, cwd=ROOT,
+        env={**os.environ, "COLUMNS": "100"},
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "80% of the transitions" in " ".join(proc.stdout.split())
+    # tyro draws its help in a box: the text between the box's borders, as one line.
+    return " ".join(proc.stdout.replace("│", " ").split())
+
+
+def test_help_comes_from_the_config_docstrings():
+    text = _help("crr_point_mass.py")
+    assert "Gradient steps of each offline policy" in text
+    assert "--quick" in text and "--output-dir" in text and "--no-progress" in text
+    assert "(default: 1500)" in text  # the script's own default, over EDASConfig's
+    text = _help("noisy_point_mass.py")
+    assert "End each trajectory this many steps after it first reaches the goal" in text
+    assert "--settle-steps {None}|INT" in text
+
+
+def test_quick_applies_only_to_what_the_command_line_leaves_unset():
+    from torchrl_edas.experiments.config import EDASConfig, parse_config
+
+    quick = parse_config(EDASConfig, ["--quick", "--crr-steps", "7", "--num-cells", "4", "4"])
+    assert quick.crr_steps == 7 and quick.num_cells == (4, 4)
+    assert quick.dynamics_steps == EDASConfig.QUICK["dynamics_steps"]
+    assert parse_config(EDASConfig, []).dynamics_steps == EDASConfig().dynamics_steps
+    assert parse_config(EDASConfig, ["--lambda-e", "None"]).lambda_e is None
+    assert parse_config(EDASConfig, ["--lambda-e", "0.01"]).lambda_e == 0.01
 
 
 @pytest.mark.slow
@@ -158,3 +173,18 @@ def test_point_mass_default_run_shows_the_papers_claims(tmp_path):
     check_layout(results, ("none", "edas", "oracle", "bc_edas"))
     failed = {k: v for k, v in results["claims"].items() if not v["holds"]}
     assert not failed, json.dumps(failed, indent=2)
+
+
+def test_the_lab_without_its_extras_names_the_install():
+    code = (
+        "import sys; sys.modules['matplotlib'] = None\n"
+        "import torchrl_edas  # the library needs no extra\n"
+        "import torchrl_edas.experiments.plots\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
+    assert proc.returncode != 0
+    assert (
+        "needs matplotlib" in proc.stderr and 'pip install "torchrl_edas[examples]"' in proc.stderr
+    )

@@ -293,7 +293,8 @@ def test_errors_name_the_problem(clean):
 def test_point_mass_fig_3():
     """The paper's Point Mass data, defaults throughout: position bounds cover the arena
     (+-0.3, walls included), velocity widths collapse (Fig. 3b); entropy alone explodes
-    (Fig. 3a)."""
+    (Fig. 3a). The paper's data come from the lab (dm_control), an extra of the library."""
+    pytest.importorskip("dm_control")
     from torchrl_edas.experiments.tasks import point_mass_dataset
 
     data = point_mass_dataset(100, seed=0)

@@ -8,9 +8,11 @@ import pytest
 import torch
 
 from torchrl_edas.bounds import TranslationBounds
-from torchrl_edas.experiments.pipeline import learn_bounds, split_evaluators, train_variants
+from torchrl_edas.experiments.evaluation import split_evaluators
+from torchrl_edas.experiments.pipeline import Variant, learn_bounds, train_variants
 from torchrl_edas.experiments.stages import Stages
 from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
+from torchrl_edas.experiments.training import TrainConfig
 from torchrl_edas.learner import BoundLearner
 
 KEYS = ["position", "velocity"]
@@ -98,17 +100,18 @@ def test_variants_in_worker_processes_match_one_after_another(tmp_path, data):
         {"position": ([-0.1, -0.1], [0.1, 0.1]), "velocity": ([0.0] * 2,) * 2}
     )
     settings = {
-        "edas": {"bounds": bounds},
-        "bc": {"bounds": bounds, "beta": float("inf"), "relabel_ratio": 0.0},
+        "edas": Variant(bounds=bounds),
+        "bc": Variant(bounds=bounds, learner="bc", relabel_ratio=0.0),
     }
+    training = TrainConfig(steps=4, batch_size=8, num_cells=(8,), relabel_ratio=0.5)
     evaluators = split_evaluators(task, episodes=2, steps=200, seed=0)
     runs = {}
     for workers in (1, 2):
         stages, logger = Stages(tmp_path / str(workers), {}), _Recorder()
         variants = train_variants(
-            stages, data, settings, evaluators, logger=logger, workers=workers,
-            in_keys=["position", "velocity", "goal"], goal_keys={"goal": "position"},
-            reward_fn=task.reward, steps=4, batch_size=8, num_cells=(8,), progress=False,
+            stages, data, settings, evaluators, training=training, logger=logger,
+            workers=workers, in_keys=["position", "velocity", "goal"],
+            goal_keys={"goal": "position"}, reward_fn=task.reward, progress=False,
         )  # fmt: skip
         policies = {n: torch.load(tmp_path / str(workers) / "stages" / f"train_{n}" / "result.pt",
                                   weights_only=False).state_dict() for n in settings}  # fmt: skip
@@ -129,4 +132,20 @@ def test_variants_in_worker_processes_match_one_after_another(tmp_path, data):
 
 def test_workers_must_be_a_positive_int(tmp_path, data):
     with pytest.raises(ValueError, match="workers must be a positive int, got 0"):
-        train_variants(Stages(tmp_path, {}), data, {}, {}, workers=0, steps=1)
+        train_variants(
+            Stages(tmp_path, {}), data, {}, {}, training=TrainConfig(), in_keys=[], workers=0
+        )
+
+
+def test_a_failing_variant_in_a_worker_names_itself(tmp_path, data):
+    """An error inside a forked worker reaches the parent with the variant's name and the
+    worker's traceback, and the other workers are stopped."""
+    bounds = TranslationBounds({"position": ([-0.1, -0.1], [0.1, 0.1])})
+    variants = {"fine": Variant(), "broken": Variant(bounds=bounds)}
+    with pytest.raises(RuntimeError, match=r"(?s)variant 'broken' failed.*no_such_goal"):
+        train_variants(
+            Stages(tmp_path, {}), data, variants, {}, workers=2,
+            training=TrainConfig(steps=2, batch_size=8, num_cells=(8,)),
+            in_keys=["position", "velocity", "goal"], goal_keys={"no_such_goal": "position"},
+            progress=False,
+        )  # fmt: skip

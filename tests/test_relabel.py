@@ -10,19 +10,86 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
 from torchrl_edas import EquivariantAugment, HindsightRelabel, TranslationBounds
-from torchrl_edas.experiments.tasks import (
-    PointMassTask,
-    ReacherTask,
-    point_mass_dataset,
-    reacher_dataset,
-)
 
 TRAJ, STEP = ("collector", "traj_ids"), "step_count"
 
 
+class GoalReaching:
+    """The sparse goal reward of the lab's tasks, without their physics: 1 within
+    ``success_radius`` of the goal, the distance wrapped at 2 pi along ``periodic`` axes."""
+
+    def __init__(self, success_radius: float, periodic: tuple[bool, bool], span, goal_span):
+        self.success_radius, self.periodic = success_radius, periodic
+        self.span, self.goal_span = span, goal_span
+
+    def reward(self, achieved: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        diff = goal - achieved
+        wrapped = torch.remainder(diff + math.pi, 2 * math.pi) - math.pi
+        diff = torch.where(torch.tensor(self.periodic), wrapped, diff)
+        near = diff.norm(dim=-1) < self.success_radius
+        return near.unsqueeze(-1).to(torch.promote_types(achieved.dtype, torch.float32))
+
+
+# A point mass in a 0.6 m arena, every trajectory heading for the centre (the paper's data);
+# a two-joint arm whose shoulder angle wraps, each trajectory with its own goal.
+POINT_MASS = GoalReaching(0.03, (False, False), span=(0.27, 0.27), goal_span=(0.0, 0.0))
+REACHER = GoalReaching(0.1, (True, False), span=(math.pi, 2.5), goal_span=(math.pi, 2.0))
+
+
+def goal_dataset(task: GoalReaching, trajectories: int, steps: int, *, seed: int = 0):
+    """Offline goal-reaching data laid out like the lab's (trajectory by trajectory, TorchRL's
+    keys, float64): a damped 2-D point driven from uniform random starts towards its goal by
+    a noisy, saturated proportional controller, slowly enough that most trajectories are
+    still on their way after ``steps`` (no achieved state repeats)."""
+    f64 = torch.float64
+    g = torch.Generator().manual_seed(seed)
+    span, goal_span = torch.tensor(task.span, dtype=f64), torch.tensor(task.goal_span, dtype=f64)
+    p = (torch.rand(trajectories, 2, generator=g, dtype=f64) * 2 - 1) * span
+    goal = (torch.rand(trajectories, 2, generator=g, dtype=f64) * 2 - 1) * goal_span
+    v = torch.zeros_like(p)
+    rows = []
+    for _ in range(steps):
+        noise = 0.5 * torch.randn(trajectories, 2, generator=g, dtype=f64)
+        a = (3 * (goal - p) / span + noise).clamp(-1, 1)
+        v_next = 0.8 * v + 0.2 * 0.005 * span * a
+        p_next = p + v_next
+        rows.append((p, v, a, p_next, v_next))
+        p, v = p_next, v_next
+    position, velocity, action, next_position, next_velocity = (
+        torch.stack(x, 1).reshape(trajectories * steps, 2) for x in zip(*rows)
+    )
+    n = trajectories * steps
+    goal = goal.repeat_interleave(steps, 0)
+    last = (torch.arange(n) % steps == steps - 1).unsqueeze(-1)
+    no = torch.zeros(n, 1, dtype=torch.bool)
+    return TensorDict(
+        {
+            "position": position,
+            "velocity": velocity,
+            "goal": goal,
+            "action": action,
+            "done": no,
+            "terminated": no,
+            "truncated": no,
+            "next": {
+                "position": next_position,
+                "velocity": next_velocity,
+                "goal": goal,
+                "reward": task.reward(next_position, goal),
+                "done": last,
+                "terminated": no,
+                "truncated": last,
+            },
+            TRAJ: torch.arange(trajectories).repeat_interleave(steps),
+            STEP: torch.arange(steps).repeat(trajectories).unsqueeze(-1),
+        },
+        batch_size=[n],
+    )
+
+
 @pytest.fixture(scope="module")
 def pm_data():
-    return point_mass_dataset(10, seed=0, steps=120)
+    return goal_dataset(POINT_MASS, 10, 120)
 
 
 def _buffer(data, *transforms, batch_size=256, sampler=None):
@@ -46,7 +113,7 @@ def _raw_rows(data, batch):
 
 @pytest.mark.parametrize("strategy", ["future", "final", "episode", "random"])
 def test_relabelled_goals_are_achieved_states(pm_data, strategy):
-    task = PointMassTask()
+    task = POINT_MASS
     relabel = HindsightRelabel(
         pm_data, reward_fn=task.reward, ratio=0.5, strategy=strategy,
         generator=torch.Generator().manual_seed(0),
@@ -77,7 +144,7 @@ def test_relabelled_goals_are_achieved_states(pm_data, strategy):
 
 
 def test_ratio_zero_and_one(pm_data):
-    task = PointMassTask()
+    task = POINT_MASS
     for ratio in (0.0, 1.0):
         relabel = HindsightRelabel(pm_data, reward_fn=task.reward, ratio=ratio)
         batch = _buffer(pm_data, relabel).sample()
@@ -88,7 +155,7 @@ def test_ratio_zero_and_one(pm_data):
 
 
 def test_relabel_with_slice_sampler(pm_data):
-    task = PointMassTask()
+    task = POINT_MASS
     relabel = HindsightRelabel(pm_data, reward_fn=task.reward, ratio=1.0, strategy="final")
     sampler = SliceSampler(slice_len=20, traj_key=TRAJ)
     batch = _buffer(pm_data, relabel, batch_size=60, sampler=sampler).sample()
@@ -99,8 +166,8 @@ def test_relabel_with_slice_sampler(pm_data):
 @pytest.mark.parametrize(
     ("task", "make"),
     [
-        (PointMassTask(), lambda: point_mass_dataset(10, seed=0, steps=120)),
-        (ReacherTask(), lambda: reacher_dataset(10, seed=0, steps=60)),
+        (POINT_MASS, lambda: goal_dataset(POINT_MASS, 10, 120)),
+        (REACHER, lambda: goal_dataset(REACHER, 10, 60)),
     ],
     ids=["point_mass", "reacher"],
 )
@@ -194,7 +261,7 @@ def test_future_goals_stay_in_their_trajectory(lengths, ratio, strategy, seed):
 
 
 def test_validation(pm_data):
-    task = PointMassTask()
+    task = POINT_MASS
     with pytest.raises(ValueError, match="ratio"):
         HindsightRelabel(pm_data, reward_fn=task.reward, ratio=1.5)
     with pytest.raises(ValueError, match="strategy"):

@@ -1,171 +1,108 @@
-"""The examples' networks: inputs standardized, goals as their state."""
+"""The lab's training entry point: learners by name, TorchRL losses, the loop."""
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_edas.experiments.training import (
-    Standardized,
-    goal_conditioned_actor,
-    goal_conditioned_qvalue,
-    input_statistics,
-    train_crr,
-)
+from torchrl_edas import TranslationBounds
+from torchrl_edas.experiments.training import LEARNERS, TrainConfig, make_loss, train_policy
+
+KEYS = ["position", "velocity", "goal"]
 
 
 def batch(n: int = 64, seed: int = 0) -> TensorDict:
     g = torch.Generator().manual_seed(seed)
+    position = 0.3 * torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.15
+    velocity = 0.05 * torch.randn(n, 2, generator=g, dtype=torch.float64)
+    action = torch.rand(n, 2, generator=g) * 2 - 1
+    goal = torch.zeros(n, 2, dtype=torch.float64)
+    reward = -(position - goal).norm(dim=-1, keepdim=True)
+    false = torch.zeros(n, 1, dtype=torch.bool)
     return TensorDict(
         {
-            "position": 0.3 * torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.15,
-            "velocity": 0.05 * torch.randn(n, 2, generator=g, dtype=torch.float64),
-            "goal": torch.zeros(n, 2, dtype=torch.float64),
-            "action": torch.rand(n, 2, generator=g) * 2 - 1,
+            "position": position,
+            "velocity": velocity,
+            "goal": goal,
+            "action": action,
+            "next": {
+                "position": position + 0.01 * action.double(),
+                "velocity": velocity,
+                "goal": goal,
+                "reward": reward,
+                "done": false,
+                "terminated": false,
+            },
         },
         [n],
     )
 
 
-def test_goal_takes_its_states_statistics():
-    data = batch()
-    loc, scale = input_statistics(
-        data, ["position", "velocity", "goal"], goal_keys={"goal": "position"}
-    )
-    pos, vel = data["position"], data["velocity"]
-    torch.testing.assert_close(loc, torch.cat([pos.mean(0), vel.mean(0), pos.mean(0)]).float())
-    torch.testing.assert_close(scale, torch.cat([pos.std(0), vel.std(0), pos.std(0)]).float())
-
-
-def test_goal_of_some_coordinates_of_a_flat_state():
-    data = batch()
-    data["observation"] = torch.cat([data["position"], data["velocity"]], -1)
-    loc, scale = input_statistics(
-        data, ["observation", "goal"], goal_keys={"goal": ("observation", [0, 1])}
-    )
-    torch.testing.assert_close(loc[4:], data["position"].mean(0).float())
-    torch.testing.assert_close(scale[4:], data["position"].std(0).float())
-    # The same coordinates as a slice, as EquivariantAugment's goal_keys accept them.
-    by_slice = input_statistics(
-        data, ["observation", "goal"], goal_keys={"goal": ("observation", slice(0, 2))}
-    )
-    torch.testing.assert_close(by_slice, (loc, scale))
-
-
-def test_constant_feature_keeps_scale_one():
-    # The dataset's only goal, with no goal_keys to borrow a scale from.
-    loc, scale = input_statistics(batch(), ["goal"])
-    assert loc.tolist() == [0.0, 0.0]
-    assert scale.tolist() == [1.0, 1.0]
-
-
-def test_goal_feature_count_must_match_its_state():
-    with pytest.raises(ValueError, match=r"'goal' \(2 features\) to 'velocity'.*1 features"):
-        input_statistics(batch(), ["goal"], goal_keys={"goal": ("velocity", [0])})
-
-
-def test_integer_input_is_refused():
-    data = batch()
-    data["count"] = torch.zeros(64, 1, dtype=torch.long)
-    with pytest.raises(TypeError, match=r"'count' has dtype torch\.int64"):
-        input_statistics(data, ["count"])
-
-
-def test_standardized_validates_its_statistics():
-    with pytest.raises(ValueError, match="1-D of one shape"):
-        Standardized(torch.nn.Identity(), torch.zeros(2), torch.ones(3))
-    with pytest.raises(ValueError, match="scale must be > 0"):
-        Standardized(torch.nn.Identity(), torch.zeros(2), torch.tensor([1.0, 0.0]))
-    net = Standardized(torch.nn.Identity(), torch.zeros(3), torch.ones(3))
-    with pytest.raises(ValueError, match="2 input features, but the statistics have 3"):
-        net(torch.zeros(1, 2))
-
-
-def test_statistics_travel_with_the_network():
-    net = Standardized(torch.nn.Identity(), torch.tensor([1.0]), torch.tensor([2.0]))
-    assert set(net.state_dict()) == {"loc", "scale"}
-    assert net.to(torch.float64).loc.dtype == torch.float64
-
-
-@settings(max_examples=50, deadline=None)
-@given(
-    u=st.lists(st.floats(-0.3, 0.3), min_size=2, max_size=2),
-    seed=st.integers(0, 2**16),
-)
-def test_translation_shifts_state_and_goal_features_alike(u, seed):
-    """Standardized features of position and goal move together: goal - position is kept."""
-    data = batch(seed=seed)
-    data["goal"] = data["position"] + 0.01
-    loc, scale = input_statistics(data, ["position", "goal"], goal_keys={"goal": "position"})
-    net = Standardized(torch.nn.Identity(), loc.double(), scale.double())
-    offset = torch.tensor(u, dtype=torch.float64)
-    before = net(data["position"], data["goal"])
-    after = net(data["position"] + offset, data["goal"] + offset)
-    torch.testing.assert_close(after[:, 2:] - after[:, :2], before[:, 2:] - before[:, :2])
-
-
-@pytest.mark.parametrize("normalize", [True, False])
-def test_networks_standardize_unless_asked_not_to(normalize):
-    data = batch()
-    keys = ["position", "velocity", "goal"]
-    kwargs = {"in_keys": keys, "num_cells": (8,), "normalize": normalize}
-    actor = goal_conditioned_actor(data, goal_keys={"goal": "position"}, **kwargs)
-    qvalue = goal_conditioned_qvalue(data, goal_keys={"goal": "position"}, **kwargs)
-    actor_net = actor.module[0].module[0].module
-    assert isinstance(actor_net, Standardized) == normalize
-    assert isinstance(qvalue.module, Standardized) == normalize
-    if normalize:
-        loc, scale = input_statistics(data, keys, goal_keys={"goal": "position"})
-        torch.testing.assert_close(actor_net.loc, loc)
-        # The critic's action input enters as it is.
-        torch.testing.assert_close(qvalue.module.loc, torch.cat([loc, torch.zeros(2)]))
-        torch.testing.assert_close(qvalue.module.scale, torch.cat([scale, torch.ones(2)]))
-    td = data.float()
-    assert actor(td)["action"].shape == (64, 2)
-    assert qvalue(td)["state_action_value"].shape == (64, 1)
-
-
-def test_statistics_survive_the_losss_critic_ensemble_and_targets():
-    """CRRLoss re-initialises its critic members and copies targets: the statistics stay."""
-    from torchrl_edas import CRRLoss
-
-    data = batch()
-    keys = ["position", "velocity", "goal"]
-    kwargs = {"in_keys": keys, "num_cells": (8,), "goal_keys": {"goal": "position"}}
-    loss = CRRLoss(goal_conditioned_actor(data, **kwargs), goal_conditioned_qvalue(data, **kwargs))
-    loc, scale = input_statistics(data, keys, goal_keys={"goal": "position"})
-    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
-        assert params["module", "scale"].shape == (2, 8)
-        torch.testing.assert_close(params["module", "loc"][1], torch.cat([loc, torch.zeros(2)]))
-        torch.testing.assert_close(params["module", "scale"][1], torch.cat([scale, torch.ones(2)]))
-    weights = loss.qvalue_network_params["module", "net", "0", "weight"]
-    assert not torch.equal(weights[0], weights[1])
-
-
 def test_behaviour_cloning_trains_the_actor_alone_on_float64_data():
-    """``beta=inf`` is TorchRL's BCLoss: no critic, no target update, no warning, and the
-    policy learns the data's action law."""
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
+    """``learner="bc"`` is TorchRL's BCLoss: no critic, no target update, no warning, and
+    the policy learns the data's action law."""
     data = batch(512)
     data["action"] = (-5.0 * data["position"]).float()
-    keys = ["position", "velocity", "goal"]
-    kwargs = {"in_keys": keys, "num_cells": (32,), "beta": float("inf"), "relabel_ratio": 0.0}
-    kwargs |= {"batch_size": 64, "lr": 3e-3, "progress": False}
+    config = TrainConfig(learner="bc", num_cells=(32,), batch_size=64, lr=3e-3)
 
     def error(actor) -> float:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             return (actor(data.float())["action"] - data["action"]).abs().mean().item()
 
     torch.manual_seed(0)
-    untrained = error(train_crr(data, steps=1, **kwargs))
+    untrained = error(
+        train_policy(data, dataclasses.replace(config, steps=1), in_keys=KEYS, progress=False)
+    )
     torch.manual_seed(0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        trained = error(train_crr(data, steps=400, **kwargs))
-    assert trained < 0.1 < untrained
+        trained = train_policy(
+            data, dataclasses.replace(config, steps=400), in_keys=KEYS, progress=False
+        )
+    assert trained.__class__.__name__ == "ProbabilisticActor"
+    assert error(trained) < 0.1 < untrained
+
+
+@pytest.mark.parametrize("learner", LEARNERS)
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_every_learner_trains_on_translated_float64_batches(learner):
+    data = batch(256)
+    bounds = TranslationBounds({"position": ([-0.5, -0.5], [0.5, 0.5])})
+    config = TrainConfig(learner=learner, steps=3, batch_size=16, num_cells=(8,))
+    torch.manual_seed(0)
+    before = make_loss(data, config, in_keys=KEYS, goal_keys={"goal": "position"})[1]
+    torch.manual_seed(0)
+    policy = train_policy(
+        data,
+        config,
+        in_keys=KEYS,
+        bounds=bounds,
+        goal_keys={"goal": "position"},
+        generator=torch.Generator().manual_seed(0),
+        progress=False,
+    )
+    # The same initialization, then trained: the parameters moved, and stayed finite.
+    moved = [not torch.equal(p, q) for p, q in zip(before.parameters(), policy.parameters())]
+    assert any(moved)
+    assert all(torch.isfinite(p).all() for p in policy.parameters())
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = policy(data.float())["action"]
+    assert action.shape == (256, 2) and bool(action.abs().le(1).all())
+
+
+def test_learner_is_chosen_by_name_and_checked():
+    with pytest.raises(ValueError, match=r"learner must be one of .*'crr'.*got 'sac'"):
+        TrainConfig(learner="sac")
+    with pytest.raises(ValueError, match="relabel_ratio must be in"):
+        TrainConfig(relabel_ratio=1.5)
+
+
+def test_relabelling_without_a_reward_function_is_refused():
+    config = TrainConfig(steps=1, batch_size=8, num_cells=(8,), relabel_ratio=0.5)
+    with pytest.raises(ValueError, match="relabel_ratio > 0 needs the task's reward_fn"):
+        train_policy(batch(), config, in_keys=KEYS, progress=False)

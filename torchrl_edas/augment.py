@@ -164,14 +164,18 @@ class EquivariantAugment(Transform):
             n = batch_shape.numel()
         gen = self.generator
         device = gen.device if gen is not None else like.device
-        low, high = self.low.to(device, like.dtype), self.high.to(device, like.dtype)
+        low, high = self.low, self.high
+        if low.device != device or low.dtype != like.dtype:
+            low, high = low.to(device, like.dtype), high.to(device, like.dtype)
         flat = uniform_offsets(low, high, n, gen)
         if self.p < 1.0:
             keep = torch.rand((n, 1), generator=gen, device=device, dtype=like.dtype) < self.p
             flat = flat * keep
         if groups is not None:
             flat = flat[groups.to(device)]
-        return flat.to(like.device).reshape(*batch_shape, low.shape[0])
+        if flat.device != like.device:
+            flat = flat.to(like.device)
+        return flat.reshape(*batch_shape, low.shape[0])
 
     def forward(
         self, tensordict: TensorDictBase, offsets: TensorDictBase | None = None
@@ -197,8 +201,10 @@ class EquivariantAugment(Transform):
         for (key, _, dims, i), x in zip(self._targets, values):
             if x is not None:
                 u = per_key[i] if dims is None else per_key[i][..., dims]
+                if u.dtype != x.dtype:
+                    u = u.to(x.dtype)
                 # Replaced, never written into: the replay buffer's storage stays untouched.
-                tensordict.set(key, x + u.to(x.dtype))
+                tensordict.set(key, x + u)
         self._last = (flat, batch_shape)
         return tensordict
 

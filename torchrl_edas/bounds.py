@@ -39,7 +39,9 @@ def uniform_offsets(
     """
     device = generator.device if generator is not None else low.device
     eps = torch.rand(n, low.shape[-1], generator=generator, device=device, dtype=low.dtype)
-    return torch.lerp(low.to(device), high.to(device), eps)
+    if low.device != eps.device:
+        low, high = low.to(eps.device), high.to(eps.device)
+    return torch.lerp(low, high, eps)
 
 
 def _dim_str(key: NestedKey, index: Sequence[int]) -> str:

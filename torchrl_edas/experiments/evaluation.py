@@ -183,10 +183,9 @@ def split_evaluators(
     train_goal_i)``, the train episode's displacement translated to the new goal, so both
     splits ask for the same journeys. Where that start leaves ``[-task.start_range,
     task.start_range]`` along an axis, the displacement is reflected along that axis: the
-    start moves to the other side of the goal, at the same distance. (Redrawing the
-    displacement from further train-like starts instead keeps only those that fit, short
-    ones and ones pointing at the centre: on Point Mass about 45 of 100 need it, and the
-    mean start-goal distance fell from 0.21 to 0.18, an easier test split.) The
+    start moves to the other side of the goal, at the same distance (redrawing the
+    displacement instead would keep only the short ones and make the test split easier:
+    docs/design-notes.md, "Matched test starts"). The
     uniform-start test episodes are then kept as a third split, ``"test_uniform"``, so
     those numbers are still reported.
 
@@ -195,7 +194,8 @@ def split_evaluators(
         steps: episode length.
         seed: seeds goals and starts.
         test_starts: ``"uniform"`` or ``"matched"`` (needs ``task.start_range``: positions
-            that start uniformly in a box, like :class:`~torchrl_edas.experiments.tasks.PointMassTask`).
+            that start uniformly in a box, like
+            :class:`~torchrl_edas.experiments.tasks.PointMassTask`).
 
     Examples:
         >>> from torchrl_edas.experiments.tasks import PointMassTask

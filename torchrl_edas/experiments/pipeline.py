@@ -271,7 +271,8 @@ def _forked(jobs: Mapping[str, Callable[[], Any]], workers: int, progress: bool)
     """``{name: job()}``, each job in a process forked from this one, ``workers`` at once.
 
     A forked child inherits the jobs (closures over the data and the evaluators, whose
-    MuJoCo states would take a gigabyte to pickle); only the results travel back, pickled.
+    MuJoCo states are costly to pickle: docs/design-notes.md); only the results travel back,
+    pickled.
     """
     ctx = multiprocessing.get_context("fork")
     pending, running, results = list(jobs), {}, {}

@@ -284,7 +284,8 @@ def train_offline(
         out = out.detach()
         sums, count = (out if sums is None else sums + out), count + 1
         if step % log_interval == 0 or step == steps:
-            metrics = {k: v.item() for k, v in (sums / count).items()}
+            # Some losses return per-sample diagnostics (TD3BCLoss's values): their batch mean.
+            metrics = {k: v.float().mean().item() for k, v in (sums / count).items()}
             bar.set_postfix({k: f"{v:.3g}" for k, v in metrics.items() if k.startswith("loss_")})
             if logger is not None:
                 for name, value in metrics.items():

@@ -1,0 +1,159 @@
+"""EquivariantAugment's cost as a share of a full training step, measured side by side.
+
+A full step is what a user pays per gradient update: ``rb.sample()``, CRRLoss forward and
+backward, Adam and the soft target update (goal-conditioned networks of TorchRL MLPs, Point
+Mass sizes: 2-d position, velocity and goal). The same buffer is sampled with an identity
+Transform (TorchRL's cost of having any transform), with EquivariantAugment, and, with
+``--baseline REV``, with ``augment.py`` as it was at git revision REV; sampling alone is timed
+interleaved over many calls (its differences are tens of microseconds, far below a step's
+noise), the full step separately. Printed: each transform's sampling time, the step's time,
+and the sampling differences as shares of the step.
+
+    python benchmarks/augment_share.py [--repeats 15] [--calls 300] [--steps 30]
+        [--num-cells 128 128] [--batch 256] [--baseline REV]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from _common import module_at_revision
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.transforms import Transform
+from torchrl.objectives import SoftUpdate
+
+from torchrl_edas import (
+    CRRLoss,
+    EquivariantAugment,
+    TranslationBounds,
+    goal_conditioned_actor,
+    goal_conditioned_qvalue,
+)
+
+KEYS = ["position", "velocity", "goal"]
+GOALS = {"goal": "position"}
+
+
+class Identity(Transform):
+    def forward(self, tensordict):
+        return tensordict
+
+
+def dataset(n: int) -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+    position = torch.rand(n, 2, generator=g) * 0.6 - 0.3
+    velocity = torch.randn(n, 2, generator=g) * 0.05
+    action = torch.rand(n, 2, generator=g) * 2 - 1
+    goal = torch.zeros(n, 2)
+    nxt = position + 0.01 * velocity
+    return TensorDict(
+        {
+            "position": position,
+            "velocity": velocity,
+            "goal": goal,
+            "action": action,
+            "next": {
+                "position": nxt,
+                "velocity": velocity,
+                "goal": goal,
+                "reward": -(nxt - goal).norm(dim=-1, keepdim=True),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        [n],
+    )
+
+
+def buffer(data: TensorDict, batch: int, transform: Transform) -> TensorDictReplayBuffer:
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=batch)
+    rb.extend(data)
+    rb.append_transform(transform)
+    return rb
+
+
+def sample_seconds(rb: TensorDictReplayBuffer, calls: int) -> float:
+    start = time.perf_counter()
+    for _ in range(calls):
+        rb.sample()
+    return (time.perf_counter() - start) / calls
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--calls", type=int, default=300, help="rb.sample() calls per repeat")
+    parser.add_argument("--steps", type=int, default=30, help="full steps per repeat")
+    parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--size", type=int, default=30_000, help="transitions in the buffer")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--baseline", metavar="REV", help="also time augment.py at revision REV")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    data = dataset(args.size)
+    bounds = TranslationBounds(
+        {"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
+    )
+    transforms = {
+        "identity": Identity(),
+        "edas": EquivariantAugment(bounds, goal_keys=GOALS),
+    }
+    if args.baseline:
+        old = module_at_revision("torchrl_edas/augment.py", args.baseline).EquivariantAugment
+        transforms[f"edas@{args.baseline}"] = old(bounds, goal_keys=GOALS)
+    rbs = {name: buffer(data, args.batch, t) for name, t in transforms.items()}
+
+    nets = {"in_keys": KEYS, "num_cells": tuple(args.num_cells), "goal_keys": GOALS}
+    loss = CRRLoss(goal_conditioned_actor(data, **nets), goal_conditioned_qvalue(data, **nets))
+    loss.make_value_estimator(gamma=0.99)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+    updater = SoftUpdate(loss, tau=0.005)
+
+    def steps(rb: TensorDictReplayBuffer, n: int) -> float:
+        start = time.perf_counter()
+        for _ in range(n):
+            out = loss(rb.sample())
+            total = out["loss_actor"] + out["loss_qvalue"]
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            optimizer.step()
+            updater.step()
+        return (time.perf_counter() - start) / n
+
+    for rb in rbs.values():
+        sample_seconds(rb, 20)
+    steps(rbs["edas"], 5)
+    sampled = {name: [] for name in rbs}
+    stepped = []
+    for _ in range(args.repeats):
+        for name, rb in rbs.items():
+            sampled[name].append(sample_seconds(rb, args.calls))
+        stepped.append(steps(rbs["edas"], args.steps))
+    med = {name: statistics.median(t) * 1e6 for name, t in sampled.items()}
+    step = statistics.median(stepped) * 1e6
+    print(
+        f"torch {torch.__version__}, {args.threads} thread(s), batch {args.batch}, "
+        f"networks {tuple(args.num_cells)}, medians of {args.repeats} interleaved repeats"
+    )
+    for name, us in med.items():
+        print(f"rb.sample() with {name:<16} {us:9.1f} us")
+    print(f"full step (sample + CRRLoss + Adam + SoftUpdate, EDAS) {step:9.1f} us")
+    extra = med["edas"] - med["identity"]
+    print(f"EDAS - identity: {extra:.1f} us = {100 * extra / step:.2f}% of a full step")
+    for name in med:
+        if name.startswith("edas@"):
+            saved = med["edas"] - med[name]
+            print(
+                f"edas - {name}: {saved:.1f} us = {100 * saved / step:.2f}% of a full step "
+                "(what the baseline's code saves, if positive)"
+            )
+
+
+if __name__ == "__main__":
+    main()
