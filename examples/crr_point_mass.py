@@ -1,6 +1,6 @@
-"""EDAS on goal-conditioned Point Mass, end to end: the paper's main result in minutes on a CPU.
+"""EDAS on goal-conditioned Point Mass, end to end: the paper's main result on a CPU.
 
-    python examples/crr_point_mass.py            # the full run (a few minutes on 2 cores)
+    python examples/crr_point_mass.py            # the full run (wall times: docs/results.md)
     python examples/crr_point_mass.py --help     # every setting, from the config below
 
 Dataset (100 noisy scripted trajectories, all ending at rest at (0, 0)) -> dynamics model ->
@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import torch
-
 from torchrl_edas import TranslationBounds, symmetry_report
 from torchrl_edas.experiments.config import EDASConfig, parse_config
 from torchrl_edas.experiments.evaluation import split_evaluators
@@ -36,6 +34,7 @@ from torchrl_edas.experiments.plots import (
 )
 from torchrl_edas.experiments.results import claim
 from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
+from torchrl_edas.utils import make_generator
 
 STATE_KEYS = ["position", "velocity"]
 GOAL_KEYS = {"goal": "position"}
@@ -52,7 +51,8 @@ class Config(EDASConfig):
     num_trajectories: int = 100
     """Trajectories in the dataset (300 steps each, all ending at rest at (0, 0))."""
     crr_steps: int = 1500
-    """Gradient steps of each offline policy (docs/design-notes.md says why 1,500)."""
+    """Gradient steps of each offline policy (docs/design-notes.md, "Point Mass trains 1,500
+    CRR steps")."""
     bc_relabel_ratio: float = 0.0
     """Hindsight relabelling share of the behaviour-cloning control. 0: plain BC of the data's
     actions toward the data's (translated) goals; relabelled goals would ask BC to imitate
@@ -108,7 +108,7 @@ def main(cfg: Config) -> dict:
     # Figures: Fig. 2 (augmentation), Fig. 3 (bounds over iterations), Fig. 5c (returns).
     out = run.output_dir
     plot_point_mass_augmentation(data, bounds, out / "fig2_augmentation",
-                                 generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
+                                 generator=make_generator(seed=cfg.seed))  # fmt: skip
     plot_bounds_history(
         {
             "equivariance objective (Eq. 2)": edas["history"],

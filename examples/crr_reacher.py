@@ -50,7 +50,8 @@ class Config(EDASConfig):
     num_cells: tuple[int, ...] = (256, 256)
     """Hidden layers of the policy and of each critic."""
     eval_steps: int = 100
-    """Steps per evaluation episode (the scripted controller settles within 60)."""
+    """Steps per evaluation episode (enough for the scripted controller to reach and hold every
+    goal: docs/design-notes.md, "How long the scripted controllers take")."""
     bc_relabel_ratio: float = 0.0
     """Hindsight relabelling share of the behaviour-cloning variants (0: the data's own goals;
     relabelled goals would ask BC to imitate moving actions at the goal itself)."""

@@ -382,6 +382,8 @@ def test_bad_offsets_are_named():
         ({"goal_keys": {"velocity": "position"}}, ValueError, "'velocity' is a state key"),
         ({"p": 1.5}, ValueError, "p must be a probability"),
         ({"generator": 3}, TypeError, "torch.Generator"),
+        ({"goal_keys": [("goal", "position")]}, TypeError, "goal_keys must be a mapping"),
+        ({"goal_keys": "goal"}, TypeError, "goal_keys must be a mapping"),
     ],
 )
 def test_constructor_validation(kwargs, error, match):

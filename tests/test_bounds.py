@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
-from torchrl_edas import TranslationBounds
+from torchrl_edas import TranslationBounds, uniform_offsets
 
 
 def pm_bounds(dtype=torch.float32):
@@ -104,6 +104,67 @@ def test_save_load_round_trip_is_exact(tmp_path):
     assert loaded == b
     assert loaded.low["position"].dtype == torch.float64
     assert loaded.low["n", "v"].shape == (2, 3)
+
+
+def test_flat_layout_follows_keys_and_round_trips():
+    """flat() concatenates every key's features in the order of ``keys`` (sorted), shapes
+    holds each key's feature shape, and from_flat() inverts it, nested keys included."""
+    b = TranslationBounds(
+        {
+            "velocity": ([0.0, 0.0], [0.0, 0.0]),
+            ("agent", "arm"): (-torch.ones(2, 3), torch.arange(6.0).reshape(2, 3)),
+            "position": ([-0.3, -0.2], [0.3, 0.4]),
+        }
+    )
+    assert b.keys == [("agent", "arm"), "position", "velocity"]
+    assert b.shapes == [torch.Size([2, 3]), torch.Size([2]), torch.Size([2])]
+    low, high = b.flat()
+    assert low.shape == high.shape == (b.numel,) == (10,)
+    assert torch.equal(high, torch.tensor([0, 1, 2, 3, 4, 5, 0.3, 0.4, 0, 0]))
+    assert torch.equal(low[:6], -torch.ones(6))
+    back = TranslationBounds.from_flat(low, high, keys=b.keys, shapes=b.shapes)
+    assert back == b and back.keys == b.keys
+    with pytest.raises(ValueError, match="cannot split 10 features"):
+        TranslationBounds.from_flat(low, high, keys=b.keys, shapes=[(2, 3), (2,)])
+
+
+def test_scalar_keys_round_trip_through_the_flat_layout():
+    """A key with a 0-d feature shape (``{"x": (-1.0, 1.0)}``, as in sample()'s example)."""
+    b = TranslationBounds({"x": (-1.0, 1.0), "y": ([0.0], [2.0])})
+    assert b.shapes == [torch.Size([]), torch.Size([1])]
+    assert TranslationBounds.from_flat(*b.flat(), keys=b.keys, shapes=b.shapes) == b
+    assert b.sample(()).batch_size == ()
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    low=st.floats(-1e6, 1e6),
+    width=st.one_of(st.just(0.0), st.floats(1e-6, 1e6)),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_uniform_offsets_stay_within_the_bounds(low, width, dtype, seed):
+    """Never below low nor past high, in low's dtype, even at the float's rounding limit."""
+    lo = torch.tensor([low, 0.0], dtype=dtype)
+    hi = lo + torch.tensor([width, 0.0], dtype=dtype)
+    u = uniform_offsets(lo, hi, 2000, torch.Generator().manual_seed(seed))
+    assert u.shape == (2000, 2) and u.dtype == dtype
+    assert bool((u >= lo).all() and (u <= hi).all())
+    assert bool((u[:, 1] == 0).all())
+
+
+def test_uniform_offsets_are_seeded_and_reparameterized():
+    """The draw is reproducible, and its gradient reaches the bounds (the bound learner
+    trains through it): du/dlow = 1 - eps, du/dhigh = eps."""
+    low = torch.tensor([-1.0, 0.5], requires_grad=True)
+    high = torch.tensor([1.0, 2.0], requires_grad=True)
+    u = uniform_offsets(low, high, 100, torch.Generator().manual_seed(0))
+    again = uniform_offsets(low, high, 100, torch.Generator().manual_seed(0))
+    assert torch.equal(u, again)
+    u.sum().backward()
+    torch.testing.assert_close(low.grad + high.grad, torch.full((2,), 100.0))
+    eps = (u.detach() - low.detach()) / (high - low).detach()
+    torch.testing.assert_close(high.grad, eps.sum(0))
 
 
 def test_load_rejects_foreign_files(tmp_path):

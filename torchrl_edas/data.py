@@ -44,7 +44,7 @@ def unflatten(flat: torch.Tensor, shapes: Sequence[Sequence[int]]) -> list[torch
             f"cannot split {flat.shape[-1]} features into shapes {[tuple(s) for s in shapes]}"
         )
     return [
-        part.reshape(*batch, *shape)
+        part.reshape((*batch, *shape))
         for part, shape in zip(flat.split(sizes, dim=-1), shapes, strict=True)
     ]
 

@@ -63,7 +63,7 @@ class BoundLearner(nn.Module):
     ``low`` is clipped to at most 0 and ``high`` to at least 0. The untranslated data are valid by
     definition, and an interval that excludes 0 would move every sample away from its own
     state: the relative objective minimizes ``g`` itself, whose slope can slide a narrow
-    interval off 0 (measured on noisy Point Mass: y in ``[0.080, 0.192]``). The validity
+    interval off 0 (docs/design-notes.md, "The interval contains 0"). The validity
     term cannot act then (``low <= 0 <= high``); ``contain_identity=False`` gives the paper's
     unconstrained bounds, with the validity term.
 

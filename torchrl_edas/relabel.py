@@ -61,20 +61,34 @@ class HindsightRelabel(Transform):
 
     Examples:
         >>> import torch
+        >>> from tensordict import TensorDict
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-        >>> from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
-        >>> task = PointMassTask()
-        >>> data = point_mass_dataset(2, steps=50)
-        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=16)
+        >>> from torchrl_edas import HindsightRelabel
+        >>> def reward(achieved, goal):  # 1 within 0.03 of the goal
+        ...     return ((achieved - goal).norm(dim=-1, keepdim=True) < 0.03).float()
+        >>> traj, step = torch.arange(4).repeat_interleave(25), torch.arange(25).repeat(4)
+        >>> position = torch.stack([0.01 * step, 0.1 * traj], -1)  # x: time, y: trajectory
+        >>> achieved, goal = position + torch.tensor([0.01, 0.0]), torch.zeros(100, 2)
+        >>> data = TensorDict(
+        ...     {"position": position, "goal": goal, "step_count": step.unsqueeze(-1),
+        ...      "collector": {"traj_ids": traj},
+        ...      "next": {"position": achieved, "goal": goal, "reward": reward(achieved, goal)}},
+        ...     batch_size=[100],
+        ... )
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=16)
         >>> _ = rb.extend(data)
-        >>> relabel = HindsightRelabel(data, reward_fn=task.reward, ratio=1.0,
+        >>> relabel = HindsightRelabel(data, reward_fn=reward, ratio=1.0,
         ...                            generator=torch.Generator().manual_seed(0))
         >>> _ = rb.append_transform(relabel)
         >>> batch = rb.sample()
-        >>> bool((batch["goal"] != 0).any()), bool(relabel.last_relabelled.all())
+        >>> bool(relabel.last_relabelled.all()), bool((batch["goal"] != 0).any())
         (True, True)
-        >>> expected = task.reward(batch["next", "position"], batch["goal"])
-        >>> torch.equal(batch["next", "reward"], expected)
+        >>> # each new goal is a later achieved state of the sample's own trajectory
+        >>> bool((batch["goal"][:, 0] > batch["position"][:, 0]).all())
+        True
+        >>> torch.equal(batch["goal"][:, 1], batch["position"][:, 1])
+        True
+        >>> torch.equal(batch["next", "reward"], reward(batch["next", "position"], batch["goal"]))
         True
     """
 

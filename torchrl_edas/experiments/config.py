@@ -34,7 +34,8 @@ class ExperimentConfig:
     logger: str = "csv"
     """TorchRL logger for the metrics: csv, tensorboard, wandb or mlflow ('' for none)."""
     num_threads: int = 1
-    """torch threads (small MLPs: 1 is as fast as more, and kinder to shared machines)."""
+    """torch threads per process (the variants train in parallel processes, one per core by
+    default: docs/design-notes.md, "One torch thread per process")."""
     progress: bool = True
     """Show tqdm progress bars."""
 

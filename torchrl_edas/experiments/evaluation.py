@@ -18,6 +18,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_edas.experiments.tasks.base import GoalTask
 from torchrl_edas.experiments.tasks.env import GoalEnv
 from torchrl_edas.experiments.tasks.scripted import scripted_policy
+from torchrl_edas.utils import make_generator
 
 __all__ = ["Evaluator", "evaluate", "evaluate_splits", "split_evaluators"]
 
@@ -80,7 +81,7 @@ class Evaluator:
             raise ValueError(f"goals must be [B>0, {task.position_dim}], got {tuple(goals.shape)}")
         n = len(goals)
         if starts is None:
-            starts = task.sample_starts(n, generator=torch.Generator().manual_seed(seed))
+            starts = task.sample_starts(n, generator=make_generator(seed=seed))
         position, velocity = starts
         if position.shape != goals.shape or velocity.shape[0] != n:
             raise ValueError(
@@ -216,12 +217,10 @@ def split_evaluators(
     if test_starts == "matched" and not hasattr(task, "start_range"):
         raise ValueError(f"test_starts='matched' needs task.start_range; {task} has none")
     goals = {
-        split: task.sample_goals(
-            episodes, split=split, generator=torch.Generator().manual_seed(seed + i)
-        )
+        split: task.sample_goals(episodes, split=split, generator=make_generator(seed=seed + i))
         for i, split in enumerate(("train", "test"))
     }
-    starts = task.sample_starts(episodes, generator=torch.Generator().manual_seed(seed + 10))
+    starts = task.sample_starts(episodes, generator=make_generator(seed=seed + 10))
     out = {"train": Evaluator(task, goals["train"], starts=starts, steps=steps, seed=seed + 10)}
     uniform = Evaluator(task, goals["test"], steps=steps, seed=seed + 11)
     if test_starts == "uniform":

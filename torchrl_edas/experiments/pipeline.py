@@ -27,6 +27,7 @@ from torchrl_edas.experiments.results import history_from_json, history_to_json
 from torchrl_edas.experiments.stages import Stages
 from torchrl_edas.experiments.training import TrainConfig, train_policy
 from torchrl_edas.learner import BoundLearner
+from torchrl_edas.utils import make_generator
 
 __all__ = ["Variant", "learn_bounds", "train_variants"]
 
@@ -212,7 +213,7 @@ def train_variants(
                 bounds=variant.bounds,
                 goal_keys=goal_keys,
                 reward_fn=reward_fn,
-                generator=torch.Generator().manual_seed(seed),
+                generator=make_generator(seed=seed),
                 logger=log,
                 prefix=name,
                 progress=bars,
@@ -271,8 +272,8 @@ def _forked(jobs: Mapping[str, Callable[[], Any]], workers: int, progress: bool)
     """``{name: job()}``, each job in a process forked from this one, ``workers`` at once.
 
     A forked child inherits the jobs (closures over the data and the evaluators, whose
-    MuJoCo states are costly to pickle: docs/design-notes.md); only the results travel back,
-    pickled.
+    MuJoCo states are costly to pickle: docs/design-notes.md, "Variants train in parallel");
+    only the results travel back, pickled.
     """
     ctx = multiprocessing.get_context("fork")
     pending, running, results = list(jobs), {}, {}

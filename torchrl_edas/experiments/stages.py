@@ -24,6 +24,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.record.loggers import Logger, get_logger
 
+from torchrl_edas.utils import make_generator
+
 __all__ = ["Stages", "atomic_folder", "seed_everything", "start_run"]
 
 T = TypeVar("T")
@@ -74,7 +76,7 @@ def seed_everything(seed: int) -> torch.Generator:
     random.seed(seed)
     np.random.seed(seed % 2**32)  # noqa: NPY002 - the global state is what libraries draw from
     torch.manual_seed(seed)
-    return torch.Generator().manual_seed(seed)
+    return make_generator(seed=seed)
 
 
 class Stages:

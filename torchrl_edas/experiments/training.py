@@ -29,7 +29,7 @@ from torchrl_edas.networks import (
 )
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
-from torchrl_edas.utils import floating_as
+from torchrl_edas.utils import floating_as, make_generator
 
 __all__ = [
     "LEARNERS",
@@ -193,7 +193,7 @@ def offline_buffer(
     rb = TensorDictReplayBuffer(
         storage=LazyTensorStorage(len(data)),
         batch_size=batch_size,
-        generator=None if sampler_seed is None else torch.Generator().manual_seed(sampler_seed),
+        generator=None if sampler_seed is None else make_generator(seed=sampler_seed),
     )
     rb.extend(data)
     if relabel_ratio > 0:

@@ -16,6 +16,7 @@ from torchrl_edas.experiments.tasks.env import GoalEnv
 from torchrl_edas.experiments.tasks.point_mass import PointMassTask
 from torchrl_edas.experiments.tasks.reacher import ReacherTask
 from torchrl_edas.experiments.tasks.scripted import scripted_policy
+from torchrl_edas.utils import make_generator
 
 __all__ = ["collect", "noisy_point_mass_dataset", "point_mass_dataset", "reacher_dataset"]
 
@@ -72,7 +73,7 @@ def collect(
         )
     n = len(goals)
     env = GoalEnv(task, batch_size=(n,), max_steps=steps, seed=seed)
-    generator = torch.Generator().manual_seed(seed + 1)
+    generator = make_generator(seed=seed + 1)
     policy = scripted_policy(task, noise_std=noise_std, noise_fade=noise_fade, generator=generator)
     td = env.reset(TensorDict({env.goal_key: goals}, batch_size=[n]), set_state=True)
     frames, successes = [], []
@@ -130,8 +131,8 @@ def point_mass_dataset(
 
     Keyword Args:
         seed: seeds starts and noise; the same seed gives the same data.
-        steps: transitions per trajectory (300 steps = 6 s; the noise-free controller
-            settles in under 4 s from anywhere in the arena).
+        steps: transitions per trajectory, 0.02 s each (how many the controller needs:
+            docs/design-notes.md, "How long the scripted controllers take").
         noise_std: action noise far from the goal.
         settle_steps: end each trajectory this many steps after it first reaches the goal
             (see :func:`collect`) instead of letting it sit there until ``steps``.
@@ -219,7 +220,7 @@ def noisy_point_mass_dataset(
     def build() -> TensorDict:
         data = point_mass_dataset(num_trajectories, seed=seed, **kwargs).clone()
         noisy = data.get(condition_key)[..., 0] > 0
-        generator = torch.Generator().manual_seed(seed + 2)
+        generator = make_generator(seed=seed + 2)
         for key in keys:
             value = data.get(key)
             noise = torch.rand(value.shape, generator=generator, dtype=value.dtype) * 2 - 1
@@ -255,7 +256,8 @@ def reacher_dataset(
 
     Keyword Args:
         seed: seeds goals, starts and noise.
-        steps: transitions per trajectory (the noise-free controller settles within 60).
+        steps: transitions per trajectory (how many the controller needs:
+            docs/design-notes.md, "How long the scripted controllers take").
         noise_std: action noise far from the goal.
         cache_dir: as :func:`point_mass_dataset`.
         task: a configured ``ReacherTask`` (default ``ReacherTask()``).
@@ -269,9 +271,7 @@ def reacher_dataset(
         True
     """
     task = task or ReacherTask()
-    goals = task.sample_goals(
-        num_trajectories, split="train", generator=torch.Generator().manual_seed(seed)
-    )
+    goals = task.sample_goals(num_trajectories, split="train", generator=make_generator(seed=seed))
     name = f"reacher-n{num_trajectories}-s{seed}-T{steps}-noise{noise_std}-{_task_tag(task)}"
     return _cached(
         name,

@@ -27,8 +27,8 @@ class GoalEnv(EnvBase):
     goal)``. Episodes never terminate (reach *and stay*) and are truncated after
     ``max_steps``, so no dm_control time limit (1000 steps) ever resets one behind the
     user's back. The physics is the suite's own compiled model (:class:`BatchedPhysics`),
-    so one env of 50 copies builds in a fraction of a second, where 50 ``DMControlEnv``
-    cost seconds.
+    compiled once for all ``batch_size`` copies instead of once per ``DMControlEnv``
+    (docs/design-notes.md, "Building and stepping many MuJoCo states").
 
     ``reset()`` draws starts from ``start_sampler`` and goals from ``goal_sampler``;
     ``reset(td, set_state=True)`` takes whichever of the position, velocity and goal

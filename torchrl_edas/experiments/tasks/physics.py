@@ -12,8 +12,9 @@ __all__ = ["BatchedPhysics"]
 class BatchedPhysics:
     """``batch`` MuJoCo states sharing the compiled model of one dm_control suite task.
 
-    Building a dm_control environment parses and compiles its XML (about 0.15 s each);
-    one compiled model with ``batch`` ``MjData`` costs a few microseconds per copy.
+    The suite's XML is parsed and compiled once; each of the ``batch`` copies is one
+    ``MjData`` of that model (what each costs: docs/design-notes.md, "Building and stepping
+    many MuJoCo states").
     Stepping calls ``mujoco.mj_step`` directly, which is what dm_control's
     ``Physics.step`` does for these tasks (one physics step per control step: the suite's
     point mass and reacher have ``timestep = control_timestep = 0.02`` s).
