@@ -75,3 +75,15 @@ def test_reacher_bounds_reports_the_wrist_against_its_range_and_the_shoulder(tmp
     (row,) = report["rows"]
     assert row["wrist_over_range"] == pytest.approx(row["wrist_width"] / row["angle_ranges"][1])
     assert row["wrist_over_shoulder"] == pytest.approx(row["wrist_width"] / row["shoulder_width"])
+
+
+def test_augment_share_prints_the_share_of_a_full_step():
+    out = script(
+        "benchmarks/augment_share.py", "--repeats", "1", "--calls", "3", "--steps", "2",
+        "--num-cells", "8", "--size", "512", "--baseline", "HEAD",
+    ).stdout  # fmt: skip
+    for name in ("identity", "edas", "edas@HEAD"):
+        assert re.search(rf"rb.sample\(\) with {re.escape(name)} +\d+\.\d us", out), out
+    share = re.search(r"EDAS - identity: (-?\d+\.\d) us = (-?\d+\.\d+)% of a full step", out)
+    assert share, out
+    assert re.search(r"edas - edas@HEAD: -?\d+\.\d us = -?\d+\.\d+% of a full step", out), out
