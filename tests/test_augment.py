@@ -107,7 +107,7 @@ def test_translation_invariants_hold_for_random_bounds_and_data(
     bounds = TranslationBounds({"s": (low, low + torch.tensor(widths[:dim]))})
     t = EquivariantAugment(bounds, goal_keys={"g": "s"}, generator=torch.Generator().manual_seed(1))
     out = t(data.clone())
-    offsets = t.last_offsets
+    offsets = out["edas", "offset"]
     assert offsets["s"].dtype == dtype
     check_translation(data, out, offsets, bounds, {"g": "s"})
     # A zero-width dimension is translated by exactly its (single) bound.
@@ -119,14 +119,15 @@ def test_zero_width_bounds_are_the_identity():
     bounds = TranslationBounds({"position": ([0.0, 0.0], [0.0, 0.0])})
     data = make_data()
     out = EquivariantAugment(bounds, goal_keys={"goal": "position"})(data.clone())
-    assert (out == data).all()
+    assert (out.exclude("edas") == data).all()
+    assert bool((out["edas", "offset", "position"] == 0).all())
 
 
 def test_one_offset_per_element_shared_by_linked_keys():
     data = make_data()
     t = transform(generator=torch.Generator().manual_seed(0))
     out = t(data.clone())
-    u = t.last_offsets["position"]
+    u = out["edas", "offset", "position"]
     assert u.shape == (60, 2)
     torch.testing.assert_close(out["position"] - data["position"], out["goal"] - data["goal"])
     torch.testing.assert_close(out["next", "position"] - data["next", "position"], u)
@@ -139,17 +140,19 @@ def test_next_goal_moves_when_present():
     data["next", "goal"] = data["goal"].clone()
     t = transform()
     out = t(data.clone())
-    torch.testing.assert_close(out["next", "goal"], data["goal"] + t.last_offsets["position"])
+    torch.testing.assert_close(
+        out["next", "goal"], data["goal"] + out["edas", "offset", "position"]
+    )
 
 
 def test_replay_with_given_offsets_reproduces_the_call():
     data = make_data()
     t = transform()
     first = t(data.clone())
-    offsets = t.last_offsets
+    offsets = first["edas", "offset"].clone()
     again = t(data.clone(), offsets=offsets)
     assert (first == again).all()
-    assert torch.equal(t.last_offsets["position"], offsets["position"])
+    assert torch.equal(again["edas", "offset", "position"], offsets["position"])
     custom = offsets.clone()
     custom["position"] = torch.full((60, 2), 5.0)
     out = t(data.clone(), offsets=custom)
@@ -185,8 +188,7 @@ def test_per_trajectory_offsets_are_shared_within_a_trajectory(p):
     perm = torch.randperm(200, generator=torch.Generator().manual_seed(0))
     batch = data[perm]
     t = transform(traj_key=TRAJ, p=p, generator=torch.Generator().manual_seed(0))
-    t(batch.clone())
-    u = t.last_offsets["position"]
+    u = t(batch.clone())["edas", "offset", "position"]
     ids = batch[TRAJ]
     firsts = []
     for traj in ids.unique():
@@ -219,10 +221,10 @@ def test_replay_buffer_sampling_translates_and_storage_stays_raw(storage, dtype,
         batch = rb.sample()
         index = batch["index"]
         before = raw[index]
-        check_translation(before, batch, t.last_offsets, t.bounds, {"goal": "position"})
+        check_translation(before, batch, batch["edas", "offset"], t.bounds, {"goal": "position"})
         assert batch["position"].dtype == dtype
-        assert t.last_offsets["position"].dtype == dtype
-        seen.append(t.last_offsets["position"])
+        assert batch["edas", "offset", "position"].dtype == dtype
+        seen.append(batch["edas", "offset", "position"])
     assert not torch.equal(seen[0], seen[1])
     stored = rb.storage[torch.arange(60)]
     assert torch.equal(stored["position"], raw["position"])
@@ -249,7 +251,7 @@ def test_inside_compose_and_with_slice_sampler():
     batch = rb.sample()
     assert rb.transform[0] is t
     ids = batch[TRAJ]
-    u = t.last_offsets["position"]
+    u = batch["edas", "offset", "position"]
     for traj in ids.unique():
         rows = u[ids == traj]
         assert torch.equal(rows, rows[:1].expand_as(rows))
@@ -281,7 +283,7 @@ def test_dumps_and_loads_restore_the_bounds(tmp_path):
     assert other.bounds == pm_bounds()
     assert len(rb2) == 60
     batch = rb2.sample()
-    assert bool((other.last_offsets["velocity"] == 0).all())
+    assert bool((batch["edas", "offset", "velocity"] == 0).all())
     assert batch["position"].shape == (8, 2)
 
 
@@ -443,7 +445,7 @@ def test_offsets_are_created_on_the_data_device():
     t = transform()
     out = t(data)
     assert out["position"].device.type == "cuda"
-    assert t.last_offsets["position"].device.type == "cuda"
+    assert out["edas", "offset", "position"].device.type == "cuda"
 
 
 @pytest.mark.slow
@@ -488,11 +490,10 @@ def test_soak_every_buffer_configuration_keeps_the_invariants(
             before = raw[batch["index"].reshape(-1)]
             # A SliceSampler marks slice ends as truncated/done: TorchRL's doing, not ours.
             ignore = {("next", "done"), ("next", "truncated")} if sampler == "slice" else ()
-            check_translation(
-                before, batch, t.last_offsets, t.bounds, {"goal": "position"}, ignore=ignore
-            )
+            offsets = batch["edas", "offset"]
+            check_translation(before, batch, offsets, t.bounds, {"goal": "position"}, ignore=ignore)
             if per_trajectory:
-                u, ids = t.last_offsets["position"], batch[TRAJ]
+                u, ids = offsets["position"], batch[TRAJ]
                 for traj in ids.unique():
                     rows = u[ids == traj]
                     assert torch.equal(rows, rows[:1].expand_as(rows))
@@ -511,12 +512,11 @@ def test_new_bounds_from_a_state_dict_take_effect_after_sampling():
         goal_keys={"goal": "position"},
     )
     t.load_state_dict(wide.state_dict())
-    t(data.clone())
-    assert bool((t.last_offsets["position"] >= 5.0).all())
+    assert bool((t(data.clone())["edas", "offset", "position"] >= 5.0).all())
     t64 = t.to(torch.float64)
-    t64(make_data(dtype=torch.float64))
-    assert t64.last_offsets["position"].dtype == torch.float64
-    assert bool((t64.last_offsets["position"] >= 5.0).all())
+    u = t64(make_data(dtype=torch.float64))["edas", "offset", "position"]
+    assert u.dtype == torch.float64
+    assert bool((u >= 5.0).all())
 
 
 @pytest.mark.parametrize("dims", [[0, 1], slice(0, 2), [2, 0]])
@@ -536,7 +536,7 @@ def test_goal_sharing_some_coordinates_of_a_flat_observation(dims):
     t = EquivariantAugment(bounds, goal_keys={"desired_goal": ("observation", dims)})
     out = t(data.clone())
     index = [0, 1] if not isinstance(dims, list) else dims
-    u = t.last_offsets["observation"]
+    u = out["edas", "offset", "observation"]
     torch.testing.assert_close(out["desired_goal"], data["desired_goal"] + u[:, index])
     torch.testing.assert_close(
         out["next", "desired_goal"], data["next", "desired_goal"] + u[:, index]
@@ -592,7 +592,7 @@ def test_nested_state_and_goal_keys_move_together():
         goal_keys={("task", "goal"): ("agent", "pos")},
     )
     out = t(data.clone())
-    u = t.last_offsets["agent", "pos"]
+    u = out["edas", "offset", "agent", "pos"]
     assert (u != 0).all()
     torch.testing.assert_close(out["agent", "pos"], pos + u)
     torch.testing.assert_close(

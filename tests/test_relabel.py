@@ -190,7 +190,7 @@ def test_relabel_then_augment_stays_consistent(task, make):
     for _ in range(3):
         batch = rb.sample()
         raw = _raw_rows(data, batch)
-        u = augment.last_offsets["position"]
+        u = batch["edas", "offset", "position"]
         mask = relabel.last_relabelled
         assert mask.any() and (~mask).any() and (u[:, 0] != 0).all()
         # the state was translated, and the (relabelled) goal moved with it

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 
 import torch
-from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDictBase, unravel_key
 from torchrl.envs.transforms import Transform
 
 from torchrl_edas.bounds import TranslationBounds, uniform_offsets
@@ -42,13 +43,28 @@ class EquivariantAugment(Transform):
         generator: a ``torch.Generator`` for reproducible draws. Offsets are drawn on the
             generator's device, then moved to the data's device; without a generator they are
             drawn on the data's device. They always have the data's dtype.
+        offset_key: where each batch records the offsets it was translated by, one entry per
+            state key: ``batch[offset_key, k]`` (default ``("edas", "offset")``; ``None``
+            records nothing). They travel with their batch, so they stay right under
+            prefetching (``ReplayBuffer(prefetch=...)``), several workers or a remote
+            buffer; a batch translated twice records the sum.
 
     Like TorchRL's transforms, ``forward`` writes the translated entries into the
     tensordict it receives (entries are replaced, never written into, so a replay buffer's
     storage is untouched) and returns it.
 
-    The offsets of the last call are in :attr:`last_offsets`; ``t(td, offsets=...)`` applies
-    given offsets instead of drawing new ones, so a call can be replayed.
+    ``t(td, offsets=batch["edas", "offset"])`` applies given offsets instead of drawing new
+    ones, so a call can be replayed.
+
+    The state dict (what ``rb.dumps()`` saves and ``rb.loads()`` restores) holds the bounds
+    and the keys they belong to: the state keys, their shapes and the goal mapping. Loading
+    it into a transform with other keys, shapes or goals raises an error naming both sides.
+
+    Sequence batches get one offset per element unless ``traj_key`` is given: a batch with
+    a time dimension (``[B, T]``), or a flat batch of a ``SliceSampler`` (whose trajectory
+    ids run in slices), is warned about once, with the key to pass. Data in float16 or
+    bfloat16 are refused: an offset added in half precision changes ``next - state`` by
+    more than a typical step (cast them, e.g. ``td.float()``).
 
     Examples:
         >>> import torch
@@ -85,6 +101,7 @@ class EquivariantAugment(Transform):
         p: float = 1.0,
         traj_key: NestedKey | None = None,
         generator: torch.Generator | None = None,
+        offset_key: NestedKey | None = ("edas", "offset"),
     ) -> None:
         if not isinstance(bounds, TranslationBounds):
             raise TypeError(f"bounds must be a TranslationBounds, got {type(bounds)}")
@@ -118,28 +135,41 @@ class EquivariantAugment(Transform):
         self.p = float(p)
         self.traj_key = None if traj_key is None else unravel_key(traj_key)
         self.generator = generator
+        self.offset_key = None if offset_key is None else unravel_key(offset_key)
         self._shapes = bounds.shapes
         # Flat buffers, so that rb.dumps()/loads() save and restore them with the state_dict.
         low, high = bounds.flat()
         self.register_buffer("low", low)
         self.register_buffer("high", high)
-        self._last: tuple[torch.Tensor, torch.Size] | None = None
+        self._warned = False
+        # augment() translates whole datasets, stored trajectory after trajectory by nature.
+        self._check_slices = True
+
+    def get_extra_state(self) -> dict:
+        """The keys the bounds belong to, saved in the state dict next to them."""
+        return {
+            "state_keys": [_key_list(k) for k in self.state_keys],
+            "shapes": [list(s) for s in self._shapes],
+            "goal_keys": [
+                [_key_list(g), _key_list(s), None if d is None else _dims_list(d)]
+                for g, (s, d) in self.goal_keys.items()
+            ],
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        mine = self.get_extra_state()
+        if state != mine:
+            raise ValueError(
+                "EquivariantAugment: the saved bounds belong to other keys: saved "
+                f"{_describe(state)}, this transform {_describe(mine)}; build the transform "
+                "with the keys the bounds were learned for"
+            )
 
     @property
     def bounds(self) -> TranslationBounds:
         """The bounds in use (restored from the state dict after ``rb.loads``)."""
         return TranslationBounds.from_flat(
             self.low, self.high, keys=self.state_keys, shapes=self._shapes
-        )
-
-    @property
-    def last_offsets(self) -> TensorDictBase | None:
-        """The offsets applied by the last call, one entry per state key (``None`` before)."""
-        if self._last is None:
-            return None
-        flat, batch_shape = self._last
-        return TensorDict(
-            dict(zip(self.state_keys, unflatten(flat, self._shapes))), batch_size=batch_shape
         )
 
     def _draw(self, tensordict: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
@@ -187,6 +217,8 @@ class EquivariantAugment(Transform):
             self._read(tensordict, key, required, dims, i)
             for key, required, dims, i in self._targets
         ]
+        if self.traj_key is None and not self._warned:
+            self._warn_if_sequences(tensordict)
         if offsets is None:
             flat = self._draw(tensordict, values[0])
         else:
@@ -205,8 +237,36 @@ class EquivariantAugment(Transform):
                     u = u.to(x.dtype)
                 # Replaced, never written into: the replay buffer's storage stays untouched.
                 tensordict.set(key, x + u)
-        self._last = (flat, batch_shape)
+        if self.offset_key is not None:
+            for k, u in zip(self.state_keys, per_key):
+                key = unravel_key((self.offset_key, k))
+                before = tensordict.get(key, None)
+                tensordict.set(key, u if before is None else before + u)
         return tensordict
+
+    def _warn_if_sequences(self, tensordict: TensorDictBase) -> None:
+        """Warns once when the batch looks like trajectories cut into slices."""
+        ids = {k: tensordict.get(k, None) for k in _TRAJ_KEYS}
+        found = next((k for k, v in ids.items() if v is not None), None)
+        if tensordict.batch_dims > 1:
+            why = f"the batch has {tensordict.batch_dims} dimensions {tuple(tensordict.batch_size)}"
+        elif found is not None and len(ids[found]) > 2 and self._check_slices:
+            traj = ids[found].reshape(len(ids[found]), -1)[:, 0]
+            # A uniform sample of a dataset rarely draws two steps of one trajectory in a
+            # row; a SliceSampler's batch is made of such runs.
+            if (traj[1:] == traj[:-1]).float().mean() < 0.5:
+                return
+            why = f"consecutive elements share their {key_str(found)!r}, as slices do"
+        else:
+            return
+        self._warned = True
+        name = key_str(found) if found is not None else "your trajectory id"
+        warnings.warn(
+            f"EquivariantAugment: {why}, but traj_key is not set, so every step gets its own "
+            f"offset and trajectories are torn apart; pass traj_key={name!r} (one offset per "
+            "trajectory) if the batch holds sequences",
+            stacklevel=3,
+        )
 
     def _read(self, tensordict, key, required, dims, i) -> torch.Tensor | None:
         x = tensordict.get(key, None)
@@ -230,6 +290,12 @@ class EquivariantAugment(Transform):
         if not x.is_floating_point():
             raise TypeError(
                 f"EquivariantAugment: {key_str(key)!r} is {x.dtype}; translations need floats"
+            )
+        if x.dtype in (torch.float16, torch.bfloat16):
+            raise TypeError(
+                f"EquivariantAugment: {key_str(key)!r} is {x.dtype}: an offset added in half "
+                "precision changes next - state by more than a typical step; cast the data "
+                "to float32 first (td.float())"
             )
         return x
 
@@ -326,6 +392,24 @@ def _dims_list(dims) -> list[int]:
     return list(range(dims.start, dims.stop)) if isinstance(dims, slice) else dims.tolist()
 
 
+# Where TorchRL's collectors and samplers keep trajectory ids.
+_TRAJ_KEYS = (("collector", "traj_ids"), "episode", "traj_ids")
+
+
+def _key_list(key: NestedKey) -> list[str]:
+    return [key] if isinstance(key, str) else list(key)
+
+
+def _describe(state: dict) -> str:
+    keys = ", ".join(
+        f"{'.'.join(k)} {tuple(s)}" for k, s in zip(state["state_keys"], state["shapes"])
+    )
+    goals = {
+        ".".join(g): ".".join(s) + ("" if d is None else str(d)) for g, s, d in state["goal_keys"]
+    }
+    return f"[{keys}] with goals {goals}"
+
+
 def _next(key: NestedKey) -> NestedKey:
     return unravel_key(("next", key))
 
@@ -370,4 +454,5 @@ def augment(
     transform = EquivariantAugment(
         bounds, goal_keys=goal_keys, traj_key=traj_key, generator=generator
     )
+    transform._check_slices = False
     return torch.cat([transform(data.copy()) for _ in range(copies)], dim=0)

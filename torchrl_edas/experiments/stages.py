@@ -1,7 +1,10 @@
-"""Cached stages of an experiment: run once, saved atomically, loaded on a re-run.
+"""Cached stages of an experiment: run once, saved atomically, verified, loaded on a re-run.
 
-A killed or repeated run resumes where the last one stopped; everything the examples cache
-(stages, datasets) is written by :func:`atomic_folder`, so a crash never leaves half a file.
+A killed or repeated run resumes where the last one stopped. Everything the examples cache
+(stages, datasets) is written by :func:`atomic_folder`, so a crash never leaves half a file,
+with a :func:`write_manifest` of every file's size and SHA-256, which :func:`check_manifest`
+verifies before anything is loaded: a truncated or corrupted file is named and recomputed,
+never read as data.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import json
 import os
 import random
 import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -26,7 +30,16 @@ from torchrl.record.loggers import Logger, get_logger
 
 from torchrl_edas.utils import make_generator
 
-__all__ = ["Stages", "atomic_folder", "seed_everything", "start_run"]
+__all__ = [
+    "Stages",
+    "atomic_folder",
+    "check_manifest",
+    "seed_everything",
+    "start_run",
+    "write_manifest",
+]
+
+MANIFEST = "manifest.json"
 
 T = TypeVar("T")
 
@@ -65,6 +78,59 @@ def atomic_folder(path: str | Path, *, keep_existing: bool = False) -> Iterator[
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def write_manifest(folder: str | Path) -> None:
+    """Writes ``folder/manifest.json``: the size and SHA-256 of every file below ``folder``.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> _ = (folder / "result.json").write_text("{}")
+        >>> write_manifest(folder)
+        >>> check_manifest(folder) is None
+        True
+        >>> _ = (folder / "result.json").write_text("{")
+        >>> check_manifest(folder)
+        'result.json has 1 bytes, 2 when written'
+    """
+    folder = Path(folder)
+    files = {
+        str(p.relative_to(folder)): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != MANIFEST
+    }
+    (folder / MANIFEST).write_text(json.dumps(files, indent=1))
+
+
+def check_manifest(folder: str | Path) -> str | None:
+    """``None`` if every file :func:`write_manifest` recorded is there, whole and unchanged;
+    else what is wrong, naming the first damaged file."""
+    folder = Path(folder)
+    try:
+        files = json.loads((folder / MANIFEST).read_text())
+    except FileNotFoundError:
+        return f"it has no {MANIFEST} (written by torchrl_edas < 0.2, or not by it)"
+    except ValueError as err:
+        return f"its {MANIFEST} does not parse ({err})"
+    for name, expected in files.items():
+        path = folder / name
+        if not path.is_file():
+            return f"{name} is missing"
+        size = path.stat().st_size
+        if size != expected["bytes"]:
+            return f"{name} has {size} bytes, {expected['bytes']} when written"
+        if _sha256(path) != expected["sha256"]:
+            return f"{name} has other contents than when written (SHA-256 differs)"
+    return None
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def seed_everything(seed: int) -> torch.Generator:
     """Seeds Python, NumPy and torch; returns a ``torch.Generator`` seeded with ``seed``.
 
@@ -83,11 +149,15 @@ class Stages:
     """Runs named stages once: each result is saved in ``output_dir/stages/<name>``.
 
     A stage that finished in an earlier run is loaded instead of recomputed, so a re-run,
-    or a run killed midway, resumes without redoing finished stages. Results are written
-    to a temporary folder and renamed into place, so a killed stage leaves nothing behind.
-    The config of the first run is kept in ``output_dir/config.json``; a later run with a
-    different config in the same folder is refused (naming the fields that differ) rather
-    than mixing results of two configs.
+    or a run killed midway, resumes without redoing finished stages; each stage it loads is
+    named on the console. Results are written to a temporary folder with a manifest of
+    their files' sizes and checksums and renamed into place, so a killed stage leaves
+    nothing behind; a stage whose files were damaged since (truncated, changed, missing) is
+    named with its path and the file at fault, then computed again. The config of the first
+    run is kept in ``output_dir/config.json``; a later run with a different config in the
+    same folder is refused (naming the fields that differ) rather than mixing results of
+    two configs, and so is a second process using the folder at the same time (a lock,
+    ``output_dir/.lock``).
 
     Seeding happens here: before a stage computes, torch's global generator is seeded from
     ``seed`` and the stage's ``seed_key`` (its name by default), so a stage draws the same
@@ -108,7 +178,8 @@ class Stages:
         >>> stages = Stages(tempfile.mkdtemp(), {"seed": 0})
         >>> stages.run("answer", lambda: {"x": 42})
         {'x': 42}
-        >>> stages.run("answer", lambda: {"x": 0}), stages.resumed
+        >>> stages.run("answer", lambda: {"x": 0}), stages.resumed  # doctest: +ELLIPSIS
+        stage 'answer': loaded from .../stages/answer
         ({'x': 42}, ['answer'])
     """
 
@@ -125,6 +196,11 @@ class Stages:
         self.output_dir = Path(output_dir)
         self.root = self.output_dir / "stages"
         self.root.mkdir(parents=True, exist_ok=True)
+        self._lock = _lock(self.output_dir / ".lock")
+        # What a killed run was writing (atomic_folder's temporary folders): this process
+        # holds the lock, so no other run is writing them any more.
+        for leftover in self.root.glob(".*"):
+            shutil.rmtree(leftover, ignore_errors=True)
         self.seed = seed
         self.timings: dict[str, float] = {}
         self.resumed: list[str] = []
@@ -140,6 +216,10 @@ class Stages:
                     f"{differ} differ); choose another --output-dir or delete that folder"
                 )
         path.write_text(json.dumps(kept, indent=2))
+
+    def __del__(self) -> None:
+        if hasattr(self, "_lock"):  # __init__ may have failed before taking it
+            _unlock(self._lock)
 
     def seed_of(self, key: str) -> int:
         """The seed of stages with ``seed_key=key``: a hash of the run's seed and ``key``."""
@@ -169,11 +249,24 @@ class Stages:
         if kind not in self.KINDS:
             raise ValueError(f"kind must be one of {self.KINDS}, got {kind!r}")
         path = self.root / name
-        timing = path / "seconds.json"
-        if timing.exists():
-            self.resumed.append(name)
-            self.timings[name] = json.loads(timing.read_text())
-            return _load(path, kind)
+        if path.exists():
+            problem = check_manifest(path)
+            if problem is None:
+                try:
+                    result = _load(path, kind)
+                    seconds = json.loads((path / "seconds.json").read_text())
+                except Exception as err:
+                    problem = f"it does not load ({type(err).__name__}: {err})"
+                else:
+                    print(f"stage {name!r}: loaded from {path}", flush=True)
+                    self.resumed.append(name)
+                    self.timings[name] = seconds
+                    return result
+            print(
+                f"stage {name!r} at {path} is damaged: {problem}; computing it again",
+                file=sys.stderr,
+                flush=True,
+            )
         torch.manual_seed(self.seed_of(seed_key or name))
         start = time.perf_counter()
         result = compute()
@@ -182,8 +275,53 @@ class Stages:
         with atomic_folder(path) as tmp:
             _save(result, tmp, kind)
             (tmp / "seconds.json").write_text(json.dumps(seconds))
+            write_manifest(tmp)
         self.timings[name] = seconds
         return _load(path, kind) if kind == "tensordict" else result
+
+
+# The folders this process has locked, with how many Stages use each: the lock is the
+# process's, so a second Stages of the same folder here shares it instead of being refused.
+_LOCKS: dict[Path, list] = {}
+
+
+def _lock(path: Path) -> Path:
+    """Takes (or shares) this process's exclusive lock on ``path``; :func:`_unlock` returns it."""
+    path = path.resolve()
+    if path in _LOCKS and _LOCKS[path][2] == os.getpid():
+        _LOCKS[path][1] += 1
+        return path
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        return path
+    file = path.open("a+")
+    try:
+        fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        file.seek(0)
+        holder = file.read().strip() or "unknown"
+        file.close()
+        raise RuntimeError(
+            f"{path.parent} is in use by another run (process {holder}): wait for it to "
+            "finish, or choose another --output-dir"
+        ) from None
+    file.seek(0)
+    file.truncate()
+    file.write(str(os.getpid()))
+    file.flush()
+    _LOCKS[path] = [file, 1, os.getpid()]
+    return path
+
+
+def _unlock(path: Path) -> None:
+    held = _LOCKS.get(path)
+    if held is None or held[2] != os.getpid():
+        return  # not locked, or a forked child's inherited copy: the parent's to return
+    held[1] -= 1
+    if held[1] == 0:
+        held[0].close()
+        del _LOCKS[path]
 
 
 def _save(result: Any, folder: Path, kind: str) -> None:

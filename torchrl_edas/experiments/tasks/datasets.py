@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import shutil
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -10,7 +12,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from tqdm.auto import tqdm
 
-from torchrl_edas.experiments.stages import atomic_folder
+from torchrl_edas.experiments.stages import atomic_folder, check_manifest, write_manifest
 from torchrl_edas.experiments.tasks.base import GoalTask
 from torchrl_edas.experiments.tasks.env import GoalEnv
 from torchrl_edas.experiments.tasks.point_mass import PointMassTask
@@ -101,10 +103,16 @@ def _cached(name: str, cache_dir: str | Path | None, build: Callable[[], TensorD
     if cache_dir is None:
         return build()
     path = Path(cache_dir) / name
-    if not path.exists():
-        # Another process may cache the same data first: then theirs is kept.
-        with atomic_folder(path, keep_existing=True) as tmp:
-            build().memmap_(tmp)
+    if path.exists():
+        problem = check_manifest(path)
+        if problem is None:
+            return TensorDict.load_memmap(path)
+        print(f"cached dataset {path} is damaged: {problem}; building it again", file=sys.stderr)
+        shutil.rmtree(path)
+    # Another process may cache the same data first: then theirs is kept.
+    with atomic_folder(path, keep_existing=True) as tmp:
+        build().memmap_(tmp)
+        write_manifest(tmp)
     return TensorDict.load_memmap(path)
 
 

@@ -1,0 +1,141 @@
+"""The lab's side of docs/reliability.md: cached stages damaged, killed, shared or repeated."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_edas.experiments.stages import Stages, check_manifest
+from torchrl_edas.experiments.tasks import point_mass_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def dataset() -> TensorDict:
+    return TensorDict(
+        {"position": torch.arange(3000.0).reshape(1000, 3), "next": {"x": torch.ones(1000, 2)}},
+        [1000],
+    )
+
+
+def results(kind: str):
+    if kind == "json":
+        return {"bounds": [0.1, 0.2]}
+    if kind == "torch":
+        return torch.nn.Linear(3, 2)
+    return dataset()
+
+
+def same(a, b, kind: str) -> bool:
+    if kind == "torch":
+        return all(torch.equal(a.state_dict()[k], b.state_dict()[k]) for k in a.state_dict())
+    if kind == "tensordict":
+        return bool((a == b).all())
+    return a == b
+
+
+def files_of(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.rglob("*") if p.is_file())
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "delete"])
+@pytest.mark.parametrize("kind", ["json", "torch", "tensordict"])
+def test_every_damaged_file_of_a_stage_is_named_and_the_stage_recomputed(
+    tmp_path, capsys, kind, damage
+):
+    torch.manual_seed(0)
+    stages = Stages(tmp_path, {})
+    first = stages.run("stage", lambda: results(kind), kind=kind, seed_key="s")
+    folder = tmp_path / "stages" / "stage"
+    for path in files_of(folder):
+        original = path.read_bytes()
+        if damage == "truncate":
+            path.write_bytes(original[: len(original) // 2])
+        elif damage == "flip":
+            path.write_bytes(bytes([original[0] ^ 0xFF]) + original[1:])
+        else:
+            path.unlink()
+        calls = []
+
+        def compute(calls=calls):
+            calls.append(1)
+            return results(kind)
+
+        again = Stages(tmp_path, {}).run("stage", compute, kind=kind, seed_key="s")
+        err = capsys.readouterr().err
+        name = path.relative_to(folder)
+        assert f"stage 'stage' at {folder} is damaged" in err, (name, err)
+        assert str(name) in err or "manifest.json" in err, (name, err)
+        assert calls == [1], f"{name}: not recomputed"
+        assert same(again, first, kind), name
+        assert check_manifest(folder) is None
+
+
+def test_a_truncated_memmap_is_never_read_as_zeros(tmp_path, capsys):
+    """The issue's row: half a cached dataset, zero-filled back to full size on load."""
+    stages = Stages(tmp_path, {})
+    data = point_mass_dataset(2, steps=30, seed=0)
+    stages.run("dataset", lambda: data, kind="tensordict")
+    memmap = tmp_path / "stages" / "dataset" / "result" / "position.memmap"
+    memmap.write_bytes(memmap.read_bytes()[: memmap.stat().st_size // 2])
+    loaded = Stages(tmp_path, {}).run("dataset", lambda: data, kind="tensordict")
+    assert "position.memmap has" in capsys.readouterr().err
+    assert torch.equal(loaded["position"], data["position"])
+
+
+def test_a_resumed_run_names_the_stages_it_loads(tmp_path, capsys):
+    Stages(tmp_path, {}).run("dynamics", lambda: {"mse": 0.1})
+    capsys.readouterr()
+    assert Stages(tmp_path, {}).run("dynamics", lambda: {"mse": 9.0}) == {"mse": 0.1}
+    path = tmp_path / "stages" / "dynamics"
+    assert f"stage 'dynamics': loaded from {path}" in capsys.readouterr().out
+
+
+def test_a_second_process_is_refused_the_folder(tmp_path):
+    stages = Stages(tmp_path, {})
+    code = f"from torchrl_edas.experiments.stages import Stages; Stages({str(tmp_path)!r}, {{}})"
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
+    assert proc.returncode != 0
+    assert f"{tmp_path} is in use by another run (process {os.getpid()})" in proc.stderr
+    del stages
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_what_a_killed_stage_was_writing_is_cleared(tmp_path):
+    root = tmp_path / "stages"
+    root.mkdir()
+    (root / ".train_edas.x1y2").mkdir()
+    (root / ".train_edas.x1y2" / "result.pt").write_bytes(b"half")
+    Stages(tmp_path, {})
+    assert list(root.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_fault_injection_suite_ends_with_the_uninterrupted_results(tmp_path):
+    """The main job (--quick) killed at every stage boundary and at random points, resumed
+    each time, and every cached file truncated in turn: benchmarks/fault_injection.py."""
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "fault_injection.py"), "--kills", "20",
+         "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=1500, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    report = json.loads((tmp_path / "fault_injection.json").read_text())
+    kills = [r for r in report["rows"] if r["fault"] == "SIGKILL"]
+    damaged = [r for r in report["rows"] if r["fault"] != "SIGKILL"]
+    assert len(kills) >= 20 and sum("just after stage" in r["where"] for r in kills) >= 12
+    assert len(damaged) >= 12 and all(r["got"] == "named and recomputed" for r in damaged)
+    assert all(r["final results equal the reference"] for r in report["rows"])
+    assert report["all_hold"]
