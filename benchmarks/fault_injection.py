@@ -21,6 +21,9 @@ Prints a markdown table and writes it with the rows as JSON to ``--out``
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib.util
+import io
 import json
 import os
 import random
@@ -86,7 +89,7 @@ def mistakes(work: Path) -> list[dict]:
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
-    from torchrl_edas import EquivariantAugment, TranslationBounds
+    from torchrl_edas import EquivariantAugment, TranslationBounds, augment
     from torchrl_edas.experiments.stages import Stages
 
     n = 200
@@ -121,7 +124,7 @@ def mistakes(work: Path) -> list[dict]:
 
     def slices():
         sampler = SliceSampler(slice_len=10, traj_key=("collector", "traj_ids"))
-        buffer(EquivariantAugment(pm), sampler=sampler).sample()
+        buffer(EquivariantAugment(pm, goal_keys={"goal": "position"}), sampler=sampler).sample()
 
     def busy_folder():
         code = f"from torchrl_edas.experiments.stages import Stages; Stages({str(work)!r}, {{}})"
@@ -137,7 +140,10 @@ def mistakes(work: Path) -> list[dict]:
         ),
         "`ReplayBuffer(..., prefetch=2)`": prefetch,
         "`SliceSampler` without `traj_key`": slices,
-        "float16 data": lambda: EquivariantAugment(pm)(data[torch.randperm(n)].half()),
+        "float16 data": lambda: EquivariantAugment(pm, goal_keys={})(data.half()),
+        "`augment(data, bounds, copies=3)` of goal-conditioned data without `goal_keys`": (
+            lambda: augment(data, pm, copies=3)
+        ),
         '`goal_keys=["goal"]` (a list)': lambda: EquivariantAugment(pm, goal_keys=["goal"]),
         "a second run into the folder of a running one": busy_folder,
     }
@@ -202,7 +208,12 @@ def main() -> None:
         row["final results equal the reference"] = random_equal
     rows += mid
 
-    # Every cached file truncated to half, one at a time, on a copy of the reference.
+    # Every cached file truncated to half, one at a time, on a copy of the reference; these
+    # runs resume in this process (the example's main), which saves each one the imports.
+    spec = importlib.util.spec_from_file_location("crr_point_mass", SCRIPT)
+    module = sys.modules["crr_point_mass"] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    example = vars(module)
     files = sorted(p for p in (ref / "stages").rglob("*") if p.is_file())
     for path in files:
         copy = work / "damaged"
@@ -210,11 +221,14 @@ def main() -> None:
         shutil.copytree(ref, copy)
         target = copy / path.relative_to(ref)
         target.write_bytes(target.read_bytes()[: target.stat().st_size // 2])
-        proc = finish(copy)
+        err = io.StringIO()
+        cfg = example["parse_config"](example["Config"], [*ARGS, "--output-dir", str(copy)])
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            example["main"](cfg)
         stage = path.relative_to(ref / "stages").parts[0]
-        named = f"stage {stage!r} at {copy / 'stages' / stage} is damaged" in proc.stderr
-        file_named = str(Path(*path.relative_to(ref / "stages").parts[1:])) in proc.stderr
-        said = next((line for line in proc.stderr.splitlines() if "is damaged" in line), "")
+        named = f"stage {stage!r} at {copy / 'stages' / stage} is damaged" in err.getvalue()
+        file_named = str(Path(*path.relative_to(ref / "stages").parts[1:])) in err.getvalue()
+        said = next((line for line in err.getvalue().splitlines() if "is damaged" in line), "")
         rows.append(
             {
                 "fault": "truncated to half",

@@ -19,7 +19,7 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 
-from torchrl_edas import EquivariantAugment, TranslationBounds
+from torchrl_edas import EquivariantAugment, TranslationBounds, augment
 
 TRAJ = ("collector", "traj_ids")
 
@@ -109,7 +109,7 @@ def test_offsets_travel_with_their_batch_under_prefetching():
 
 
 def test_offsets_can_stay_out_of_the_batch():
-    rb = buffer(EquivariantAugment(pm_bounds(), offset_key=None))
+    rb = buffer(EquivariantAugment(pm_bounds(), goal_keys={}, offset_key=None))
     assert "edas" not in rb.sample()
 
 
@@ -131,7 +131,7 @@ def test_slices_without_traj_key_are_warned_about_once_with_the_key_to_pass():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         rb.sample()  # once only
-    per_trajectory = slice_buffer(EquivariantAugment(pm_bounds(), traj_key=TRAJ))
+    per_trajectory = slice_buffer(EquivariantAugment(pm_bounds(), goal_keys={}, traj_key=TRAJ))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         batch = per_trajectory.sample()
@@ -142,7 +142,7 @@ def test_slices_without_traj_key_are_warned_about_once_with_the_key_to_pass():
 
 
 def test_uniform_samples_of_an_ordered_dataset_are_not_warned_about():
-    rb = buffer(EquivariantAugment(pm_bounds()))
+    rb = buffer(EquivariantAugment(pm_bounds(), goal_keys={"goal": "position"}))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for _ in range(5):
@@ -150,7 +150,7 @@ def test_uniform_samples_of_an_ordered_dataset_are_not_warned_about():
 
 
 def test_a_time_dimension_without_traj_key_is_warned_about():
-    t = EquivariantAugment(pm_bounds())
+    t = EquivariantAugment(pm_bounds(), goal_keys={"goal": "position"})
     with pytest.warns(UserWarning, match=r"the batch has 2 dimensions \(10, 20\)"):
         t(data().reshape(10, 20))
 
@@ -192,3 +192,16 @@ def test_prioritized_buffers_take_the_transform_where_torchrl_extension_loads():
     )
     batch["td_error"] = torch.rand(16)
     rb.update_tensordict_priority(batch)
+
+
+def test_goals_left_behind_take_an_explicit_choice():
+    """augment() (or the transform) on goal-conditioned data without goal_keys: the states
+    would move by up to the bounds and the goals not at all."""
+    with pytest.raises(ValueError, match=r"goal-like entries \['goal'\] and goal_keys is not set"):
+        augment(data(), pm_bounds(), copies=3)
+    kept = augment(data(), pm_bounds(), copies=3, goal_keys={})
+    assert torch.equal(kept["goal"], data()["goal"].repeat(3, 1))
+    moved = augment(data(), pm_bounds(), copies=3, goal_keys={"goal": "position"})
+    torch.testing.assert_close(
+        moved["goal"] - moved["position"], (data()["goal"] - data()["position"]).repeat(3, 1)
+    )

@@ -35,7 +35,10 @@ class EquivariantAugment(Transform):
             state key and must move with it, e.g. ``{"goal": "position"}``. When the goal
             shares only some coordinates of a flat state (gym-style ``"observation"`` =
             positions then velocities), name them: ``{"goal": ("observation", [0, 1])}``
-            (a list of indices or a ``slice``).
+            (a list of indices or a ``slice``). ``{}``: the data's goals, if any, stay
+            where they are. Left unset, a batch with an entry whose name contains ``goal``
+            is refused, naming it: translating the states of a goal-conditioned dataset
+            and not its goals breaks it, so that takes an explicit ``{}``.
         p: the probability that an element is translated; the others pass through unchanged.
         traj_key: when given, all elements of the batch that share a value of this key (a
             trajectory id, e.g. ``("collector", "traj_ids")`` for a ``SliceSampler``) share one
@@ -115,6 +118,7 @@ class EquivariantAugment(Transform):
                 f"{{'goal': 'position'}}, got {type(goal_keys).__name__} {goal_keys!r}"
             )
         state_keys = bounds.keys
+        goal_keys_given = goal_keys
         goal_keys = {
             unravel_key(g): _checked_goal(g, s, bounds) for g, s in (goal_keys or {}).items()
         }
@@ -132,6 +136,7 @@ class EquivariantAugment(Transform):
         super().__init__(in_keys=keys, out_keys=keys)
         self.state_keys = state_keys
         self.goal_keys = goal_keys
+        self._goals_unset = not goal_keys and goal_keys_given is None
         self.p = float(p)
         self.traj_key = None if traj_key is None else unravel_key(traj_key)
         self.generator = generator
@@ -217,6 +222,8 @@ class EquivariantAugment(Transform):
             self._read(tensordict, key, required, dims, i)
             for key, required, dims, i in self._targets
         ]
+        if self._goals_unset:
+            self._refuse_unmapped_goals(tensordict)
         if self.traj_key is None and not self._warned:
             self._warn_if_sequences(tensordict)
         if offsets is None:
@@ -243,6 +250,22 @@ class EquivariantAugment(Transform):
                 before = tensordict.get(key, None)
                 tensordict.set(key, u if before is None else before + u)
         return tensordict
+
+    def _refuse_unmapped_goals(self, tensordict: TensorDictBase) -> None:
+        skip = () if self.offset_key is None else _tuple(self.offset_key)
+        goals = sorted(
+            key_str(k)
+            for k in tensordict.keys(include_nested=True, leaves_only=True)
+            if "goal" in _tuple(k)[-1].lower() and not (skip and _tuple(k)[: len(skip)] == skip)
+        )
+        if goals:
+            raise ValueError(
+                f"EquivariantAugment: the batch holds goal-like entries {goals} and goal_keys "
+                "is not set, so the states would move and the goals would not; map each goal "
+                "to the state key it lives in (goal_keys={'goal': 'position'}), or pass "
+                "goal_keys={} to leave them where they are"
+            )
+        self._goals_unset = False  # checked once: a buffer's batches share their keys
 
     def _warn_if_sequences(self, tensordict: TensorDictBase) -> None:
         """Warns once when the batch looks like trajectories cut into slices."""
@@ -396,6 +419,10 @@ def _dims_list(dims) -> list[int]:
 _TRAJ_KEYS = (("collector", "traj_ids"), "episode", "traj_ids")
 
 
+def _tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
 def _key_list(key: NestedKey) -> list[str]:
     return [key] if isinstance(key, str) else list(key)
 
@@ -426,6 +453,7 @@ def augment(
     goal_keys: Mapping[NestedKey, NestedKey] | None = None,
     traj_key: NestedKey | None = None,
     generator: torch.Generator | None = None,
+    offset_key: NestedKey | None = None,
 ) -> TensorDictBase:
     """The paper's materialized augmented dataset D' = the union of ``copies`` translated copies.
 
@@ -433,7 +461,9 @@ def augment(
     trajectory, with ``traj_key``), exactly as :class:`EquivariantAugment` does at sample
     time. ``data`` is left untouched. The result holds ``copies * len(data)`` elements
     (concatenated along the first batch dimension, copy after copy): prefer the
-    on-the-fly transform when memory matters.
+    on-the-fly transform when memory matters. ``goal_keys`` as for the transform (unset, a
+    dataset with goal-like entries is refused); ``offset_key`` records each element's offset
+    in the result (default ``None``: not stored, it would add the states' size again).
 
     Examples:
         >>> import torch
@@ -452,7 +482,7 @@ def augment(
     if not isinstance(data, TensorDictBase) or not data.batch_dims:
         raise ValueError("data must be a TensorDict with at least one batch dimension")
     transform = EquivariantAugment(
-        bounds, goal_keys=goal_keys, traj_key=traj_key, generator=generator
+        bounds, goal_keys=goal_keys, traj_key=traj_key, generator=generator, offset_key=offset_key
     )
     transform._check_slices = False
     return torch.cat([transform(data.copy()) for _ in range(copies)], dim=0)
