@@ -52,11 +52,13 @@ LIBRARY_TESTS = (
     "test_bounds.py",
     "test_crr.py",
     "test_dynamics.py",
+    "test_export.py",
     "test_layers.py",
     "test_learner.py",
     "test_networks.py",
     "test_offline_losses.py",
     "test_relabel.py",
+    "test_user_mistakes.py",
     "test_utils.py",
 )
 

@@ -114,7 +114,7 @@ def test_variants_in_worker_processes_match_one_after_another(tmp_path, data):
             goal_keys={"goal": "position"}, reward_fn=task.reward, progress=False,
         )  # fmt: skip
         policies = {n: torch.load(tmp_path / str(workers) / "stages" / f"train_{n}" / "result.pt",
-                                  weights_only=False).state_dict() for n in settings}  # fmt: skip
+                                  weights_only=True)["loss"] for n in settings}  # fmt: skip
         runs[workers] = variants, policies, stages, sorted(c[0] for c in logger.calls)
     (seq, seq_policies, seq_stages, seq_logged), (par, par_policies, par_stages, par_logged) = (
         runs[1],

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import subprocess
+import sys
 import warnings
 
 import pytest
@@ -10,7 +13,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_edas import TranslationBounds
+from torchrl_edas import TranslationBounds, export_policy
 from torchrl_edas.experiments.training import LEARNERS, TrainConfig, make_loss, train_policy
 
 KEYS = ["position", "velocity", "goal"]
@@ -30,6 +33,8 @@ def batch(n: int = 64, seed: int = 0) -> TensorDict:
             "velocity": velocity,
             "goal": goal,
             "action": action,
+            "collector": {"traj_ids": torch.arange(n) // 16},
+            "step_count": (torch.arange(n) % 16)[:, None],
             "next": {
                 "position": position + 0.01 * action.double(),
                 "velocity": velocity,
@@ -56,14 +61,16 @@ def test_behaviour_cloning_trains_the_actor_alone_on_float64_data():
 
     torch.manual_seed(0)
     untrained = error(
-        train_policy(data, dataclasses.replace(config, steps=1), in_keys=KEYS, progress=False)
+        train_policy(
+            data, dataclasses.replace(config, steps=1), in_keys=KEYS, progress=False
+        ).policy
     )
     torch.manual_seed(0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         trained = train_policy(
             data, dataclasses.replace(config, steps=400), in_keys=KEYS, progress=False
-        )
+        ).policy
     assert trained.__class__.__name__ == "ProbabilisticActor"
     assert error(trained) < 0.1 < untrained
 
@@ -85,7 +92,7 @@ def test_every_learner_trains_on_translated_float64_batches(learner):
         goal_keys={"goal": "position"},
         generator=torch.Generator().manual_seed(0),
         progress=False,
-    )
+    ).policy
     # The same initialization, then trained: the parameters moved, and stayed finite.
     moved = [not torch.equal(p, q) for p, q in zip(before.parameters(), policy.parameters())]
     assert any(moved)
@@ -106,3 +113,102 @@ def test_relabelling_without_a_reward_function_is_refused():
     config = TrainConfig(steps=1, batch_size=8, num_cells=(8,), relabel_ratio=0.5)
     with pytest.raises(ValueError, match="relabel_ratio > 0 needs the task's reward_fn"):
         train_policy(batch(), config, in_keys=KEYS, progress=False)
+
+
+GOALS = {"goal": "position"}
+BOUNDS = TranslationBounds(
+    {"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
+)
+
+
+def _reward(achieved, goal):
+    return -(achieved - goal).norm(dim=-1, keepdim=True)
+
+
+def _run(config, **kwargs):
+    torch.manual_seed(0)
+    return train_policy(
+        batch(256), config, in_keys=KEYS, bounds=BOUNDS, goal_keys=GOALS, reward_fn=_reward,
+        generator=torch.Generator().manual_seed(1), progress=False, **kwargs,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("learner", ["crr", "bc", "iql"])
+def test_a_run_resumed_from_its_checkpoint_ends_as_an_uninterrupted_one(tmp_path, learner):
+    """Relabelling, translation, sampling, the actor's action samples and Adam all resume
+    where they were: the parameters end bit-identical."""
+    config = TrainConfig(learner=learner, steps=24, batch_size=16, num_cells=(8,))
+    config = dataclasses.replace(config, relabel_ratio=0.5)
+    whole = _run(config)
+    path = tmp_path / "run.pt"
+    _run(dataclasses.replace(config, steps=10), checkpoint=path, checkpoint_every=5)
+    resumed = _run(config, resume=path)
+    assert resumed.step == whole.step == 24
+    for (name, a), b in zip(whole.loss.state_dict().items(), resumed.loss.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+def test_checkpoints_load_with_weights_only_in_a_fresh_process_and_act_the_same(tmp_path):
+    """A d3rlpy user's workflow: train from a TensorDict with the defaults, save, reload in a
+    new process with weights_only=True, get the same actions; export and compare."""
+    data = batch(256)
+    torch.manual_seed(0)
+    run = train_policy(
+        data, TrainConfig(steps=5, batch_size=16, num_cells=(8,)), in_keys=KEYS,
+        goal_keys=GOALS, checkpoint=tmp_path / "run.pt", progress=False,
+    )  # fmt: skip
+    torch.save(data.float()[:20].to_dict(), tmp_path / "obs.pt")
+    code = (
+        "import json, sys, torch\n"
+        "from tensordict import TensorDict\n"
+        "from torchrl.envs.utils import ExplorationType, set_exploration_type\n"
+        "from torchrl_edas.experiments.training import load_policy\n"
+        "policy = load_policy(sys.argv[1])\n"
+        "obs = TensorDict(torch.load(sys.argv[2], weights_only=True), [20])\n"
+        "with set_exploration_type(ExplorationType.DETERMINISTIC):\n"
+        "    print(json.dumps(policy(obs)['action'].tolist()))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "run.pt"), str(tmp_path / "obs.pt")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    reloaded = torch.tensor(json.loads(proc.stdout.splitlines()[-1]))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        live = run.policy(data.float()[:20])["action"]
+    assert torch.equal(reloaded, live)
+    program = torch.export.load(export_policy(run.policy, data.float()[:8], tmp_path / "p.pt2"))
+    assert torch.equal(program.module()(*(data.float()[:20][k] for k in KEYS)), live)
+
+
+def test_callbacks_and_timings_reach_the_logger():
+    calls = []
+
+    def score(step, policy):
+        calls.append(step)
+        return {"return": float(step)}
+
+    logged = []
+
+    class Recorder:
+        def log_scalar(self, name, value, step=None):
+            logged.append((name, step))
+
+    config = TrainConfig(steps=6, batch_size=8, num_cells=(8,))
+    run = _run(config, callbacks={"eval": score}, callback_every=3, logger=Recorder())
+    assert calls == [3, 6] and run.metrics["eval/return"] == 6.0
+    names = {name for name, _ in logged}
+    assert {"train/sample_ms", "train/update_ms", "train/eval/return", "train/loss_actor"} <= names
+    assert run.metrics["sample_ms"] > 0 and run.metrics["update_ms"] > 0
+
+
+def test_loss_settings_and_ready_losses_reach_the_loop():
+    config = TrainConfig(steps=2, batch_size=8, num_cells=(8,))
+    tuned = dataclasses.replace(config, loss_kwargs={"n_action_samples": 7, "max_weight": 5.0})
+    run = _run(tuned)
+    assert run.loss.n_action_samples == 7 and run.loss.max_weight == 5.0
+    loss, _ = make_loss(batch(16), config, in_keys=KEYS, goal_keys=GOALS)
+    loss.make_value_estimator(gamma=0.9)
+    assert _run(config, loss=loss).loss is loss
+    with pytest.raises(TypeError, match="LossModule with an actor_network"):
+        _run(config, loss=torch.nn.Linear(2, 2))

@@ -2,14 +2,16 @@
 
 The library, in the order of the algorithm: data (:mod:`.data`), step 1 (:mod:`.dynamics`),
 the offsets' bounds (:mod:`.bounds`), step 2 (:mod:`.learner`), step 3 (:mod:`.augment`,
-:mod:`.relabel`), networks for any TorchRL loss (:mod:`.networks`) and the losses TorchRL
-lacks (:mod:`.objectives`). It needs torch, torchrl, tensordict, tqdm and numpy only; the
-lab that reproduces the paper lives in :mod:`torchrl_edas.experiments` (extras).
+:mod:`.relabel`), networks for any TorchRL loss (:mod:`.networks`), the losses TorchRL lacks
+(:mod:`.objectives`) and the export of a trained policy (:mod:`.export`). It needs torch,
+torchrl, tensordict, tqdm and numpy only; the lab that reproduces the paper lives in
+:mod:`torchrl_edas.experiments` (extras).
 """
 
 from torchrl_edas.augment import EquivariantAugment, augment
 from torchrl_edas.bounds import TranslationBounds, uniform_offsets
 from torchrl_edas.dynamics import DynamicsModel
+from torchrl_edas.export import export_policy, exported_inputs
 from torchrl_edas.learner import BoundLearner, symmetry_report
 from torchrl_edas.networks import (
     Standardized,
@@ -30,6 +32,8 @@ __all__ = [
     "Standardized",
     "TranslationBounds",
     "augment",
+    "export_policy",
+    "exported_inputs",
     "goal_conditioned_actor",
     "goal_conditioned_qvalue",
     "goal_conditioned_value",

@@ -25,7 +25,7 @@ from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.experiments.evaluation import evaluate_splits
 from torchrl_edas.experiments.results import history_from_json, history_to_json
 from torchrl_edas.experiments.stages import Stages
-from torchrl_edas.experiments.training import TrainConfig, train_policy
+from torchrl_edas.experiments.training import TrainConfig, load_policy, train_policy
 from torchrl_edas.learner import BoundLearner
 from torchrl_edas.utils import make_generator
 
@@ -206,7 +206,7 @@ def train_variants(
         variant = variants[name]
 
         def train():
-            return train_policy(
+            run = train_policy(
                 data,
                 variant.training(training),
                 in_keys=in_keys,
@@ -218,8 +218,10 @@ def train_variants(
                 prefix=name,
                 progress=bars,
             )
+            return run.checkpoint
 
-        policy = stages.run(f"train_{name}", train, kind="torch", seed_key="train")
+        checkpoint = stages.run(f"train_{name}", train, kind="checkpoint", seed_key="train")
+        policy = load_policy(checkpoint)
         return stages.run(
             f"eval_{name}", lambda: evaluate_splits(policy, evaluators, distance_bins=distance_bins)
         )

@@ -183,7 +183,7 @@ class Stages:
         ({'x': 42}, ['answer'])
     """
 
-    KINDS = ("json", "torch", "tensordict")
+    KINDS = ("json", "torch", "checkpoint", "tensordict")
 
     def __init__(
         self,
@@ -242,8 +242,10 @@ class Stages:
 
         Keyword Args:
             kind: how the result is stored: ``"json"`` (JSON-able values), ``"torch"``
-                (anything ``torch.save`` pickles, e.g. a trained module) or
-                ``"tensordict"`` (a TensorDict, memory-mapped).
+                (anything ``torch.save`` pickles, e.g. a trained module), ``"checkpoint"``
+                (tensors, numbers, strings and containers of them, read back with
+                ``weights_only=True``: a training run's state dicts) or ``"tensordict"`` (a
+                TensorDict, memory-mapped).
             seed_key: seeds torch's global generator before ``compute`` (default ``name``).
         """
         if kind not in self.KINDS:
@@ -327,7 +329,7 @@ def _unlock(path: Path) -> None:
 def _save(result: Any, folder: Path, kind: str) -> None:
     if kind == "json":
         (folder / "result.json").write_text(json.dumps(result, indent=2))
-    elif kind == "torch":
+    elif kind in ("torch", "checkpoint"):
         torch.save(result, folder / "result.pt")
     else:
         result.memmap(folder / "result")
@@ -336,6 +338,8 @@ def _save(result: Any, folder: Path, kind: str) -> None:
 def _load(folder: Path, kind: str) -> Any:
     if kind == "json":
         return json.loads((folder / "result.json").read_text())
+    if kind == "checkpoint":
+        return torch.load(folder / "result.pt", weights_only=True)
     if kind == "torch":
         # Our own files, written by _save: full unpickling is what restores a module.
         return torch.load(folder / "result.pt", weights_only=False)

@@ -9,11 +9,15 @@ translates second, so relabelled goals move with the state they came from.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
+import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import BCLoss, CQLLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
@@ -29,13 +33,16 @@ from torchrl_edas.networks import (
 )
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
-from torchrl_edas.utils import floating_as, make_generator
+from torchrl_edas.utils import floating_as, key_str, make_generator
 
 __all__ = [
     "LEARNERS",
     "TrainConfig",
+    "TrainResult",
+    "load_policy",
     "make_loss",
     "offline_buffer",
+    "soft_update",
     "train_offline",
     "train_policy",
 ]
@@ -77,6 +84,10 @@ class TrainConfig:
     """TD3+BC's weight of the critic term against behaviour cloning."""
     cql_min_q_weight: float = 1.0
     """CQL's weight of the conservative term."""
+    loss_kwargs: dict = dataclasses.field(default_factory=dict)
+    """Further keyword arguments of the learner's loss, passed as they are (e.g. CRRLoss's
+    ``n_action_samples``, ``advantage_type``, ``weight_type``, ``max_weight``,
+    ``num_qvalue_nets``; TorchRL's losses' own)."""
 
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
@@ -125,24 +136,27 @@ def make_loss(
     actor = goal_conditioned_actor(
         data, action_key=action_key, deterministic=learner == "td3bc", **nets
     )
+    extra = dict(config.loss_kwargs)
     if learner == "bc":
         with warnings.catch_warnings():
             # BCLoss has no target networks, which TorchRL's LossModule warns about.
             warnings.filterwarnings("ignore", "The name target_actor_network_params")
-            return BCLoss(actor), actor
+            return BCLoss(actor, **extra), actor
     qvalue = goal_conditioned_qvalue(data, action_key=action_key, **nets)
     spec = Bounded(-1.0, 1.0, data.get(action_key).shape[-1:])
     if learner == "crr":
-        loss = CRRLoss(actor, qvalue, beta=config.beta)
+        loss = CRRLoss(actor, qvalue, **{"beta": config.beta, **extra})
     elif learner == "iql":
         value = goal_conditioned_value(data, **nets)
-        loss = IQLLoss(
-            actor, qvalue, value, temperature=config.iql_temperature, expectile=config.expectile
-        )
+        hp = {"temperature": config.iql_temperature, "expectile": config.expectile, **extra}
+        loss = IQLLoss(actor, qvalue, value, **hp)
     elif learner == "td3bc":
-        loss = TD3BCLoss(actor, qvalue, action_spec=spec, alpha=config.td3bc_alpha)
+        loss = TD3BCLoss(
+            actor, qvalue, **{"action_spec": spec, "alpha": config.td3bc_alpha, **extra}
+        )
     else:
-        loss = CQLLoss(actor, qvalue, action_spec=spec, min_q_weight=config.cql_min_q_weight)
+        hp = {"action_spec": spec, "min_q_weight": config.cql_min_q_weight, **extra}
+        loss = CQLLoss(actor, qvalue, **hp)
     loss.make_value_estimator(gamma=config.gamma)
     return loss, actor
 
@@ -158,6 +172,7 @@ def offline_buffer(
     achieved_key: NestedKey = "position",
     goal_key: NestedKey = "goal",
     generator: torch.Generator | None = None,
+    sampler_generator: torch.Generator | None = None,
 ) -> TensorDictReplayBuffer:
     """A replay buffer over ``data``: hindsight relabelling, then EDAS translation.
 
@@ -174,6 +189,8 @@ def offline_buffer(
         relabel_ratio: the share of samples whose goal is relabelled (``"future"``).
         achieved_key, goal_key: the relabelling's entries.
         generator: seeds sampling, relabelling and translation.
+        sampler_generator: draws the sampled indices (default: one seeded from
+            ``generator``).
 
     Examples:
         >>> import torch
@@ -189,11 +206,12 @@ def offline_buffer(
         >>> rb.sample()["goal"].abs().max() > 0
         tensor(True)
     """
-    sampler_seed = None if generator is None else int(torch.randint(2**62, (), generator=generator))
+    if sampler_generator is None and generator is not None:
+        sampler_generator = make_generator(seed=int(torch.randint(2**62, (), generator=generator)))
     rb = TensorDictReplayBuffer(
         storage=LazyTensorStorage(len(data)),
         batch_size=batch_size,
-        generator=None if sampler_seed is None else make_generator(seed=sampler_seed),
+        generator=sampler_generator,
     )
     rb.extend(data)
     if relabel_ratio > 0:
@@ -214,6 +232,15 @@ def offline_buffer(
     return rb
 
 
+def soft_update(loss: LossModule, tau: float) -> SoftUpdate | None:
+    """A ``SoftUpdate`` of ``loss``'s targets at rate ``tau``, or None if it has none."""
+    # TorchRL's own test for target networks (SoftUpdate raises without them).
+    has_targets = any(
+        name.startswith("target_") and name.endswith("_params") for name, _ in loss.named_children()
+    )
+    return SoftUpdate(loss, tau=tau) if has_targets else None
+
+
 def train_offline(
     loss: LossModule,
     buffer: TensorDictReplayBuffer,
@@ -226,6 +253,12 @@ def train_offline(
     log_interval: int = 100,
     progress: bool = True,
     ignore: Sequence[str] = (),
+    optimizer: torch.optim.Optimizer | None = None,
+    start: int = 0,
+    callbacks: Mapping[str, Callable[[int], Mapping[str, float]]] | None = None,
+    callback_every: int | None = None,
+    after_step: Callable[[int, torch.optim.Optimizer], None] | None = None,
+    updater: SoftUpdate | None = None,
 ) -> dict[str, float]:
     """Adam on ``loss_*`` of ``loss`` over ``steps`` buffer samples, Polyak targets.
 
@@ -233,7 +266,12 @@ def train_offline(
     online ones through ``SoftUpdate``; a loss without them (``BCLoss``) trains as it is.
 
     Every ``log_interval`` steps the batch-averaged outputs of the loss are logged as
-    ``<prefix>/<name>``.
+    ``<prefix>/<name>``, with the mean milliseconds of ``buffer.sample()`` (sampling and the
+    buffer's transforms: relabelling, translation) as ``<prefix>/sample_ms`` and of the
+    update (loss, backward, optimizer, targets) as ``<prefix>/update_ms``. Every
+    ``callback_every`` steps each callback ``name: fn(step) -> {metric: value}`` runs (an
+    evaluation, say: :func:`evaluation_callback`) and its metrics are logged as
+    ``<prefix>/<name>/<metric>``.
 
     Args:
         loss: a TorchRL loss (``CRRLoss``, ``IQLLoss``, ...).
@@ -245,6 +283,15 @@ def train_offline(
         progress: show a tqdm progress bar.
         ignore: ``loss_*`` entries logged but not minimized (CQL's ``loss_actor_bc``, the
             loss of its optional behaviour-cloning warm-up).
+        optimizer: the optimizer to step (default: Adam over ``loss.parameters()`` at
+            ``lr``); pass one to resume with its state.
+        start: steps already done (a resumed run continues from ``start + 1``).
+        callbacks, callback_every: see above.
+        after_step: called as ``after_step(step, optimizer)`` after each update (a
+            checkpoint writer, say).
+        updater: the target updater (default: a ``SoftUpdate`` at ``tau`` where the loss
+            has targets). TorchRL's updaters copy the online networks into the targets when
+            built, so a resumed run passes the one it built before loading its targets.
 
     Returns:
         the loss outputs of the last logged interval, averaged, plus ``"steps"``.
@@ -265,38 +312,73 @@ def train_offline(
     """
     if steps < 1 or log_interval < 1:
         raise ValueError(f"steps and log_interval must be >= 1, got {steps}, {log_interval}")
-    optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
-    # TorchRL's own test for target networks (SoftUpdate raises without them).
-    has_targets = any(
-        name.startswith("target_") and name.endswith("_params") for name, _ in loss.named_children()
-    )
-    updater = SoftUpdate(loss, tau=tau) if has_targets else None
+    if not 0 <= start <= steps:
+        raise ValueError(f"start must be in [0, steps={steps}], got {start}")
+    if callbacks and (callback_every is None or callback_every < 1):
+        raise ValueError(f"callbacks need callback_every >= 1, got {callback_every!r}")
+    if optimizer is None:
+        optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
+    if updater is None:
+        updater = soft_update(loss, tau)
     sums, count, metrics = None, 0, {}
-    bar = tqdm(range(1, steps + 1), desc=prefix, disable=not progress)
+    sampling = updating = 0.0
+    bar = tqdm(range(start + 1, steps + 1), desc=prefix, disable=not progress)
     for step in bar:
-        out = loss(buffer.sample())
+        begin = time.perf_counter()
+        batch = buffer.sample()
+        sampled = time.perf_counter()
+        out = loss(batch)
         total = sum(v for k, v in out.items() if k.startswith("loss_") and k not in ignore)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
         if updater is not None:
             updater.step()
+        sampling, updating = sampling + sampled - begin, updating + time.perf_counter() - sampled
+        if after_step is not None:
+            after_step(step, optimizer)
         out = out.detach()
         sums, count = (out if sums is None else sums + out), count + 1
         if step % log_interval == 0 or step == steps:
             # Some losses return per-sample diagnostics (TD3BCLoss's values): their batch mean.
             metrics = {k: v.float().mean().item() for k, v in (sums / count).items()}
+            metrics |= {"sample_ms": 1e3 * sampling / count, "update_ms": 1e3 * updating / count}
             bar.set_postfix({k: f"{v:.3g}" for k, v in metrics.items() if k.startswith("loss_")})
             if logger is not None:
                 for name, value in metrics.items():
                     logger.log_scalar(f"{prefix}/{name}", value, step=step)
-            sums, count = None, 0
+            sums, count, sampling, updating = None, 0, 0.0, 0.0
+        if callbacks and step % callback_every == 0:
+            for name, callback in callbacks.items():
+                for metric, value in callback(step).items():
+                    metrics[f"{name}/{metric}"] = value
+                    if logger is not None:
+                        logger.log_scalar(f"{prefix}/{name}/{metric}", value, step=step)
     return {**metrics, "steps": steps}
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What a training run leaves: enough to evaluate, save, export or continue it."""
+
+    policy: TensorDictModuleBase
+    """The trained policy (the loss's actor)."""
+    loss: LossModule
+    """The loss, with the actor, the critics and their target networks."""
+    optimizer: torch.optim.Optimizer
+    """The optimizer, with its state."""
+    step: int
+    """Gradient steps done."""
+    metrics: dict[str, float]
+    """The loss outputs and timings of the last logged interval (and callbacks' metrics)."""
+    checkpoint: dict
+    """The run's final checkpoint (see :func:`train_policy`), also without a ``checkpoint``
+    path: ``torch.save`` it, :func:`load_policy` reads it back."""
 
 
 def train_policy(
     data: TensorDictBase,
-    config: TrainConfig,
+    config: TrainConfig | None = None,
     *,
     in_keys: Sequence[NestedKey],
     bounds: TranslationBounds | None = None,
@@ -306,30 +388,57 @@ def train_policy(
     logger: Logger | None = None,
     prefix: str = "train",
     progress: bool = True,
-) -> TensorDictModuleBase:
-    """Trains a goal-conditioned policy on ``data``, with or without EDAS; returns the policy.
+    loss: LossModule | None = None,
+    callbacks: Mapping[str, Callable[[int, TensorDictModuleBase], Mapping[str, float]]]
+    | None = None,
+    callback_every: int | None = None,
+    checkpoint: str | Path | None = None,
+    checkpoint_every: int | None = None,
+    resume: str | Path | None = None,
+) -> TrainResult:
+    """Trains a goal-conditioned policy on ``data``, with or without EDAS.
 
-    :func:`make_loss` builds the learner, :func:`offline_buffer` the batches (hindsight
-    relabelling when ``config.relabel_ratio > 0``, then translation by ``bounds`` when
-    given), :func:`train_offline` runs the loop. Every learner but CRR gets the data cast to
-    its networks' dtype (``CRRLoss`` casts each batch itself, so relabelling and
-    translation run in the data's own precision). Initialization draws from torch's global
-    generator: seed it first.
+    :func:`make_loss` builds the learner ``config.learner`` (or ``loss``, a ready TorchRL
+    ``LossModule`` with an ``actor_network``, is trained instead), :func:`offline_buffer` the
+    batches (hindsight relabelling when ``config.relabel_ratio > 0``, then translation by
+    ``bounds`` when given), :func:`train_offline` runs the loop. Every learner but CRR gets
+    the data cast to its networks' dtype (``CRRLoss`` casts each batch itself, so
+    relabelling and translation run in the data's own precision). Initialization draws from
+    torch's global generator: seed it first; sampling, relabelling and translation draw
+    from ``generator`` (a fresh one, seeded from the global generator, if not given).
+
+    **Checkpoints.** With ``checkpoint`` (a path), every ``checkpoint_every`` steps and at
+    the end the run is saved there (atomically, a dict of tensors, lists and strings that
+    ``torch.load(..., weights_only=True)`` reads): the config, the input shapes, the loss's
+    state dict (actor, critics, targets), the optimizer's, the step and every generator's
+    state. ``resume=path`` continues such a run to ``config.steps`` and ends with the same
+    parameters as an uninterrupted run; :func:`load_policy` rebuilds the policy alone.
 
     Examples:
         >>> import torch
-        >>> from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
+        >>> from torchrl_edas.experiments.tasks import point_mass_dataset
         >>> _ = torch.manual_seed(0)
-        >>> cfg = TrainConfig(steps=2, batch_size=4, num_cells=(8,), relabel_ratio=0.5)
-        >>> actor = train_policy(point_mass_dataset(2, steps=20), cfg,
-        ...                      in_keys=["position", "velocity", "goal"],
-        ...                      reward_fn=PointMassTask().reward, progress=False)
-        >>> type(actor).__name__
-        'ProbabilisticActor'
+        >>> cfg = TrainConfig(steps=2, batch_size=4, num_cells=(8,))
+        >>> run = train_policy(point_mass_dataset(2, steps=20), cfg,
+        ...                    in_keys=["position", "velocity", "goal"],
+        ...                    goal_keys={"goal": "position"}, progress=False)
+        >>> type(run.policy).__name__, run.step, "update_ms" in run.metrics
+        ('ProbabilisticActor', 2, True)
     """
-    loss, policy = make_loss(data, config, in_keys=in_keys, goal_keys=goal_keys)
-    if config.learner != "crr":
+    config = TrainConfig() if config is None else config
+    if checkpoint is not None and checkpoint_every is not None and checkpoint_every < 1:
+        raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
+    if loss is None:
+        loss, policy = make_loss(data, config, in_keys=in_keys, goal_keys=goal_keys)
+    elif isinstance(loss, LossModule) and hasattr(loss, "actor_network"):
+        policy = loss.actor_network
+    else:
+        raise TypeError(f"loss must be a TorchRL LossModule with an actor_network, got {loss!r}")
+    if config.learner != "crr" or not isinstance(loss, CRRLoss):
         data = floating_as(data, next(policy.parameters()).dtype)
+    if generator is None:
+        generator = make_generator(seed=int(torch.randint(2**62, ())))
+    sampler = make_generator(seed=int(torch.randint(2**62, (), generator=generator)))
     buffer = offline_buffer(
         data,
         batch_size=config.batch_size,
@@ -338,8 +447,51 @@ def train_policy(
         reward_fn=reward_fn,
         relabel_ratio=config.relabel_ratio,
         generator=generator,
+        sampler_generator=sampler,
     )
-    train_offline(
+    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    updater = soft_update(loss, config.tau)  # before the targets load: it copies into them
+    generators = {"transforms": generator, "sampler": sampler}
+    start = 0
+    if resume is not None:
+        state = _read_checkpoint(resume)
+        loss.load_state_dict(state["loss"])
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"]["torch"])
+        for name, gen in generators.items():
+            gen.set_state(state["rng"][name])
+        start = state["step"]
+    shapes = {
+        key_str(k): list(data.get(k).shape[1:]) for k in [*policy.in_keys, "action"]
+        if data.get(k, None) is not None
+    }  # fmt: skip
+    meta = {"config": dataclasses.asdict(config), "in_keys": [key_str(k) for k in in_keys]}
+    meta |= {"goal_keys": {key_str(g): _plain(s) for g, s in (goal_keys or {}).items()}}
+    meta |= {"shapes": shapes}
+
+    def state(step: int) -> dict:
+        return {
+            **meta,
+            "format": _CHECKPOINT_FORMAT,
+            "step": step,
+            "loss": loss.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "rng": {"torch": torch.get_rng_state()}
+            | {name: gen.get_state() for name, gen in generators.items()},
+        }
+
+    def save(step: int, optimizer: torch.optim.Optimizer) -> None:
+        if checkpoint is None:
+            return
+        if step != config.steps and (checkpoint_every is None or step % checkpoint_every):
+            return
+        path = Path(checkpoint)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        torch.save(state(step), tmp)
+        os.replace(tmp, path)
+
+    metrics = train_offline(
         loss,
         buffer,
         steps=config.steps,
@@ -349,5 +501,88 @@ def train_policy(
         prefix=prefix,
         progress=progress,
         ignore=("loss_actor_bc",) if config.learner == "cql" else (),
+        optimizer=optimizer,
+        start=start,
+        callbacks={n: functools.partial(cb, policy=policy) for n, cb in (callbacks or {}).items()},
+        callback_every=callback_every,
+        after_step=save,
+        updater=updater,
     )
+    return TrainResult(policy, loss, optimizer, config.steps, metrics, state(config.steps))
+
+
+_CHECKPOINT_FORMAT = 1
+
+
+def _plain(value):
+    """A goal_keys value as lists and strings (what weights_only loading accepts)."""
+    if isinstance(value, tuple) and len(value) == 2 and not isinstance(value[1], str):
+        dims = value[1]
+        dims = [dims.start, dims.stop] if isinstance(dims, slice) else list(dims)
+        return {"state": key_str(value[0]), "dims": dims}
+    return key_str(value)
+
+
+def _read_checkpoint(path: str | Path | dict) -> dict:
+    state = path if isinstance(path, dict) else _load_file(path)
+    if not isinstance(state, dict) or state.get("format") != _CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a train_policy checkpoint of format {_CHECKPOINT_FORMAT}")
+    return state
+
+
+def _load_file(path: str | Path) -> dict:
+    try:
+        state = torch.load(Path(path), weights_only=True)
+    except Exception as err:
+        raise ValueError(
+            f"{path} is not a readable checkpoint: {type(err).__name__}: {err}"
+        ) from err
+    return state
+
+
+def load_policy(path: str | Path | dict) -> TensorDictModuleBase:
+    """The policy of a :func:`train_policy` checkpoint (a file, or the dict itself: a
+    :attr:`TrainResult.checkpoint`), rebuilt from its config and loaded.
+
+    Reads the file with ``torch.load(..., weights_only=True)``; the networks are built from
+    the saved config and input shapes (so no data is needed), then take the saved
+    parameters and input statistics.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> from torchrl_edas.experiments.tasks import point_mass_dataset
+        >>> _ = torch.manual_seed(0)
+        >>> data, path = point_mass_dataset(2, steps=20), tempfile.mkdtemp() + "/run.pt"
+        >>> run = train_policy(data, TrainConfig(steps=2, batch_size=4, num_cells=(8,)),
+        ...                    in_keys=["position", "velocity", "goal"],
+        ...                    goal_keys={"goal": "position"}, checkpoint=path, progress=False)
+        >>> policy = load_policy(path)
+        >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ...     same = torch.equal(policy(data[:5].float())["action"],
+        ...                        run.policy(data[:5].float())["action"])
+        >>> same
+        True
+    """
+    state = _read_checkpoint(path)
+    hp = dict(state["config"])
+    hp["num_cells"] = tuple(hp["num_cells"])
+    config = TrainConfig(**hp)
+    keys = [_key(k) for k in state["shapes"]]
+    example = TensorDict(
+        {k: torch.zeros(2, *shape) for k, shape in zip(keys, state["shapes"].values())}, [2]
+    )
+    goal_keys = {
+        _key(g): _key(s) if isinstance(s, str) else (_key(s["state"]), s["dims"])
+        for g, s in state["goal_keys"].items()
+    }
+    loss, policy = make_loss(
+        example, config, in_keys=[_key(k) for k in state["in_keys"]], goal_keys=goal_keys
+    )
+    loss.load_state_dict(state["loss"])
     return policy
+
+
+def _key(name: str) -> NestedKey:
+    parts = tuple(name.split("."))
+    return parts[0] if len(parts) == 1 else parts
