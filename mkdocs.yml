@@ -30,6 +30,7 @@ nav:
       - Save and load bounds: how-to/save-load-bounds.md
       - TorchRL dataset classes (Minari, D4RL): how-to/torchrl-datasets.md
   - Results: results.md
+  - Reliability: reliability.md
   - Design notes: design-notes.md
   - API reference:
       - api/index.md

@@ -65,20 +65,21 @@ def finished(out: Path) -> set[str]:
     return {p.parent.name for p in root.glob("*/manifest.json")} if root.exists() else set()
 
 
-def kill_when(out: Path, stop) -> str:
+def kill_when(out: Path, stop) -> tuple[str, float]:
     """Starts a run in ``out`` and SIGKILLs it as soon as ``stop(elapsed)`` is true; returns
-    what the run had finished (the stages) when it died."""
+    what the run had finished (the stages) when it died, and when."""
     proc = subprocess.Popen(
-        command(out), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env()
+        command(out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env()
     )
     start = time.perf_counter()
     while proc.poll() is None and not stop(time.perf_counter() - start):
         time.sleep(0.005)
+    elapsed = time.perf_counter() - start
     if proc.poll() is not None:
-        return "finished before the kill"
+        return "finished before the kill", elapsed
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    return f"killed at {time.perf_counter() - start:.2f} s, {len(finished(out))} stages done"
+    return f"killed at {elapsed:.2f} s, {len(finished(out))} stages done", elapsed
 
 
 def mistakes(work: Path) -> list[dict]:
@@ -174,39 +175,51 @@ def main() -> None:
 
     start = time.perf_counter()
     ref = work / "reference"
-    finish(ref)
+    timeline = {}  # when each stage of the uninterrupted run was in place
+
+    def watch(elapsed: float) -> bool:
+        for name in finished(ref) - set(timeline):
+            timeline[name] = elapsed
+        return False
+
+    kill_when(ref, watch)
     wall = time.perf_counter() - start
+    if not (ref / "results.json").exists():
+        finish(ref)  # the uninterrupted run failed: rerun it for its error
     reference = numbers(ref)
-    stages = sorted(finished(ref), key=lambda n: (ref / "stages" / n).stat().st_mtime)
+    stages = sorted(timeline, key=timeline.get)
     print(f"reference run: {wall:.1f} s, {len(stages)} stages: {', '.join(stages)}")
 
     # Kills at every stage boundary: just after the stage's folder is renamed into place.
     chain = work / "boundaries"
     for name in stages:
         manifest = chain / "stages" / name / "manifest.json"
-        what = kill_when(chain, lambda _, m=manifest: m.exists())
+        what, _ = kill_when(chain, lambda _, m=manifest: m.exists())
         rows.append({"fault": "SIGKILL", "where": f"just after stage {name}", "got": what})
     finish(chain)
     boundary_equal = numbers(chain) == reference
     for row in rows:
         row["final results equal the reference"] = boundary_equal
 
-    # Kills at seeded random times, mid-stage.
+    # Kills at seeded random times while stages run, each into a fresh folder, resumed.
     rng = random.Random(args.seed)
-    chain = work / "random"
-    mid = []
-    for _ in range(max(args.kills - len(stages), 0)):
-        at = rng.uniform(0.5, wall)
-        done = sorted(finished(chain))
-        what = kill_when(chain, lambda elapsed, at=at: elapsed >= at)
-        running = next((n for n in stages if n not in done), "-")
-        mid.append({"fault": "SIGKILL", "where": f"{at:.2f} s after start (in {running})",
-                    "got": what})  # fmt: skip
-    finish(chain)
-    random_equal = numbers(chain) == reference
-    for row in mid:
-        row["final results equal the reference"] = random_equal
-    rows += mid
+    for i in range(max(args.kills - len(stages), 0)):
+        chain = work / f"random{i}"
+        # While the uninterrupted run computed its stages (from a second before its first was
+        # in place to its last).
+        at = rng.uniform(timeline[stages[0]] - 1.0, timeline[stages[-1]])
+        what, _ = kill_when(chain, lambda elapsed, at=at: elapsed >= at)
+        done = finished(chain)
+        running = next((n for n in stages if n not in done), "after the last stage")
+        finish(chain)
+        rows.append(
+            {
+                "fault": "SIGKILL",
+                "where": f"{at:.2f} s after start (during {running})",
+                "got": what,
+                "final results equal the reference": numbers(chain) == reference,
+            }
+        )
 
     # Every cached file truncated to half, one at a time, on a copy of the reference; these
     # runs resume in this process (the example's main), which saves each one the imports.

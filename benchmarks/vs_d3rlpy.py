@@ -1,0 +1,209 @@
+"""CRR updates against d3rlpy's, side by side in one run (d3rlpy is a benchmark extra).
+
+Both learners get the same data (Point Mass sizes: 2-d position, velocity and goal, 2-d
+actions, 30,000 transitions in 100 trajectories), the same networks (``--num-cells``, ReLU;
+two critics; soft targets at tau 0.005), batch 256, CRR's defaults (beta 1, 4 action samples,
+mean advantage, exp weights, max weight 20), Adam at 3e-4, one torch thread. Timed,
+interleaved repeat after repeat, medians compared:
+
+- ``update``: one gradient step on a fixed batch (d3rlpy's ``algo.update(batch)``; ours:
+  ``CRRLoss`` forward and backward, Adam, ``SoftUpdate``);
+- ``full``: sample a batch, then the update (d3rlpy's ``ReplayBuffer.sample_transition_batch``;
+  ours: a TorchRL ``TensorDictReplayBuffer`` with ``EquivariantAugment``).
+
+``--compiled`` adds both learners compiled: d3rlpy's ``compile_graph=True`` and ours with
+``torch.compile`` of the loss's forward (the optimizer and the target update stay eager).
+
+    pip install d3rlpy==2.8.1   # or: pip install -e ".[benchmarks]"
+    python benchmarks/vs_d3rlpy.py [--num-cells 128 128] [--repeats 10] [--steps 20] [--compiled]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+import warnings
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.objectives import SoftUpdate
+
+from torchrl_edas import (
+    CRRLoss,
+    EquivariantAugment,
+    TranslationBounds,
+    goal_conditioned_actor,
+    goal_conditioned_qvalue,
+)
+
+N, LENGTH, BATCH = 30_000, 300, 256
+KEYS = ["position", "velocity", "goal"]
+
+
+def dataset() -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+    position = torch.rand(N, 2, generator=g) * 0.6 - 0.3
+    velocity = torch.randn(N, 2, generator=g) * 0.05
+    action = torch.rand(N, 2, generator=g) * 2 - 1
+    goal = torch.zeros(N, 2)
+    done = (torch.arange(N) % LENGTH == LENGTH - 1)[:, None]
+    nxt = position + 0.02 * velocity
+    return TensorDict(
+        {
+            "position": position,
+            "velocity": velocity,
+            "goal": goal,
+            "action": action,
+            "next": {
+                "position": nxt,
+                "velocity": velocity,
+                "goal": goal,
+                "reward": ((nxt - goal).norm(dim=-1, keepdim=True) < 0.03).float(),
+                "done": done,
+                "terminated": done,
+            },
+        },
+        [N],
+    )
+
+
+class Ours:
+    """CRRLoss on TorchRL actors/critics, a TorchRL buffer with EquivariantAugment."""
+
+    def __init__(self, data: TensorDict, cells: tuple[int, ...], compiled: bool) -> None:
+        nets = {"in_keys": KEYS, "num_cells": cells, "goal_keys": {"goal": "position"}}
+        actor = goal_conditioned_actor(data, **nets)
+        qvalue = goal_conditioned_qvalue(data, **nets)
+        for net in (actor, qvalue):  # d3rlpy's encoders use ReLU; TorchRL's MLP, Tanh
+            for name, module in net.named_modules():
+                if isinstance(module, nn.Tanh):
+                    parent = net.get_submodule(name.rsplit(".", 1)[0])
+                    setattr(parent, name.rsplit(".", 1)[1], nn.ReLU())
+        self.loss = CRRLoss(actor, qvalue)
+        self.loss.make_value_estimator(gamma=0.99)
+        self.forward = torch.compile(self.loss) if compiled else self.loss
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=3e-4)
+        self.updater = SoftUpdate(self.loss, tau=0.005)
+        self.rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), batch_size=BATCH)
+        self.rb.extend(data)
+        bounds = TranslationBounds(
+            {"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
+        )
+        self.rb.append_transform(EquivariantAugment(bounds, goal_keys={"goal": "position"}))
+        self.batch = self.rb.sample()
+
+    def update(self, batch=None) -> None:
+        out = self.forward(self.batch if batch is None else batch)
+        total = out["loss_actor"] + out["loss_qvalue"]
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+        self.updater.step()
+
+    def full(self) -> None:
+        self.update(self.rb.sample())
+
+
+class D3rlpy:
+    """d3rlpy 2.8.1's CRR on the same data and sizes."""
+
+    def __init__(self, data: TensorDict, cells: tuple[int, ...], compiled: bool) -> None:
+        import d3rlpy
+
+        obs = torch.cat([data[k] for k in KEYS], -1).numpy()
+        done = data["next", "done"].float().numpy()
+        self.dataset = d3rlpy.dataset.MDPDataset(
+            observations=obs,
+            actions=data["action"].numpy(),
+            rewards=data["next", "reward"].numpy(),
+            terminals=done,
+        )
+        encoder = d3rlpy.models.encoders.VectorEncoderFactory(hidden_units=list(cells))
+        self.algo = d3rlpy.algos.CRRConfig(
+            batch_size=BATCH,
+            n_critics=2,
+            target_update_type="soft",
+            tau=0.005,
+            actor_encoder_factory=encoder,
+            critic_encoder_factory=encoder,
+            compile_graph=compiled,
+        ).create(device="cpu:0")
+        self.algo.build_with_dataset(self.dataset)
+        self.batch = self.dataset.sample_transition_batch(BATCH)
+
+    def update(self, batch=None) -> None:
+        self.algo.update(self.batch if batch is None else batch)
+
+    def full(self) -> None:
+        self.update(self.dataset.sample_transition_batch(BATCH))
+
+
+def seconds(fn, steps: int) -> float:
+    start = time.perf_counter()
+    for _ in range(steps):
+        fn()
+    return (time.perf_counter() - start) / steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=20, help="steps per repeat")
+    parser.add_argument("--warmup", type=int, default=20, help="steps before timing")
+    parser.add_argument("--compiled", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    np.random.seed(0)  # noqa: NPY002 - d3rlpy's sampler draws from NumPy's global state
+    data = dataset()
+    cells = tuple(args.num_cells)
+    learners = {"d3rlpy": D3rlpy(data, cells, False), "ours": Ours(data, cells, False)}
+    if args.compiled:
+        learners |= {
+            "d3rlpy compiled": D3rlpy(data, cells, True),
+            "ours compiled": Ours(data, cells, True),
+        }
+    warm = {}
+    for name, learner in learners.items():
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            seconds(learner.update, args.warmup)
+            seconds(learner.full, args.warmup)
+        warm[name] = time.perf_counter() - start
+    times = {(name, kind): [] for name in learners for kind in ("update", "full")}
+    for _ in range(args.repeats):
+        for name, learner in learners.items():
+            for kind in ("update", "full"):
+                times[name, kind].append(seconds(getattr(learner, kind), args.steps))
+    med = {key: statistics.median(t) * 1e3 for key, t in times.items()}
+    print(
+        f"torch {torch.__version__}, 1 thread, networks {cells}, batch {BATCH}, medians of "
+        f"{args.repeats} interleaved repeats of {args.steps} steps"
+    )
+    for name in learners:
+        print(
+            f"{name:>16}: update {med[name, 'update']:7.2f} ms, full step "
+            f"{med[name, 'full']:7.2f} ms (warm-up {warm[name]:.1f} s)"
+        )
+    for mode in ("", " compiled"):
+        if f"ours{mode}" in learners:
+            d, o = f"d3rlpy{mode}", f"ours{mode}"
+            print(
+                f"ours/d3rlpy{mode} rate: update {med[d, 'update'] / med[o, 'update']:.2f}x, "
+                f"full step {med[d, 'full'] / med[o, 'full']:.2f}x"
+            )
+    if args.compiled:
+        print(
+            "ours compiled / d3rlpy eager rate: full step "
+            f"{med['d3rlpy', 'full'] / med['ours compiled', 'full']:.2f}x"
+        )
+
+
+if __name__ == "__main__":
+    main()
