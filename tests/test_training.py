@@ -212,3 +212,14 @@ def test_loss_settings_and_ready_losses_reach_the_loop():
     assert _run(config, loss=loss).loss is loss
     with pytest.raises(TypeError, match="LossModule with an actor_network"):
         _run(config, loss=torch.nn.Linear(2, 2))
+
+
+@pytest.mark.slow
+def test_the_compiled_update_trains_the_same_networks():
+    """torch.compile of the loss's forward: close to the eager update, not bit for bit (the
+    compiled kernels fuse and reorder floating-point work)."""
+    config = TrainConfig(steps=4, batch_size=16, num_cells=(8,))
+    eager = _run(config)
+    compiled = _run(dataclasses.replace(config, compile=True))
+    for (name, a), b in zip(eager.loss.state_dict().items(), compiled.loss.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)

@@ -84,6 +84,10 @@ class TrainConfig:
     """TD3+BC's weight of the critic term against behaviour cloning."""
     cql_min_q_weight: float = 1.0
     """CQL's weight of the conservative term."""
+    compile: bool = False
+    """``torch.compile`` the loss's forward (its backward through AOT autograd); the
+    optimizer and the target update stay eager. Costs a warm-up of tens of seconds on a CPU
+    (benchmarks/vs_d3rlpy.py)."""
     loss_kwargs: dict = dataclasses.field(default_factory=dict)
     """Further keyword arguments of the learner's loss, passed as they are (e.g. CRRLoss's
     ``n_action_samples``, ``advantage_type``, ``weight_type``, ``max_weight``,
@@ -259,6 +263,7 @@ def train_offline(
     callback_every: int | None = None,
     after_step: Callable[[int, torch.optim.Optimizer], None] | None = None,
     updater: SoftUpdate | None = None,
+    compile: bool = False,
 ) -> dict[str, float]:
     """Adam on ``loss_*`` of ``loss`` over ``steps`` buffer samples, Polyak targets.
 
@@ -289,6 +294,7 @@ def train_offline(
         callbacks, callback_every: see above.
         after_step: called as ``after_step(step, optimizer)`` after each update (a
             checkpoint writer, say).
+        compile: run the loss's forward through ``torch.compile``.
         updater: the target updater (default: a ``SoftUpdate`` at ``tau`` where the loss
             has targets). TorchRL's updaters copy the online networks into the targets when
             built, so a resumed run passes the one it built before loading its targets.
@@ -320,6 +326,7 @@ def train_offline(
         optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
     if updater is None:
         updater = soft_update(loss, tau)
+    forward = torch.compile(loss) if compile else loss
     sums, count, metrics = None, 0, {}
     sampling = updating = 0.0
     bar = tqdm(range(start + 1, steps + 1), desc=prefix, disable=not progress)
@@ -327,7 +334,7 @@ def train_offline(
         begin = time.perf_counter()
         batch = buffer.sample()
         sampled = time.perf_counter()
-        out = loss(batch)
+        out = forward(batch)
         total = sum(v for k, v in out.items() if k.startswith("loss_") and k not in ignore)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -507,6 +514,7 @@ def train_policy(
         callback_every=callback_every,
         after_step=save,
         updater=updater,
+        compile=config.compile,
     )
     return TrainResult(policy, loss, optimizer, config.steps, metrics, state(config.steps))
 
