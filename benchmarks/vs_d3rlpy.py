@@ -7,7 +7,8 @@ mean advantage, exp weights, max weight 20), Adam at 3e-4, one torch thread. Tim
 interleaved repeat after repeat, medians compared:
 
 - ``update``: one gradient step on a fixed batch (d3rlpy's ``algo.update(batch)``; ours:
-  ``CRRLoss`` forward and backward, Adam, ``SoftUpdate``);
+  ``CRRLoss`` forward and backward, Adam with its multi-tensor kernels as the lab's loop
+  uses it, ``SoftUpdate``; and with torch's CPU default, the per-tensor loop);
 - ``full``: sample a batch, then the update (d3rlpy's ``ReplayBuffer.sample_transition_batch``;
   ours: a TorchRL ``TensorDictReplayBuffer`` with ``EquivariantAugment``).
 
@@ -74,7 +75,9 @@ def dataset() -> TensorDict:
 class Ours:
     """CRRLoss on TorchRL actors/critics, a TorchRL buffer with EquivariantAugment."""
 
-    def __init__(self, data: TensorDict, cells: tuple[int, ...], compiled: bool) -> None:
+    def __init__(
+        self, data: TensorDict, cells: tuple[int, ...], compiled: bool, foreach: bool = True
+    ) -> None:
         nets = {"in_keys": KEYS, "num_cells": cells, "goal_keys": {"goal": "position"}}
         actor = goal_conditioned_actor(data, **nets)
         qvalue = goal_conditioned_qvalue(data, **nets)
@@ -86,7 +89,7 @@ class Ours:
         self.loss = CRRLoss(actor, qvalue)
         self.loss.make_value_estimator(gamma=0.99)
         self.forward = torch.compile(self.loss) if compiled else self.loss
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=3e-4)
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=3e-4, foreach=foreach)
         self.updater = SoftUpdate(self.loss, tau=0.005)
         self.rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), batch_size=BATCH)
         self.rb.extend(data)
@@ -162,7 +165,11 @@ def main() -> None:
     np.random.seed(0)  # noqa: NPY002 - d3rlpy's sampler draws from NumPy's global state
     data = dataset()
     cells = tuple(args.num_cells)
-    learners = {"d3rlpy": D3rlpy(data, cells, False), "ours": Ours(data, cells, False)}
+    learners = {
+        "d3rlpy": D3rlpy(data, cells, False),
+        "ours": Ours(data, cells, False),
+        "ours, per-tensor Adam": Ours(data, cells, False, foreach=False),
+    }
     if args.compiled:
         learners |= {
             "d3rlpy compiled": D3rlpy(data, cells, True),

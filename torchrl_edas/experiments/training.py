@@ -39,6 +39,7 @@ __all__ = [
     "LEARNERS",
     "TrainConfig",
     "TrainResult",
+    "adam",
     "load_policy",
     "make_loss",
     "offline_buffer",
@@ -236,6 +237,16 @@ def offline_buffer(
     return rb
 
 
+def adam(loss: LossModule, lr: float) -> torch.optim.Adam:
+    """Adam over ``loss``'s parameters with its multi-tensor (``foreach``) kernels.
+
+    torch picks the per-tensor loop on a CPU by default; the multi-tensor one computes the
+    same numbers, one kernel per operation for all parameters instead of one per parameter
+    (docs/design-notes.md, "CRRLoss against d3rlpy's CRR").
+    """
+    return torch.optim.Adam(loss.parameters(), lr=lr, foreach=True)
+
+
 def soft_update(loss: LossModule, tau: float) -> SoftUpdate | None:
     """A ``SoftUpdate`` of ``loss``'s targets at rate ``tau``, or None if it has none."""
     # TorchRL's own test for target networks (SoftUpdate raises without them).
@@ -288,8 +299,8 @@ def train_offline(
         progress: show a tqdm progress bar.
         ignore: ``loss_*`` entries logged but not minimized (CQL's ``loss_actor_bc``, the
             loss of its optional behaviour-cloning warm-up).
-        optimizer: the optimizer to step (default: Adam over ``loss.parameters()`` at
-            ``lr``); pass one to resume with its state.
+        optimizer: the optimizer to step (default: :func:`adam` at ``lr``); pass one to
+            resume with its state.
         start: steps already done (a resumed run continues from ``start + 1``).
         callbacks, callback_every: see above.
         after_step: called as ``after_step(step, optimizer)`` after each update (a
@@ -323,7 +334,7 @@ def train_offline(
     if callbacks and (callback_every is None or callback_every < 1):
         raise ValueError(f"callbacks need callback_every >= 1, got {callback_every!r}")
     if optimizer is None:
-        optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
+        optimizer = adam(loss, lr)
     if updater is None:
         updater = soft_update(loss, tau)
     forward = torch.compile(loss) if compile else loss
@@ -456,7 +467,7 @@ def train_policy(
         generator=generator,
         sampler_generator=sampler,
     )
-    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    optimizer = adam(loss, config.lr)
     updater = soft_update(loss, config.tau)  # before the targets load: it copies into them
     generators = {"transforms": generator, "sampler": sampler}
     start = 0
