@@ -1,4 +1,4 @@
-"""Helpers the benchmark scripts share: code as it was at a git revision."""
+"""Helpers the benchmark scripts share: code at a git revision, Point Mass-sized data, buffers."""
 
 from __future__ import annotations
 
@@ -6,8 +6,14 @@ import importlib.util
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from types import ModuleType
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.transforms import Transform
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,3 +36,49 @@ def module_at_revision(path: str, rev: str) -> ModuleType:
         sys.modules[name] = module
         spec.loader.exec_module(module)
     return module
+
+
+def point_mass_like(n: int, episode: int = 300) -> TensorDict:
+    """``n`` transitions of Point Mass's sizes (2-d position, velocity, goal and action) in
+    episodes of ``episode`` steps, seeded: a sparse reward within 0.03 of the goal."""
+    g = torch.Generator().manual_seed(0)
+    position = torch.rand(n, 2, generator=g) * 0.6 - 0.3
+    velocity = torch.randn(n, 2, generator=g) * 0.05
+    action = torch.rand(n, 2, generator=g) * 2 - 1
+    goal = torch.zeros(n, 2)
+    done = (torch.arange(n) % episode == episode - 1)[:, None]
+    nxt = position + 0.02 * velocity
+    return TensorDict(
+        {
+            "position": position,
+            "velocity": velocity,
+            "goal": goal,
+            "action": action,
+            "next": {
+                "position": nxt,
+                "velocity": velocity,
+                "goal": goal,
+                "reward": ((nxt - goal).norm(dim=-1, keepdim=True) < 0.03).float(),
+                "done": done,
+                "terminated": done,
+            },
+        },
+        [n],
+    )
+
+
+def buffer(data: TensorDict, batch: int, transform: Transform | None) -> TensorDictReplayBuffer:
+    """A TorchRL buffer over ``data`` sampling ``batch``, with ``transform`` if given."""
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=batch)
+    rb.extend(data)
+    if transform is not None:
+        rb.append_transform(transform)
+    return rb
+
+
+def sample_seconds(rb: TensorDictReplayBuffer, calls: int) -> float:
+    """Mean seconds of ``rb.sample()`` over ``calls`` calls."""
+    start = time.perf_counter()
+    for _ in range(calls):
+        rb.sample()
+    return (time.perf_counter() - start) / calls

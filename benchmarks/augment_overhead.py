@@ -21,12 +21,10 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import torch
-from _common import module_at_revision
+from _common import buffer, module_at_revision, sample_seconds
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
 
 from torchrl_edas import EquivariantAugment, TranslationBounds, augment
@@ -103,21 +101,6 @@ def bounds_for(dim: int) -> TranslationBounds:
     return TranslationBounds({"observation": (-high, high)})
 
 
-def buffer(data: TensorDict, batch: int, transform: Transform | None) -> TensorDictReplayBuffer:
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=batch)
-    rb.extend(data)
-    if transform is not None:
-        rb.append_transform(transform)
-    return rb
-
-
-def time_calls(rb: TensorDictReplayBuffer, calls: int) -> float:
-    start = time.perf_counter()
-    for _ in range(calls):
-        rb.sample()
-    return (time.perf_counter() - start) / calls
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=30)
@@ -175,11 +158,11 @@ def main() -> None:
                     data, batch, baseline(bounds_for(dim), goal_keys={"goal": "observation"})
                 )
             for rb in rbs.values():
-                time_calls(rb, 20)
+                sample_seconds(rb, 20)
             times = {name: [] for name in rbs}
             for _ in range(args.repeats):
                 for name, rb in rbs.items():
-                    times[name].append(time_calls(rb, args.calls))
+                    times[name].append(sample_seconds(rb, args.calls))
             med = {name: statistics.median(t) * 1e6 for name, t in times.items()}
             print(
                 f"{batch:>6} {dim:>4}"

@@ -20,9 +20,8 @@ import statistics
 import time
 
 import torch
-from _common import module_at_revision
-from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from _common import buffer, module_at_revision, point_mass_like, sample_seconds
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
 from torchrl.objectives import SoftUpdate
 
@@ -43,46 +42,6 @@ class Identity(Transform):
         return tensordict
 
 
-def dataset(n: int) -> TensorDict:
-    g = torch.Generator().manual_seed(0)
-    position = torch.rand(n, 2, generator=g) * 0.6 - 0.3
-    velocity = torch.randn(n, 2, generator=g) * 0.05
-    action = torch.rand(n, 2, generator=g) * 2 - 1
-    goal = torch.zeros(n, 2)
-    nxt = position + 0.01 * velocity
-    return TensorDict(
-        {
-            "position": position,
-            "velocity": velocity,
-            "goal": goal,
-            "action": action,
-            "next": {
-                "position": nxt,
-                "velocity": velocity,
-                "goal": goal,
-                "reward": -(nxt - goal).norm(dim=-1, keepdim=True),
-                "done": torch.zeros(n, 1, dtype=torch.bool),
-                "terminated": torch.zeros(n, 1, dtype=torch.bool),
-            },
-        },
-        [n],
-    )
-
-
-def buffer(data: TensorDict, batch: int, transform: Transform) -> TensorDictReplayBuffer:
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=batch)
-    rb.extend(data)
-    rb.append_transform(transform)
-    return rb
-
-
-def sample_seconds(rb: TensorDictReplayBuffer, calls: int) -> float:
-    start = time.perf_counter()
-    for _ in range(calls):
-        rb.sample()
-    return (time.perf_counter() - start) / calls
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=15)
@@ -96,7 +55,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    data = dataset(args.size)
+    data = point_mass_like(args.size)
     bounds = TranslationBounds(
         {"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
     )

@@ -28,6 +28,7 @@ import warnings
 
 import numpy as np
 import torch
+from _common import point_mass_like
 from tensordict import TensorDict
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -43,33 +44,6 @@ from torchrl_edas import (
 
 N, LENGTH, BATCH = 30_000, 300, 256
 KEYS = ["position", "velocity", "goal"]
-
-
-def dataset() -> TensorDict:
-    g = torch.Generator().manual_seed(0)
-    position = torch.rand(N, 2, generator=g) * 0.6 - 0.3
-    velocity = torch.randn(N, 2, generator=g) * 0.05
-    action = torch.rand(N, 2, generator=g) * 2 - 1
-    goal = torch.zeros(N, 2)
-    done = (torch.arange(N) % LENGTH == LENGTH - 1)[:, None]
-    nxt = position + 0.02 * velocity
-    return TensorDict(
-        {
-            "position": position,
-            "velocity": velocity,
-            "goal": goal,
-            "action": action,
-            "next": {
-                "position": nxt,
-                "velocity": velocity,
-                "goal": goal,
-                "reward": ((nxt - goal).norm(dim=-1, keepdim=True) < 0.03).float(),
-                "done": done,
-                "terminated": done,
-            },
-        },
-        [N],
-    )
 
 
 class Ours:
@@ -163,7 +137,7 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     np.random.seed(0)  # noqa: NPY002 - d3rlpy's sampler draws from NumPy's global state
-    data = dataset()
+    data = point_mass_like(N, LENGTH)
     cells = tuple(args.num_cells)
     learners = {
         "d3rlpy": D3rlpy(data, cells, False),
