@@ -24,6 +24,7 @@ import torch
 
 from torchrl_edas.experiments.evaluation import split_evaluators
 from torchrl_edas.experiments.tasks import PointMassTask, ReacherTask
+from torchrl_edas.experiments.training import load_policy
 
 TASKS = {"crr_reacher": ReacherTask, "crr_point_mass": PointMassTask}
 
@@ -56,7 +57,7 @@ def main() -> None:
         )[args.split]
         returns = {}
         for name in {n for pair in pairs for n in pair}:
-            policy = torch.load(run / "stages" / f"train_{name}" / "result.pt", weights_only=False)
+            policy = load_policy(run / "stages" / f"train_{name}" / "result.pt")
             returns[name] = evaluator(policy)["episodes"]["normalized_return"]
             recorded = results["variants"][name][args.split]["normalized_return"]
             if not math.isclose(returns[name].mean().item(), recorded, abs_tol=1e-9):
