@@ -65,9 +65,9 @@ class EquivariantAugment(Transform):
 
     Sequence batches get one offset per element unless ``traj_key`` is given: a batch with
     a time dimension (``[B, T]``), or a flat batch of a ``SliceSampler`` (whose trajectory
-    ids run in slices), is warned about once, with the key to pass. Data in float16 or
-    bfloat16 are refused: an offset added in half precision changes ``next - state`` by
-    more than a typical step (cast them, e.g. ``td.float()``).
+    ids run in slices), is warned about once, at the first batch, with the key to pass.
+    Data in float16 or bfloat16 are refused: an offset added in half precision changes
+    ``next - state`` by more than a typical step (cast them, e.g. ``td.float()``).
 
     Examples:
         >>> import torch
@@ -146,7 +146,7 @@ class EquivariantAugment(Transform):
         low, high = bounds.flat()
         self.register_buffer("low", low)
         self.register_buffer("high", high)
-        self._warned = False
+        self._sequences_checked = False
         # augment() translates whole datasets, stored trajectory after trajectory by nature.
         self._check_slices = True
 
@@ -224,7 +224,7 @@ class EquivariantAugment(Transform):
         ]
         if self._goals_unset:
             self._refuse_unmapped_goals(tensordict)
-        if self.traj_key is None and not self._warned:
+        if self.traj_key is None and not self._sequences_checked:
             self._warn_if_sequences(tensordict)
         if offsets is None:
             flat = self._draw(tensordict, values[0])
@@ -268,7 +268,9 @@ class EquivariantAugment(Transform):
         self._goals_unset = False  # checked once: a buffer's batches share their keys
 
     def _warn_if_sequences(self, tensordict: TensorDictBase) -> None:
-        """Warns once when the batch looks like trajectories cut into slices."""
+        """Warns when the first batch looks like trajectories cut into slices; a buffer's
+        sampler makes every batch alike, so later ones are not looked at."""
+        self._sequences_checked = True
         ids = {k: tensordict.get(k, None) for k in _TRAJ_KEYS}
         found = next((k for k, v in ids.items() if v is not None), None)
         if tensordict.batch_dims > 1:
@@ -282,7 +284,6 @@ class EquivariantAugment(Transform):
             why = f"consecutive elements share their {key_str(found)!r}, as slices do"
         else:
             return
-        self._warned = True
         name = key_str(found) if found is not None else "your trajectory id"
         warnings.warn(
             f"EquivariantAugment: {why}, but traj_key is not set, so every step gets its own "
