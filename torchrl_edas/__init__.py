@@ -1,7 +1,8 @@
 """torchrl_edas: Equivariant Data Augmentation from State inputs (EDAS) for TorchRL.
 
 The library, in the order of the algorithm: data (:mod:`.data`), step 1 (:mod:`.dynamics`),
-the offsets' bounds (:mod:`.bounds`), step 2 (:mod:`.learner`), step 3 (:mod:`.augment`,
+the offsets' bounds (:mod:`.bounds`), step 2 (:mod:`.learner`) and its check on held-out
+data (:mod:`.certify`), per-sample validity (:mod:`.validity`), step 3 (:mod:`.augment`,
 :mod:`.relabel`), networks for any TorchRL loss (:mod:`.networks`), the losses TorchRL lacks
 (:mod:`.objectives`) and the export of a trained policy (:mod:`.export`). It needs torch,
 torchrl, tensordict, tqdm and numpy only; the lab that reproduces the paper lives in
@@ -10,6 +11,7 @@ torchrl, tensordict, tqdm and numpy only; the lab that reproduces the paper live
 
 from torchrl_edas.augment import EquivariantAugment, augment
 from torchrl_edas.bounds import TranslationBounds, uniform_offsets
+from torchrl_edas.certify import Certificate, certify_bounds
 from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.export import export_policy, exported_inputs
 from torchrl_edas.learner import BoundLearner, symmetry_report
@@ -22,16 +24,21 @@ from torchrl_edas.networks import (
 )
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
+from torchrl_edas.validity import ValidityCheck, equivariance_errors
 
 __all__ = [
     "BoundLearner",
     "CRRLoss",
+    "Certificate",
     "DynamicsModel",
     "EquivariantAugment",
     "HindsightRelabel",
     "Standardized",
     "TranslationBounds",
+    "ValidityCheck",
     "augment",
+    "certify_bounds",
+    "equivariance_errors",
     "export_policy",
     "exported_inputs",
     "goal_conditioned_actor",

@@ -12,6 +12,7 @@ from torchrl.envs.transforms import Transform
 from torchrl_edas.bounds import TranslationBounds, uniform_offsets
 from torchrl_edas.data import flatten, unflatten
 from torchrl_edas.utils import key_str
+from torchrl_edas.validity import ValidityCheck
 
 __all__ = ["EquivariantAugment", "augment", "goal_source"]
 
@@ -51,6 +52,15 @@ class EquivariantAugment(Transform):
             records nothing). They travel with their batch, so they stay right under
             prefetching (``ReplayBuffer(prefetch=...)``), several workers or a remote
             buffer; a batch translated twice records the sum.
+        validity: a calibrated :class:`~torchrl_edas.ValidityCheck`: every translated
+            element is judged by its dynamics models; a rejected one gets a fresh offset
+            (up to ``redraws`` times) and, rejected still, is left untranslated. Where the
+            symmetry holds only in places (a maze's walls), this keeps the translations the
+            models accept and drops the others. Not with ``traj_key`` (it judges elements,
+            not trajectories).
+        redraws: fresh draws a rejected element gets before it falls back to no offset.
+        valid_key: with ``validity``, where each batch records ``[*batch, 1]`` whether the
+            element was translated (its offset drawn and accepted); ``None``: not recorded.
 
     Like TorchRL's transforms, ``forward`` writes the translated entries into the
     tensordict it receives (entries are replaced, never written into, so a replay buffer's
@@ -105,6 +115,9 @@ class EquivariantAugment(Transform):
         traj_key: NestedKey | None = None,
         generator: torch.Generator | None = None,
         offset_key: NestedKey | None = ("edas", "offset"),
+        validity: ValidityCheck | None = None,
+        redraws: int = 1,
+        valid_key: NestedKey | None = ("edas", "valid"),
     ) -> None:
         if not isinstance(bounds, TranslationBounds):
             raise TypeError(f"bounds must be a TranslationBounds, got {type(bounds)}")
@@ -117,6 +130,21 @@ class EquivariantAugment(Transform):
                 f"goal_keys must be a mapping {{goal_key: state_key}}, e.g. "
                 f"{{'goal': 'position'}}, got {type(goal_keys).__name__} {goal_keys!r}"
             )
+        if validity is not None:
+            if not isinstance(validity, ValidityCheck):
+                raise TypeError(f"validity must be a ValidityCheck, got {type(validity)}")
+            if validity.state_keys != bounds.keys:
+                raise ValueError(
+                    f"validity judges the state keys {[key_str(k) for k in validity.state_keys]}"
+                    f", the bounds translate {[key_str(k) for k in bounds.keys]}: they must match"
+                )
+            if traj_key is not None:
+                raise ValueError(
+                    "validity judges each element on its own, traj_key gives whole "
+                    "trajectories one offset: use one or the other"
+                )
+        if not (isinstance(redraws, int) and redraws >= 0):
+            raise ValueError(f"redraws must be a non-negative integer, got {redraws!r}")
         state_keys = bounds.keys
         goal_keys_given = goal_keys
         goal_keys = {
@@ -141,6 +169,8 @@ class EquivariantAugment(Transform):
         self.traj_key = None if traj_key is None else unravel_key(traj_key)
         self.generator = generator
         self.offset_key = None if offset_key is None else unravel_key(offset_key)
+        self.validity, self.redraws = validity, redraws
+        self.valid_key = None if valid_key is None else unravel_key(valid_key)
         self._shapes = bounds.shapes
         # Flat buffers, so that rb.dumps()/loads() save and restore them with the state_dict.
         low, high = bounds.flat()
@@ -197,20 +227,42 @@ class EquivariantAugment(Transform):
             n = int(groups.max()) + 1 if groups.numel() else 0
         else:
             n = batch_shape.numel()
+        flat = self._uniform(n, like)
+        if self.p < 1.0:
+            gen = self.generator
+            keep = torch.rand((n, 1), generator=gen, device=flat.device, dtype=like.dtype) < self.p
+            flat = flat * keep
+        if groups is not None:
+            flat = flat[groups.to(flat.device)]
+        if flat.device != like.device:
+            flat = flat.to(like.device)
+        return flat.reshape(*batch_shape, self.low.shape[0])
+
+    def _uniform(self, n: int, like: torch.Tensor) -> torch.Tensor:
+        """``n`` flat offsets on the generator's device (``like``'s without one)."""
         gen = self.generator
         device = gen.device if gen is not None else like.device
         low, high = self.low, self.high
         if low.device != device or low.dtype != like.dtype:
             low, high = low.to(device, like.dtype), high.to(device, like.dtype)
-        flat = uniform_offsets(low, high, n, gen)
-        if self.p < 1.0:
-            keep = torch.rand((n, 1), generator=gen, device=device, dtype=like.dtype) < self.p
-            flat = flat * keep
-        if groups is not None:
-            flat = flat[groups.to(device)]
-        if flat.device != like.device:
-            flat = flat.to(like.device)
-        return flat.reshape(*batch_shape, low.shape[0])
+        return uniform_offsets(low, high, n, gen)
+
+    def _validated(self, tensordict: TensorDictBase, flat: torch.Tensor):
+        """The offsets with rejected ones redrawn, then zeroed; and which were kept."""
+        batch_shape = tensordict.batch_size
+        flat = flat.reshape(-1, flat.shape[-1]).clone()
+        view = tensordict.reshape(-1)
+        pending = (flat != 0).any(-1).nonzero().squeeze(-1)
+        for attempt in range(self.redraws + 1):
+            if not len(pending):
+                break
+            ok = self.validity(view[pending], flat[pending]).to(pending.device)
+            pending = pending[~ok]
+            if attempt < self.redraws:
+                flat[pending] = self._uniform(len(pending), flat).to(flat.device)
+        flat[pending] = 0
+        kept = (flat != 0).any(-1, keepdim=True)
+        return flat.reshape(*batch_shape, -1), kept.reshape(*batch_shape, 1)
 
     def forward(
         self, tensordict: TensorDictBase, offsets: TensorDictBase | None = None
@@ -226,8 +278,11 @@ class EquivariantAugment(Transform):
             self._refuse_unmapped_goals(tensordict)
         if self.traj_key is None and not self._sequences_checked:
             self._warn_if_sequences(tensordict)
+        kept = None
         if offsets is None:
             flat = self._draw(tensordict, values[0])
+            if self.validity is not None:
+                flat, kept = self._validated(tensordict, flat)
         else:
             flat = flatten(
                 [
@@ -249,6 +304,8 @@ class EquivariantAugment(Transform):
                 key = unravel_key((self.offset_key, k))
                 before = tensordict.get(key, None)
                 tensordict.set(key, u if before is None else before + u)
+        if kept is not None and self.valid_key is not None:
+            tensordict.set(self.valid_key, kept)
         return tensordict
 
     def _refuse_unmapped_goals(self, tensordict: TensorDictBase) -> None:

@@ -218,7 +218,9 @@ class Stages:
         path.write_text(json.dumps(kept, indent=2))
 
     def __del__(self) -> None:
-        if hasattr(self, "_lock"):  # __init__ may have failed before taking it
+        # At interpreter exit the module's globals may already be gone: the OS frees the
+        # lock with the process then.
+        if hasattr(self, "_lock") and _unlock is not None:  # __init__ may have failed
             _unlock(self._lock)
 
     def seed_of(self, key: str) -> int:

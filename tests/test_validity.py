@@ -1,0 +1,240 @@
+"""Per-sample validity (ValidityCheck, EquivariantAugment(validity=)) and certified bounds."""
+
+import json
+import math
+
+import pytest
+import torch
+from _double_integrator import double_integrator
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_edas import (
+    DynamicsModel,
+    EquivariantAugment,
+    TranslationBounds,
+    ValidityCheck,
+    certify_bounds,
+    equivariance_errors,
+)
+
+WALL = 1.0
+
+
+def walled(n: int, seed: int) -> TensorDict:
+    """A 2-D mass moving by ``0.1 * a`` per step that a wall at ``x = 1`` stops: translations
+    along y are valid anywhere, along x only where the step stays clear of the wall."""
+    g = torch.Generator().manual_seed(seed)
+    p = torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1
+    a = torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1
+    return TensorDict(
+        {"position": p, "action": a, "next": {"position": _step(p, a)}}, batch_size=[n]
+    )
+
+
+def _step(p, a):
+    nxt = p + 0.1 * a
+    return torch.stack([nxt[:, 0].clamp(max=WALL), nxt[:, 1]], -1)
+
+
+def _models(data, keys, seeds, steps=1500):
+    models = []
+    for seed in seeds:
+        model = DynamicsModel(state_keys=keys, num_cells=(64, 64))
+        model.fit(data, steps=steps, seed=seed, progress=False)
+        models.append(model)
+    return models
+
+
+@pytest.fixture(scope="module")
+def wall_check():
+    models = _models(walled(4000, 0), ["position"], seeds=(0, 1))
+    return ValidityCheck(models, state_keys=["position"]).calibrate(walled(2000, 1))
+
+
+def test_untranslated_held_out_data_is_accepted_at_the_calibrated_rate(wall_check):
+    data = walled(2000, 2)
+    accepted = wall_check(data, torch.zeros(2000, 2, dtype=torch.float64))
+    # Two thresholds at the 0.99 quantile of other held-out data: about 98% pass.
+    assert accepted.double().mean() > 0.95
+
+
+def test_the_check_agrees_with_the_physics_next_to_the_wall(wall_check):
+    data = walled(4000, 3)
+    # Every transition moved to x = 0.95: a step right of 0.085 or more meets the wall 0.035
+    # early, where the steps of the data spread by about 0.06.
+    offsets = torch.zeros(4000, 2, dtype=torch.float64)
+    offsets[:, 0] = 0.95 - data["position"][:, 0]
+    moved = data["position"] + offsets
+    truth = torch.isclose(_step(moved, data["action"]), data["next", "position"] + offsets).all(-1)
+    accepted = wall_check(data, offsets)
+    hit, away = data["action"][:, 0] > 0.85, data["action"][:, 0] < 0
+    assert not truth[hit].any() and truth[away].all()
+    assert accepted[hit].double().mean() < 0.15
+    assert accepted[away].double().mean() > 0.9
+
+
+def test_translations_along_the_free_axis_are_accepted(wall_check):
+    data = walled(2000, 4)
+    offsets = torch.zeros(2000, 2, dtype=torch.float64)
+    offsets[:, 1] = 0.3 * torch.sign(-data["position"][:, 1])  # toward the middle: in range
+    assert wall_check(data, offsets).double().mean() > 0.9
+
+
+def test_augment_with_validity_falls_back_to_the_untranslated_transition(wall_check):
+    data = walled(3000, 5)
+    bounds = TranslationBounds({"position": ([-0.8, -0.8], [0.8, 0.8])})
+    kept = {}
+    for redraws in (0, 3):
+        augment = EquivariantAugment(
+            bounds,
+            goal_keys={},
+            validity=wall_check,
+            redraws=redraws,
+            generator=torch.Generator().manual_seed(0),
+        )
+        batch = augment(data.clone())
+        offset = batch["edas", "offset", "position"]
+        valid = batch["edas", "valid"].squeeze(-1)
+        assert batch["edas", "valid"].shape == (3000, 1)
+        assert torch.equal(valid, (offset != 0).any(-1))
+        # Rejected elements are the raw data, accepted ones keep the step.
+        assert torch.equal(batch["position"][~valid], data["position"][~valid])
+        step = batch["next", "position"] - batch["position"]
+        torch.testing.assert_close(step, data["next", "position"] - data["position"])
+        kept[redraws] = valid.double().mean().item()
+    assert kept[3] > kept[0] + 0.05
+
+
+def test_validity_in_a_replay_buffer_and_its_state_dict(wall_check, tmp_path):
+    data = walled(1000, 6)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=64)
+    rb.extend(data)
+    bounds = TranslationBounds({"position": ([-0.5, -0.5], [0.5, 0.5])})
+    rb.append_transform(EquivariantAugment(bounds, goal_keys={}, validity=wall_check))
+    batch = rb.sample()
+    assert batch["edas", "valid"].shape == (64, 1)
+    state = rb.transform[0].state_dict()
+    assert torch.equal(state["validity.max_error"], wall_check.max_error)
+    assert any(k.startswith("validity.models.1.") for k in state)
+
+
+def test_replayed_offsets_skip_the_check(wall_check):
+    data = walled(50, 7)
+    bounds = TranslationBounds({"position": ([-0.8, -0.8], [0.8, 0.8])})
+    augment = EquivariantAugment(bounds, goal_keys={}, validity=wall_check)
+    offsets = TensorDict({"position": torch.full((50, 2), 0.7, dtype=torch.float64)}, [50])
+    out = augment(data.clone(), offsets=offsets)
+    torch.testing.assert_close(out["position"], data["position"] + 0.7)
+    assert ("edas", "valid") not in out.keys(True)
+
+
+def test_validity_needs_a_calibration_and_matching_keys(wall_check):
+    fresh = ValidityCheck(list(wall_check.models), state_keys=["position"])
+    data = walled(10, 8)
+    with pytest.raises(RuntimeError, match="not calibrated"):
+        fresh(data, torch.zeros(10, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"offsets must be \[10, D\].*2 features, got \(10, 3\)"):
+        wall_check(data, torch.zeros(10, 3, dtype=torch.float64))
+    bounds = TranslationBounds({"velocity": ([-0.1, -0.1], [0.1, 0.1])})
+    with pytest.raises(ValueError, match=r"judges the state keys \['position'\].*\['velocity'\]"):
+        EquivariantAugment(bounds, goal_keys={}, validity=wall_check)
+    position = TranslationBounds({"position": ([-0.1, -0.1], [0.1, 0.1])})
+    with pytest.raises(ValueError, match="traj_key"):
+        EquivariantAugment(position, goal_keys={}, validity=wall_check, traj_key="traj")
+    with pytest.raises(ValueError, match="redraws must be a non-negative integer, got -1"):
+        EquivariantAugment(position, goal_keys={}, redraws=-1)
+    with pytest.raises(TypeError, match="validity must be a ValidityCheck"):
+        EquivariantAugment(position, goal_keys={}, validity=lambda td, u: True)
+
+
+def test_check_construction_errors_name_what_is_wrong():
+    blind = TensorDictModule(lambda p: p, in_keys=["position"], out_keys=[("next", "other")])
+    with pytest.raises(ValueError, match=r"model 0 does not predict \['next.position'\]"):
+        ValidityCheck([blind], state_keys=["position"])
+    with pytest.raises(TypeError, match="non-empty list of TensorDictModules"):
+        ValidityCheck([], state_keys=["position"])
+    with pytest.raises(ValueError, match="quantile must be in"):
+        ValidityCheck([blind], state_keys=["other"], next_key="next", quantile=1.0)
+    ok = TensorDictModule(lambda p: p, in_keys=["position"], out_keys=[("next", "position")])
+    with pytest.raises(ValueError, match=r"periods names \['velocity'\]"):
+        ValidityCheck([ok], state_keys=["position"], periods={"velocity": [None]})
+    check = ValidityCheck([ok], state_keys=["position"], periods={"position": [None]})
+    with pytest.raises(ValueError, match=r"periods\['position'\] has 1 entries, the key 2"):
+        check.calibrate(walled(10, 0))
+
+
+def test_a_full_turn_of_a_periodic_coordinate_changes_nothing():
+    angle = torch.linspace(-3, 3, 50, dtype=torch.float64)[:, None]
+    data = TensorDict({"angle": angle, "next": {"angle": angle + 0.01 * torch.sin(angle)}}, [50])
+    model = TensorDictModule(
+        lambda x: x + 0.01 * torch.sin(x), in_keys=["angle"], out_keys=[("next", "angle")]
+    )
+    turn = torch.full((50, 1), 2 * math.pi, dtype=torch.float64)
+    kwargs = {"state_keys": ["angle"], "delta_scale": torch.ones(1)}
+    wrapped, _ = equivariance_errors(
+        [model], data, turn, periods=torch.tensor([2 * math.pi]), **kwargs
+    )
+    assert wrapped.max() < 1e-10
+    # An arbitrary shift without wrapping breaks sin's dependence; a full turn does not.
+    shifted, _ = equivariance_errors([model], data, turn / 4, **kwargs)
+    assert shifted.max() > 1e-5
+
+
+@pytest.fixture(scope="module")
+def integrator():
+    models = _models(double_integrator(4000, seed=0), ["position", "velocity"], (0, 1), 1500)
+    return models, double_integrator(3000, seed=1)
+
+
+def test_certified_bounds_keep_the_symmetry_and_drop_the_rest(integrator):
+    models, held_out = integrator
+    learned = TranslationBounds(
+        {"position": ([-0.5, -0.5], [0.5, 0.5]), "velocity": ([-0.3, -0.3], [0.3, 0.3])}
+    )
+    cert = certify_bounds(learned, held_out, models, seed=0)
+    assert (cert.bounds.width["position"] >= 0.5 * learned.width["position"]).all()
+    assert (cert.bounds.width["velocity"] < 0.05 * learned.width["velocity"]).all()
+    report = cert.report().splitlines()
+    assert [line.split(":")[0] for line in report[:4]] == [
+        "position[0]", "position[1]", "velocity[0]", "velocity[1]"
+    ]  # fmt: skip
+    assert report[-1].startswith("jointly: factor")
+    document = json.loads(json.dumps(cert.to_dict()))
+    assert document["samples"] == 3000 and document["confidence"] == 0.95
+    # Every failed test of a dimension precedes its passing one, widest first.
+    for dim in cert.dims:
+        passed = [t["passed"] for t in dim["tests"]]
+        assert not any(passed[:-1])
+        widths = [t["width"] for t in dim["tests"]]
+        assert widths == sorted(widths, reverse=True)
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    low=st.lists(st.floats(-0.6, 0.0), min_size=4, max_size=4),
+    high=st.lists(st.floats(0.0, 0.6), min_size=4, max_size=4),
+)
+def test_certified_bounds_lie_within_the_learned_and_contain_zero(integrator, low, high):
+    models, held_out = integrator
+    learned = TranslationBounds({"position": (low[:2], high[:2]), "velocity": (low[2:], high[2:])})
+    cert = certify_bounds(learned, held_out[:500], models, seed=0, steps=6)
+    for key in ("position", "velocity"):
+        lo, hi = cert.bounds[key]
+        lo_learned, hi_learned = learned[key]
+        assert (lo >= lo_learned - 1e-12).all() and (hi <= hi_learned + 1e-12).all()
+        assert (lo <= 0).all() and (hi >= 0).all()
+
+
+def test_certify_rejects_bad_arguments(integrator):
+    models, held_out = integrator
+    learned = TranslationBounds({"position": ([-0.5, -0.5], [0.5, 0.5])})
+    with pytest.raises(ValueError, match="confidence must be in"):
+        certify_bounds(learned, held_out, models, confidence=1.5)
+    with pytest.raises(TypeError, match="bounds must be a TranslationBounds"):
+        certify_bounds({"position": 1}, held_out, models)
+    with pytest.raises(KeyError, match="data has no entry"):
+        certify_bounds(learned, held_out.exclude("action"), models)

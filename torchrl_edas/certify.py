@@ -1,0 +1,243 @@
+"""Bounds you can trust: certify, per dimension and jointly, the widths the data supports.
+
+Under Eq. 2 a dimension that is not a symmetry still keeps a width where the growth of its
+equivariance error balances the entropy's pull (about ``sqrt(lambda_e)`` in the data's
+units). :func:`certify_bounds` asks held-out transitions instead: at which width does the
+translated error stay within the noise of the untranslated one?
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import ReplayBuffer
+
+from torchrl_edas.bounds import TranslationBounds, uniform_offsets
+from torchrl_edas.utils import check_positive, key_str, make_generator
+from torchrl_edas.validity import ValidityCheck
+
+__all__ = ["Certificate", "certify_bounds"]
+
+
+@dataclasses.dataclass
+class Certificate:
+    """The certified bounds and the evidence for them (what :func:`certify_bounds` returns).
+
+    Attributes:
+        bounds: the certified :class:`TranslationBounds`, each learned interval scaled
+            toward 0 by its dimension's certified factor, then all by the joint factor.
+        learned: the bounds that were certified.
+        dims: per flat state dimension, ``{"name", "scale", "tests"}``: the certified factor
+            and every test run on it, largest width first, each ``{"scale", "width",
+            "worse", "upper", "passed"}`` (``worse``: the share of transitions the
+            translation made worse, ``upper``: its upper confidence bound).
+        joint: the joint tests, each with the factor applied to every dimension at once.
+        confidence, tolerance, samples: the test's settings and the transitions it used.
+    """
+
+    bounds: TranslationBounds
+    learned: TranslationBounds
+    dims: list[dict]
+    joint: list[dict]
+    confidence: float
+    tolerance: float
+    samples: int
+
+    def report(self) -> str:
+        """One line per dimension: certified and learned width, and the deciding tests."""
+        width = self.bounds.flat()[1] - self.bounds.flat()[0]
+        lines = []
+        for d, dim in enumerate(self.dims):
+            learned = dim["tests"][0]["width"]
+            kept = next((t for t in dim["tests"] if t["passed"]), None)
+            failed = [t for t in dim["tests"] if not t["passed"]]
+            why = []
+            if failed:
+                t = failed[-1]
+                why.append(f"width {t['width']:.3g}: {_share(t)}")
+            if kept is not None and kept["scale"] > 0:
+                why.append(f"width {kept['width']:.3g}: {_share(kept)}")
+            lines.append(
+                f"{dim['name']}: certified width {width[d].item():.3g} of the learned "
+                f"{learned:.3g} ({'; '.join(why) or 'every width passed'})"
+            )
+        last = self.joint[-1]
+        lines.append(
+            f"jointly: factor {last['scale']:.3g}, {_share(last)}; a width passes when at most "
+            f"{0.5 + self.tolerance:.0%} are worse at {self.confidence:.0%} one-sided "
+            f"confidence, on {self.samples} held-out transitions"
+        )
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        """The certificate as JSON-ready lists and numbers."""
+        return {
+            "bounds": self.bounds.to_dict(),
+            "learned": self.learned.to_dict(),
+            "dims": self.dims,
+            "joint": self.joint,
+            "confidence": self.confidence,
+            "tolerance": self.tolerance,
+            "samples": self.samples,
+        }
+
+
+def certify_bounds(
+    bounds: TranslationBounds,
+    data: TensorDictBase | ReplayBuffer,
+    models: ValidityCheck | Sequence[TensorDictModuleBase] | TensorDictModuleBase,
+    *,
+    confidence: float = 0.95,
+    tolerance: float = 0.05,
+    steps: int = 20,
+    next_key: str = "next",
+    periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
+    generator: torch.Generator | None = None,
+    seed: int | None = None,
+) -> Certificate:
+    r"""Shrinks each dimension's learned interval to the widest one held-out data support.
+
+    **The statistic.** For held-out transition ``i`` translated by ``u_i`` (drawn from the
+    interval under test), let ``e_i(u)`` be the error of the models' mean prediction
+    against ``s'_i + u_i`` and ``v_i(u)`` their disagreement there
+    (:meth:`ValidityCheck.statistics`). If the physics is symmetric, translating changes
+    the error only by what the models do not know at ``s + u``, which their disagreement
+    measures, and as often for the better as for the worse; if it is not, the error grows
+    beyond that, systematically. So transition ``i`` is **worse** translated when
+
+    .. math:: e_i(u_i) - v_i(u_i) > e_i(0) - v_i(0),
+
+    and a width **passes** when the upper ``confidence`` bound of the share of worse
+    transitions (normal approximation, one-sided; ties count half) is at most
+    ``0.5 + tolerance``. A share, not a mean: the models' errors are heavy-tailed (a few
+    transitions carry most of it), and the share of transitions the translation harms
+    follows the physics, not those few. It refutes a width when the models are confidently
+    wrong there; where they cannot tell (their disagreement grows with their error) it
+    does not refute. One model alone has no disagreement, so every extrapolation counts
+    against the width: give two or more.
+
+    **Per dimension, then jointly.** Dimension ``d`` alone is translated (the others stay)
+    by offsets drawn from its learned interval scaled by ``2^(-k/2)``, ``k = 0, 1, ...,
+    steps``; the widest passing one is kept, none passing keeps ``[0, 0]``. Then every
+    dimension at its certified width is translated at once, all scaled down together by the
+    same factors until that joint test passes. Each test runs at ``confidence`` on its own
+    (the scan is sequential: the first passing width from the top is kept).
+
+    Args:
+        bounds: the learned bounds.
+        data: held-out transitions ``[N]`` (not those the models were fitted on), with the
+            bounds' state keys, the models' other inputs and ``(next_key, k)``.
+        models: a :class:`ValidityCheck` (its models are used) or dynamics models. Two or
+            more let the disagreement excuse what they cannot know.
+
+    Keyword Args:
+        confidence: of each one-sided test, in ``(0, 1)``.
+        tolerance: how far above one half the share of worse transitions may be.
+        steps: the scan's length (the smallest width tried is ``2^(-steps/2)`` of the learned).
+        next_key: where next states live.
+        periods: angles' periods, as for :class:`ValidityCheck` (taken from ``models``
+            when it is one).
+        generator, seed: for the offsets' draws.
+
+    Returns:
+        a :class:`Certificate`; ``certificate.bounds`` are the certified bounds.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_edas import DynamicsModel
+        >>> g = torch.Generator().manual_seed(0)
+        >>> x, v, a = (torch.rand(3000, 1, generator=g) * 2 - 1 for _ in range(3))
+        >>> data = TensorDict({"x": x, "v": v, "action": a,
+        ...                    "next": {"x": x + 0.1 * v, "v": 0.9 * v + 0.1 * a}}, [3000])
+        >>> models = []
+        >>> for seed in range(2):
+        ...     models.append(DynamicsModel(state_keys=["x", "v"], num_cells=(32,)))
+        ...     _ = models[-1].fit(data[:2000], steps=600, seed=seed, progress=False)
+        >>> learned = TranslationBounds({"x": ([-0.5], [0.5]), "v": ([-0.5], [0.5])})
+        >>> cert = certify_bounds(learned, data[2000:], models, seed=0)
+        >>> cert.bounds.width["x"].item(), cert.bounds.width["v"].item() < 0.1
+        (1.0, True)
+    """
+    if not isinstance(bounds, TranslationBounds):
+        raise TypeError(f"bounds must be a TranslationBounds, got {type(bounds)}")
+    if isinstance(models, ValidityCheck):
+        periods = periods if periods is not None else models._periods
+        models = list(models.models)
+    elif isinstance(models, TensorDictModuleBase):
+        models = [models]
+    else:
+        models = list(models)
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    check_positive(tolerance=tolerance, steps=steps)
+    keys = bounds.keys
+    # A check of its own, calibrated on the held-out data: the caller's is left as it is.
+    check = ValidityCheck(models, state_keys=keys, next_key=next_key, periods=periods)
+    data = check._transitions(data)
+    n = data.batch_size[0]
+    if n < 2:
+        raise ValueError(f"need at least 2 held-out transitions, got {n}")
+    check.calibrate(data)
+    z = torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor(confidence)).item()
+    gen = make_generator(generator, seed)
+    low, high = bounds.flat()
+    like = data.get(keys[0])
+    low, high = low.to(like.dtype), high.to(like.dtype)
+    base_error, base_spread = check.statistics(data, torch.zeros(n, len(low), dtype=like.dtype))
+    names = _dim_names(bounds)
+
+    def test(scale: torch.Tensor) -> dict:
+        error, spread = check.statistics(data, uniform_offsets(low * scale, high * scale, n, gen))
+        change = (error - spread) - (base_error - base_spread)
+        worse = ((change > 0).double() + 0.5 * (change == 0).double()).mean().item()
+        upper = worse + z * math.sqrt(max(worse * (1 - worse), 0.25 / n) / n)
+        return {"worse": worse, "upper": upper, "passed": upper <= 0.5 + tolerance}
+
+    factors = [2 ** (-k / 2) for k in range(steps + 1)]
+    dims, certified = [], torch.zeros_like(low)
+    for d in range(len(low)):
+        tests = []
+        for factor in factors:
+            scale = torch.zeros_like(low)
+            scale[d] = factor
+            result = test(scale)
+            width = factor * (high[d] - low[d]).item()
+            tests.append({"scale": factor, "width": width, **result})
+            if result["passed"]:
+                certified[d] = factor
+                break
+        dims.append({"name": names[d], "scale": certified[d].item(), "tests": tests})
+    joint = []
+    for factor in [*factors, 0.0]:
+        result = test(certified * factor)
+        joint.append({"scale": factor, **result})
+        if result["passed"] or factor == 0.0:
+            break
+    scale = certified * joint[-1]["scale"]
+    out = TranslationBounds.from_flat(low * scale, high * scale, keys=keys, shapes=bounds.shapes)
+    return Certificate(
+        bounds=out.to(bounds.dtype),
+        learned=bounds,
+        dims=dims,
+        joint=joint,
+        confidence=confidence,
+        tolerance=tolerance,
+        samples=n,
+    )
+
+
+def _dim_names(bounds: TranslationBounds) -> list[str]:
+    names = []
+    for key, shape in zip(bounds.keys, bounds.shapes, strict=True):
+        names += [f"{key_str(key)}[{i}]" for i in range(math.prod(shape))]
+    return names
+
+
+def _share(test: dict) -> str:
+    return f"{test['worse']:.1%} worse (upper {test['upper']:.1%})"

@@ -1,0 +1,286 @@
+"""Per-sample validity of translated transitions: does the dynamics model say ``s + u`` works?
+
+The bounds of step 2 are one box for the whole state space. Where the physics is
+translation-equivariant only in places (a maze: free space, but walls), some offsets of the
+box move a transition into or through a wall. :class:`ValidityCheck` judges each translated
+transition ``(s + u, a) -> s' + u`` on its own, with an ensemble of dynamics models: it is
+kept when the models' error on it stays within what they make on the data itself, and when
+they agree on it (where they disagree, the data never told them what happens there).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase, unravel_key
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data import ReplayBuffer
+
+from torchrl_edas.data import flatten, transitions, unflatten
+from torchrl_edas.dynamics import DynamicsModel
+from torchrl_edas.utils import key_str, make_generator
+
+__all__ = ["ValidityCheck", "equivariance_errors"]
+
+
+def equivariance_errors(
+    models: Sequence[TensorDictModuleBase],
+    data: TensorDictBase,
+    offsets: torch.Tensor,
+    *,
+    state_keys: Sequence[NestedKey],
+    delta_scale: torch.Tensor,
+    next_key: str = "next",
+    periods: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each model's error on every transition translated by its offset, and its prediction.
+
+    For transition ``i`` and model ``m``: the predicted step ``f_m(s + u, a) - (s + u)``
+    against the observed one ``s' - s``, squared and averaged over the state dimensions in
+    units of ``delta_scale`` (the spread of ``s' - s`` per dimension). Translating by ``u``
+    leaves the observed step unchanged, so a large error means the model expects something
+    else to happen at ``s + u``: the translated transition is not what the physics does there.
+
+    Args:
+        models: dynamics models, TensorDictModules reading the state keys and the action and
+            writing ``(next_key, k)`` for every state key (e.g. :class:`DynamicsModel`).
+        data: transitions ``[N]`` with the state keys, the models' other inputs and
+            ``(next_key, k)``.
+        offsets: ``[N, D]``, the state keys' features flattened in order (``D`` in all).
+
+    Keyword Args:
+        state_keys: the translated entries. delta_scale: ``[D]``. next_key: as the models'.
+        periods: ``[D]``, the period of each coordinate (``inf`` where it has none): a
+            translated angle is wrapped into ``[-period / 2, period / 2)`` before the models
+            see it, so a shoulder turned past pi is the state it is, not an input the data
+            never held. ``None``: no coordinate wraps.
+
+    Returns:
+        ``(errors [M, N], steps [M, N, D])``: the errors and the predicted steps in units of
+        ``delta_scale``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> drift = TensorDictModule(lambda x: x + 0.1, in_keys=["x"], out_keys=[("next", "x")])
+        >>> data = TensorDict({"x": torch.zeros(3, 1), "next": {"x": torch.full((3, 1), 0.1)}}, [3])
+        >>> errors, steps = equivariance_errors([drift], data, torch.ones(3, 1),
+        ...                                     state_keys=["x"], delta_scale=torch.ones(1))
+        >>> errors.abs().max() < 1e-12, steps.shape
+        (tensor(True), torch.Size([1, 3, 1]))
+    """
+    state_keys = [unravel_key(k) for k in state_keys]
+    next_keys = [unravel_key((next_key, k)) for k in state_keys]
+    n = data.batch_size
+    states = [data.get(k) for k in state_keys]
+    shapes = [s.shape[len(n) :] for s in states]
+    if offsets.shape != (*n, sum(s.numel() for s in shapes)):
+        raise ValueError(
+            f"offsets must be [{', '.join(map(str, n))}, D] with D the state keys' "
+            f"{sum(s.numel() for s in shapes)} features, got {tuple(offsets.shape)}"
+        )
+    observed = flatten([data.get(k) for k in next_keys], n) - flatten(states, n)
+    moved_flat = flatten(states, n) + offsets.to(states[0].dtype)
+    if periods is not None:
+        periods = periods.to(moved_flat)
+        wrapped = torch.remainder(moved_flat + periods / 2, periods) - periods / 2
+        moved_flat = torch.where(torch.isfinite(periods), wrapped, moved_flat)
+    moved = unflatten(moved_flat, shapes)
+    errors, steps = [], []
+    for model in models:
+        inputs = data.select(*model.in_keys, strict=False)
+        for key, value in zip(state_keys, moved, strict=True):
+            inputs.set(key, value)
+        out = model(inputs)
+        step = (flatten([out.get(k) for k in next_keys], n) - moved_flat).to(torch.float32)
+        step = step / delta_scale
+        steps.append(step)
+        errors.append((step - observed.to(torch.float32) / delta_scale).pow(2).mean(-1))
+    return torch.stack(errors), torch.stack(steps)
+
+
+class ValidityCheck(nn.Module):
+    """Tells, per translated transition, whether an ensemble of dynamics models accepts it.
+
+    A translated transition ``(s + u, a) -> s' + u`` is **valid** when both
+
+    - the error of the models' mean prediction on it (:func:`equivariance_errors`) is at
+      most ``max_error``,
+    - and, with two models or more, their disagreement there (the variance of their
+      predicted steps, averaged over dimensions, in the same units) is at most
+      ``max_disagreement``: where they disagree, the data never told them what happens.
+
+    :meth:`calibrate` sets both thresholds to the ``quantile`` of the same statistics on
+    untranslated transitions: a translation is kept when it looks like the data itself to
+    the models. Held-out transitions (not those the models were fitted on) calibrate
+    honestly; the training data give lower errors, hence stricter thresholds.
+
+    Use it through :class:`~torchrl_edas.EquivariantAugment` (``validity=``), which redraws
+    rejected offsets and falls back to the untranslated transition; or call it on a batch and
+    its flat offsets ``[N, D]`` to get the mask ``[N]``.
+
+    Args:
+        models: one or more fitted dynamics models (:meth:`fit` fits an ensemble).
+
+    Keyword Args:
+        state_keys: the translated state entries (the bounds' keys, in their order).
+        next_key: where next states live: ``(next_key, k)``.
+        quantile: the calibration quantile of both thresholds. Default ``0.99``.
+        periods: ``{state_key: [period or None per feature]}`` for coordinates that are
+            angles (e.g. ``{"position": [2 * math.pi, None]}``): translated values are
+            wrapped into ``[-period / 2, period / 2)`` before the models see them.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> g = torch.Generator().manual_seed(0)
+        >>> x, a = torch.rand(2000, 1, generator=g) * 2 - 1, torch.rand(2000, 1, generator=g)
+        >>> # A wall at x = 1: the mass moves by 0.1 * a, but never beyond it.
+        >>> data = TensorDict({"x": x, "action": a,
+        ...                    "next": {"x": (x + 0.1 * a).clamp(max=1.0)}}, [2000])
+        >>> check = ValidityCheck.fit(data, state_keys=["x"], size=2, steps=800, seed=0)
+        >>> check = check.calibrate(data)
+        >>> # Twice the same free move, translated by 0.2 (still free) and by 1.45 (into the wall).
+        >>> moves = TensorDict({"x": torch.full((2, 1), -0.5), "action": torch.ones(2, 1),
+        ...                     "next": {"x": torch.full((2, 1), -0.4)}}, [2])
+        >>> check(moves, torch.tensor([[0.2], [1.45]])).tolist()
+        [True, False]
+    """
+
+    def __init__(
+        self,
+        models: Sequence[TensorDictModuleBase],
+        *,
+        state_keys: Sequence[NestedKey],
+        next_key: str = "next",
+        quantile: float = 0.99,
+        periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
+    ) -> None:
+        super().__init__()
+        models = list(models)
+        if not models or not all(isinstance(m, TensorDictModuleBase) for m in models):
+            raise TypeError(
+                "models must be a non-empty list of TensorDictModules, got "
+                f"{[type(m).__name__ for m in models]}"
+            )
+        if isinstance(state_keys, (str, tuple)) or not state_keys:
+            raise ValueError(f"state_keys must be a non-empty list of keys, got {state_keys!r}")
+        if not 0 < quantile < 1:
+            raise ValueError(f"quantile must be in (0, 1), got {quantile}")
+        self.state_keys = [unravel_key(k) for k in state_keys]
+        self.next_key = next_key
+        self.next_keys = [unravel_key((next_key, k)) for k in self.state_keys]
+        for i, model in enumerate(models):
+            missing = set(self.next_keys) - {unravel_key(k) for k in model.out_keys}
+            if missing:
+                raise ValueError(
+                    f"model {i} does not predict {sorted(map(key_str, missing))}: every model "
+                    "must write (next_key, k) for every state key"
+                )
+        self._periods = {unravel_key(k): list(v) for k, v in (periods or {}).items()}
+        if unknown := [key_str(k) for k in self._periods if k not in self.state_keys]:
+            raise ValueError(f"periods names {unknown}, not among the state keys")
+        self.models = nn.ModuleList(models)
+        self.quantile = float(quantile)
+        self.register_buffer("delta_scale", torch.empty(0))
+        self.register_buffer("periods", torch.empty(0))
+        self.register_buffer("max_error", torch.tensor(float("nan")))
+        self.register_buffer("max_disagreement", torch.tensor(float("nan")))
+
+    @classmethod
+    def fit(
+        cls,
+        data: TensorDictBase | ReplayBuffer,
+        *,
+        state_keys: Sequence[NestedKey],
+        size: int = 4,
+        seed: int = 0,
+        progress: bool = False,
+        check_kwargs: Mapping | None = None,
+        **fit_kwargs,
+    ) -> ValidityCheck:
+        """Fits ``size`` :class:`DynamicsModel` s on ``data``, each from its own seed
+        (initialization, held-out split and minibatches differ); ``fit_kwargs`` go to
+        :meth:`DynamicsModel.fit` (``steps``, ``batch_size``, ...), ``check_kwargs`` to the
+        constructor. Calibrate the result with :meth:`calibrate` before use."""
+        if not (isinstance(size, int) and size >= 1):
+            raise ValueError(f"size must be a positive integer, got {size!r}")
+        seeds = torch.randint(2**62, (size,), generator=make_generator(seed=seed)).tolist()
+        models = []
+        for member_seed in seeds:
+            model = DynamicsModel(state_keys=list(state_keys))
+            model.fit(data, seed=member_seed, progress=progress, **fit_kwargs)
+            models.append(model)
+        return cls(models, state_keys=state_keys, **(check_kwargs or {}))
+
+    def _transitions(self, data: TensorDictBase | ReplayBuffer) -> TensorDictBase:
+        inputs = {unravel_key(k) for m in self.models for k in m.in_keys}
+        return transitions(data, list(dict.fromkeys([*inputs, *self.state_keys, *self.next_keys])))
+
+    @torch.no_grad()
+    def statistics(
+        self, data: TensorDictBase, offsets: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(error [N], disagreement [N])`` of the translated transitions: the error of the
+        models' mean prediction and the variance of their predictions, both averaged over
+        dimensions in units of the calibration data's step spread."""
+        if not len(self.delta_scale):
+            raise RuntimeError("ValidityCheck is not calibrated: call check.calibrate(data) first")
+        _, steps = equivariance_errors(
+            list(self.models),
+            data,
+            offsets,
+            state_keys=self.state_keys,
+            delta_scale=self.delta_scale,
+            next_key=self.next_key,
+            periods=self.periods,
+        )
+        n = data.batch_size
+        observed = flatten([data.get(k) for k in self.next_keys], n) - flatten(
+            [data.get(k) for k in self.state_keys], n
+        )
+        error = (steps.mean(0) - observed.to(torch.float32) / self.delta_scale).pow(2).mean(-1)
+        disagreement = steps.var(0).mean(-1) if len(steps) > 1 else torch.zeros_like(error)
+        return error, disagreement
+
+    def calibrate(self, data: TensorDictBase | ReplayBuffer) -> ValidityCheck:
+        """Sets the units and thresholds from ``data`` (transitions ``[N]``, ideally held
+        out); returns ``self``."""
+        data = self._transitions(data)
+        n = data.batch_size
+        states = flatten([data.get(k) for k in self.state_keys], n)
+        step = flatten([data.get(k) for k in self.next_keys], n) - states
+        typical = states.abs().mean().clamp_min(torch.finfo(torch.float64).tiny)
+        self.delta_scale = step.double().std(0).clamp_min(1e-6 * typical).float()
+        periods = []
+        for key in self.state_keys:
+            size = data.get(key)[0].numel()
+            given = self._periods.get(key, [None] * size)
+            if len(given) != size:
+                raise ValueError(
+                    f"periods[{key_str(key)!r}] has {len(given)} entries, the key {size} features"
+                )
+            periods += [math.inf if p is None else float(p) for p in given]
+        self.periods = torch.tensor(periods)
+        error, disagreement = self.statistics(data, torch.zeros_like(states))
+        self.max_error = torch.quantile(error.double(), self.quantile).float()
+        self.max_disagreement = torch.quantile(disagreement.double(), self.quantile).float()
+        return self
+
+    @torch.no_grad()
+    def forward(self, data: TensorDictBase, offsets: torch.Tensor) -> torch.Tensor:
+        """``[N]`` bool: which transitions of ``data`` stay valid translated by ``offsets``
+        (``[N, D]``, the state keys' features flattened in order)."""
+        error, disagreement = self.statistics(data, offsets)
+        return (error <= self.max_error) & (disagreement <= self.max_disagreement)
+
+    def extra_repr(self) -> str:
+        return (
+            f"models={len(self.models)}, state_keys={[key_str(k) for k in self.state_keys]}, "
+            f"quantile={self.quantile}, max_error={self.max_error.item():.3g}, "
+            f"max_disagreement={self.max_disagreement.item():.3g}"
+        )
