@@ -238,3 +238,15 @@ def test_certify_rejects_bad_arguments(integrator):
         certify_bounds({"position": 1}, held_out, models)
     with pytest.raises(KeyError, match="data has no entry"):
         certify_bounds(learned, held_out.exclude("action"), models)
+
+
+def test_offline_buffer_takes_the_validity_check(wall_check):
+    from torchrl_edas.experiments.training import offline_buffer
+
+    data = walled(500, 9)
+    bounds = TranslationBounds({"position": ([-0.5, -0.5], [0.5, 0.5])})
+    rb = offline_buffer(data, batch_size=32, bounds=bounds, goal_keys={}, validity=wall_check)
+    assert rb.transform[0].validity is wall_check
+    assert rb.sample()["edas", "valid"].shape == (32, 1)
+    with pytest.raises(ValueError, match="validity judges translations: it needs bounds"):
+        offline_buffer(data, batch_size=32, validity=wall_check)

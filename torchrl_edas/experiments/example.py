@@ -104,8 +104,10 @@ class ExampleRun:
         goal_keys: Mapping[NestedKey, NestedKey],
         reward_fn: Callable,
         distance_bins: Sequence[float] = (),
+        **keys: NestedKey,
     ) -> dict[str, dict[str, dict[str, float]]]:
-        """Step 3 for the variants ``cfg.variants`` names, in that order, then evaluation."""
+        """Step 3 for the variants ``cfg.variants`` names, in that order, then evaluation
+        (``keys``: the relabelling's ``achieved_key`` and ``goal_key``)."""
         cfg = self.cfg
         return train_variants(
             self.stages,
@@ -120,6 +122,7 @@ class ExampleRun:
             logger=self.logger,
             distance_bins=distance_bins,
             workers=cfg.variant_workers(),
+            **keys,
             progress=cfg.progress,
         )
 

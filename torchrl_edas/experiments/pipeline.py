@@ -21,6 +21,7 @@ from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
 from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.certify import certify_bounds
 from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.experiments.evaluation import evaluate_splits
 from torchrl_edas.experiments.results import history_from_json, history_to_json
@@ -28,8 +29,9 @@ from torchrl_edas.experiments.stages import Stages
 from torchrl_edas.experiments.training import TrainConfig, load_policy, train_policy
 from torchrl_edas.learner import BoundLearner
 from torchrl_edas.utils import make_generator
+from torchrl_edas.validity import ValidityCheck
 
-__all__ = ["Variant", "learn_bounds", "train_variants"]
+__all__ = ["Variant", "certify_learned", "learn_bounds", "train_variants"]
 
 
 def learn_bounds(
@@ -124,6 +126,76 @@ def learn_bounds(
     return out
 
 
+def certify_learned(
+    stages: Stages,
+    held_out: TensorDictBase,
+    bounds: TranslationBounds,
+    model: DynamicsModel,
+    data: TensorDictBase,
+    *,
+    ensemble: int = 4,
+    dynamics_steps: int,
+    periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
+    seed: int = 0,
+    prefix: str = "",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """An ensemble of dynamics models (stage ``ensemble``), calibrated on ``held_out``, and the
+    learned bounds certified with it (stage ``certified``).
+
+    The ensemble is ``model`` (step 1's) and ``ensemble - 1`` more fitted on ``data`` like it
+    (``dynamics_steps``, seeds drawn from ``seed``); :class:`~torchrl_edas.ValidityCheck` is
+    calibrated and :func:`~torchrl_edas.certify_bounds` run on ``held_out``, transitions the
+    models never saw.
+
+    Returns:
+        ``{"check": ValidityCheck, "certificate": dict (Certificate.to_dict()),
+        "bounds": TranslationBounds (the certified ones)}``.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_edas.experiments.tasks import point_mass_dataset
+        >>> stages = Stages(tempfile.mkdtemp(), {})
+        >>> data = point_mass_dataset(2, steps=30)
+        >>> fit = learn_bounds(stages, data, state_keys=["position", "velocity"],
+        ...                    dynamics_steps=5, bound_steps=3, ablation=None, progress=False)
+        >>> out = certify_learned(stages, point_mass_dataset(1, steps=30, seed=1), fit["bounds"],
+        ...                       fit["model"], data, ensemble=2, dynamics_steps=5,
+        ...                       progress=False)
+        >>> len(out["check"].models), out["bounds"].keys
+        (2, ['position', 'velocity'])
+    """
+    if not (isinstance(ensemble, int) and ensemble >= 1):
+        raise ValueError(f"ensemble must be a positive integer, got {ensemble!r}")
+    state_keys = bounds.keys
+
+    def fit_ensemble() -> ValidityCheck:
+        models = [model]
+        if ensemble > 1:
+            more = ValidityCheck.fit(
+                data,
+                state_keys=state_keys,
+                size=ensemble - 1,
+                seed=seed,
+                steps=dynamics_steps,
+                progress=progress,
+            )
+            models += list(more.models)
+        return ValidityCheck(models, state_keys=state_keys, periods=periods).calibrate(held_out)
+
+    check = stages.run(f"{prefix}ensemble", fit_ensemble, kind="torch")
+
+    def certify() -> dict:
+        return certify_bounds(bounds, held_out, check, seed=seed).to_dict()
+
+    certificate = stages.run(f"{prefix}certified", certify)
+    return {
+        "check": check,
+        "certificate": certificate,
+        "bounds": TranslationBounds(**certificate["bounds"]),
+    }
+
+
 @dataclasses.dataclass(frozen=True)
 class Variant:
     """What sets one trained policy apart from the others of a run.
@@ -135,6 +207,8 @@ class Variant:
 
     bounds: TranslationBounds | None = None
     """Translate every sample by offsets from these bounds; None: no augmentation."""
+    validity: ValidityCheck | None = None
+    """Keep only the translations this check accepts (EquivariantAugment's validity)."""
     learner: str = "crr"
     """The learner (:data:`~torchrl_edas.experiments.training.LEARNERS`)."""
     relabel_ratio: float | None = None
@@ -156,6 +230,8 @@ def train_variants(
     in_keys: Sequence[NestedKey],
     goal_keys: Mapping[NestedKey, NestedKey] | None = None,
     reward_fn: Callable | None = None,
+    achieved_key: NestedKey = "position",
+    goal_key: NestedKey = "goal",
     seed: int = 0,
     logger: Logger | None = None,
     distance_bins: Sequence[float] = (),
@@ -180,7 +256,7 @@ def train_variants(
     Keyword Args:
         training: the shared training settings; each variant sets its learner and
             relabelling (:meth:`Variant.training`).
-        in_keys, goal_keys, reward_fn: passed to
+        in_keys, goal_keys, reward_fn, achieved_key, goal_key: passed to
             :func:`~torchrl_edas.experiments.training.train_policy`.
         seed: seeds the buffers' sampling, relabelling and translations.
         logger: a TorchRL logger (training metrics under ``<name>/``, evaluation under
@@ -211,8 +287,11 @@ def train_variants(
                 variant.training(training),
                 in_keys=in_keys,
                 bounds=variant.bounds,
+                validity=variant.validity,
                 goal_keys=goal_keys,
                 reward_fn=reward_fn,
+                achieved_key=achieved_key,
+                goal_key=goal_key,
                 generator=make_generator(seed=seed),
                 logger=log,
                 prefix=name,

@@ -34,6 +34,7 @@ from torchrl_edas.networks import (
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
 from torchrl_edas.utils import floating_as, key_str, make_generator
+from torchrl_edas.validity import ValidityCheck
 
 __all__ = [
     "LEARNERS",
@@ -178,6 +179,7 @@ def offline_buffer(
     goal_key: NestedKey = "goal",
     generator: torch.Generator | None = None,
     sampler_generator: torch.Generator | None = None,
+    validity: ValidityCheck | None = None,
 ) -> TensorDictReplayBuffer:
     """A replay buffer over ``data``: hindsight relabelling, then EDAS translation.
 
@@ -196,6 +198,8 @@ def offline_buffer(
         generator: seeds sampling, relabelling and translation.
         sampler_generator: draws the sampled indices (default: one seeded from
             ``generator``).
+        validity: keep only the translations this :class:`~torchrl_edas.ValidityCheck`
+            accepts (see :class:`EquivariantAugment`).
 
     Examples:
         >>> import torch
@@ -233,7 +237,11 @@ def offline_buffer(
             )
         )
     if bounds is not None:
-        rb.append_transform(EquivariantAugment(bounds, goal_keys=goal_keys, generator=generator))
+        rb.append_transform(
+            EquivariantAugment(bounds, goal_keys=goal_keys, generator=generator, validity=validity)
+        )
+    elif validity is not None:
+        raise ValueError("validity judges translations: it needs bounds to draw them from")
     return rb
 
 
@@ -402,6 +410,9 @@ def train_policy(
     bounds: TranslationBounds | None = None,
     goal_keys: Mapping[NestedKey, NestedKey] | None = None,
     reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    validity: ValidityCheck | None = None,
+    achieved_key: NestedKey = "position",
+    goal_key: NestedKey = "goal",
     generator: torch.Generator | None = None,
     logger: Logger | None = None,
     prefix: str = "train",
@@ -418,9 +429,10 @@ def train_policy(
 
     :func:`make_loss` builds the learner ``config.learner`` (or ``loss``, a ready TorchRL
     ``LossModule`` with an ``actor_network``, is trained instead), :func:`offline_buffer` the
-    batches (hindsight relabelling when ``config.relabel_ratio > 0``, then translation by
-    ``bounds`` when given), :func:`train_offline` runs the loop. Every learner but CRR gets
-    the data cast to its networks' dtype (``CRRLoss`` casts each batch itself, so
+    batches (hindsight relabelling of ``goal_key`` from ``achieved_key`` when
+    ``config.relabel_ratio > 0``, then translation by ``bounds`` when given, keeping only
+    what ``validity`` accepts when given), :func:`train_offline` runs the loop. Every learner
+    but CRR gets the data cast to its networks' dtype (``CRRLoss`` casts each batch itself, so
     relabelling and translation run in the data's own precision). Initialization draws from
     torch's global generator: seed it first; sampling, relabelling and translation draw
     from ``generator`` (a fresh one, seeded from the global generator, if not given).
@@ -464,8 +476,11 @@ def train_policy(
         goal_keys=goal_keys,
         reward_fn=reward_fn,
         relabel_ratio=config.relabel_ratio,
+        achieved_key=achieved_key,
+        goal_key=goal_key,
         generator=generator,
         sampler_generator=sampler,
+        validity=validity,
     )
     optimizer = adam(loss, config.lr)
     updater = soft_update(loss, config.tau)  # before the targets load: it copies into them

@@ -1,0 +1,160 @@
+"""Learned against certified bounds on Reacher and Point Mass, seed by seed (issue: "bounds you
+can trust").
+
+For each task and seed: the example's dataset (100 trajectories), step 1's dynamics model and
+step 2's bounds (Eq. 2), an ensemble of ``--ensemble`` dynamics models (step 1's and more
+fitted like it) and the certificate of :func:`torchrl_edas.certify_bounds` on held-out data
+(``--held-out`` fresh trajectories of seed ``1000 + seed``). Prints each dimension's learned and
+certified width against the data's range, the claims (Reacher: wrist below 2% of its range,
+shoulder wider than pi; Point Mass: positions reach the test goals at +-0.25, velocities
+collapse) and writes ``certified_bounds.json`` and ``.png`` to ``--out``. Stages are cached in
+``--cache`` (a re-run reuses them).
+
+    python benchmarks/certified_bounds.py [--tasks reacher point_mass] [--seeds 0 1 2]
+        [--ensemble 4] [--held-out 20] [--threads 1] [--cache runs/certified_bounds]
+        [--out benchmarks/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+from matplotlib.figure import Figure
+
+from torchrl_edas.experiments.pipeline import certify_learned, learn_bounds
+from torchrl_edas.experiments.plots import save_figure
+from torchrl_edas.experiments.stages import Stages
+from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset, reacher_dataset
+
+KEYS = ["position", "velocity"]
+DATASETS = {"reacher": reacher_dataset, "point_mass": point_mass_dataset}
+# The shoulder is an angle: translated past pi it is the state it is (ReacherTask.periodic).
+PERIODS = {"reacher": {"position": [2 * math.pi, None]}, "point_mass": None}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--tasks", nargs="+", choices=list(DATASETS), default=list(DATASETS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--ensemble", type=int, default=4)
+    parser.add_argument("--held-out", type=int, default=20, help="held-out trajectories")
+    parser.add_argument("--dynamics-steps", type=int, default=3000)
+    parser.add_argument("--bound-steps", type=int, default=1500)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--cache", default="runs/certified_bounds")
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    rows, claims = [], {}
+    for task in args.tasks:
+        for seed in args.seeds:
+            start = time.perf_counter()
+            data = DATASETS[task](100, seed=seed, cache_dir=Path(args.cache) / "data")
+            held = DATASETS[task](args.held_out, seed=1000 + seed)
+            stages = Stages(Path(args.cache) / f"{task}-{seed}", {"seed": seed})
+            fit = learn_bounds(
+                stages, data, state_keys=KEYS, dynamics_steps=args.dynamics_steps,
+                bound_steps=args.bound_steps, ablation=None, seed=seed, progress=False,
+            )  # fmt: skip
+            cert = certify_learned(
+                stages, held, fit["bounds"], fit["model"], data, ensemble=args.ensemble,
+                dynamics_steps=args.dynamics_steps, periods=PERIODS[task], seed=seed,
+                progress=False,
+            )  # fmt: skip
+            learned, certified = fit["bounds"], cert["bounds"]
+            states = torch.cat([data[k] for k in KEYS], -1)
+            span = (states.amax(0) - states.amin(0)).tolist()
+            widths = [(h - lo) for lo, h in zip(*learned.flat(), strict=True)]
+            kept = [(h - lo) for lo, h in zip(*certified.flat(), strict=True)]
+            for d, name in enumerate(["position[0]", "position[1]", "velocity[0]", "velocity[1]"]):
+                rows.append(
+                    {
+                        "task": task,
+                        "seed": seed,
+                        "dim": name,
+                        "data_span": span[d],
+                        "learned": widths[d].item(),
+                        "certified": kept[d].item(),
+                        "learned_share": widths[d].item() / span[d],
+                        "certified_share": kept[d].item() / span[d],
+                    }
+                )
+            claims[f"{task}-{seed}"] = _claims(task, certified, span)
+            print(f"\n{task} seed {seed} ({time.perf_counter() - start:.0f} s)")
+            lines = cert["certificate"]
+            print(_report(lines))
+    print(f"\n{'task':<11}{'seed':>5}  {'dim':<12}{'span':>8}{'learned':>10}{'':>8}"
+          f"{'certified':>11}{'':>8}")  # fmt: skip
+    for r in rows:
+        print(
+            f"{r['task']:<11}{r['seed']:>5}  {r['dim']:<12}{r['data_span']:>8.3g}"
+            f"{r['learned']:>10.3g}{r['learned_share']:>8.1%}{r['certified']:>11.3g}"
+            f"{r['certified_share']:>8.1%}"
+        )
+    print()
+    for run, checks in claims.items():
+        for name, ok in checks.items():
+            print(f"{run:<14} {name:<44} {'holds' if ok else 'FAILS'}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    numbers = {"settings": vars(args), "rows": rows, "claims": claims}
+    (out / "certified_bounds.json").write_text(json.dumps(numbers, indent=2))
+    save_figure(_figure(rows), out / "certified_bounds", numbers)
+
+
+def _report(certificate: dict) -> str:
+    lines = []
+    for dim in certificate["dims"]:
+        tests = ", ".join(
+            f"{t['width']:.3g}: {t['worse']:.0%}{'' if t['passed'] else ' x'}" for t in dim["tests"]
+        )
+        lines.append(f"  {dim['name']}: share of transitions worse at width {tests}")
+    joint = certificate["joint"][-1]
+    lines.append(f"  jointly: factor {joint['scale']:.3g}, {joint['worse']:.0%} worse")
+    return "\n".join(lines)
+
+
+def _claims(task: str, certified, span) -> dict[str, bool]:
+    width = (certified.flat()[1] - certified.flat()[0]).tolist()
+    if task == "reacher":
+        return {
+            "wrist certified below 2% of its range": width[1] < 0.02 * span[1],
+            "shoulder certified wider than pi": width[0] > math.pi,
+        }
+    low, high = certified["position"]
+    g = PointMassTask().goal_range
+    return {
+        "positions reach the test goals (+-0.25)": bool((low <= -g).all() and (high >= g).all()),
+        "velocities below 5% of their range": all(
+            w < 0.05 * s for w, s in zip(width[2:], span[2:])
+        ),
+    }
+
+
+def _figure(rows: list[dict]) -> Figure:
+    tasks = sorted({r["task"] for r in rows})
+    fig = Figure(figsize=(5 * len(tasks), 3.5))
+    for ax, task in zip(fig.subplots(1, len(tasks), squeeze=False)[0], tasks, strict=True):
+        mine = [r for r in rows if r["task"] == task]
+        dims = list(dict.fromkeys(r["dim"] for r in mine))
+        for i, dim in enumerate(dims):
+            these = [r for r in mine if r["dim"] == dim]
+            ax.scatter([i - 0.1] * len(these), [r["learned_share"] for r in these], c="C0",
+                       label="learned (Eq. 2)" if i == 0 else None)  # fmt: skip
+            ax.scatter([i + 0.1] * len(these), [r["certified_share"] for r in these], c="C1",
+                       label="certified" if i == 0 else None)  # fmt: skip
+        ax.set_xticks(range(len(dims)), dims)
+        ax.set_yscale("symlog", linthresh=1e-3)
+        ax.set_ylabel("width / data's range")
+        ax.set_title(task)
+        ax.legend()
+    return fig
+
+
+if __name__ == "__main__":
+    main()
