@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from matplotlib.figure import Figure
@@ -14,9 +15,13 @@ from tensordict import NestedKey, TensorDictBase
 from torchrl_edas.augment import augment
 from torchrl_edas.bounds import TranslationBounds, key_str
 
+if TYPE_CHECKING:
+    from torchrl_edas.experiments.tasks.maze import MazeTask
+
 __all__ = [
     "coverage",
     "plot_bounds_history",
+    "plot_maze",
     "plot_noisy_point_mass",
     "plot_point_mass_augmentation",
     "plot_reacher_goals",
@@ -392,6 +397,116 @@ def plot_noisy_point_mass(
         "x_positive_fraction": (clean.get(position_key)[:, 0] > 0).double().mean().item(),
         "noise_norm_max": noise.max().item(),
         "noise_norm_mean_where_noisy": noise[noise > 0].mean().item() if (noise > 0).any() else 0.0,
+    }
+    save_figure(fig, path, numbers)
+    return numbers
+
+
+def _maze_cells(task: MazeTask, points: torch.Tensor) -> dict:
+    """Where ``points [n, 2]`` fall: the share of free cells, train and test goal cells that
+    hold one, and the share of points inside wall cells (or outside the maze)."""
+    cells = task.xy_to_cell(points.to(torch.float64))
+    free = task.is_free(cells)
+    held = cells[free].unique(dim=0)
+
+    def share(group: torch.Tensor) -> float:
+        return (group[:, None] == held).all(-1).any(-1).double().mean().item() if len(held) else 0.0
+
+    return {
+        "n": len(points),
+        "free_cells_held": share(task.free_cells),
+        "train_cells_held": share(task.train_cells),
+        "test_cells_held": share(task.test_cells),
+        "in_walls": (~free).double().mean().item() if len(points) else 0.0,
+    }
+
+
+def plot_maze(
+    task: MazeTask,
+    data: TensorDictBase,
+    path: str | Path,
+    *,
+    accepted: torch.Tensor | None = None,
+    rejected: torch.Tensor | None = None,
+    max_points: int = 20000,
+) -> dict:
+    """A Point Maze and what a dataset covers, optionally with augmented samples.
+
+    Draws the walls, the train goal cells (green) and test goal cells (blue) of ``task``,
+    the positions of ``data`` (grey: its coverage), the ends of its trajectories (black
+    crosses), and, if given, the positions of accepted (blue dots) and rejected (red
+    crosses) augmented samples. Coordinates are the env's ``(x, y)``.
+
+    Args:
+        task: the :class:`~torchrl_edas.experiments.tasks.MazeTask`.
+        data: transitions with ``"observation"`` (position first) and ``("next",
+            "observation")``, ``("next", "done")`` at each trajectory's last step.
+        path: where the PNG goes; the JSON (the split's cells and, per set of points, the
+            share of free, train and test cells holding one and the share inside walls)
+            goes next to it.
+
+    Keyword Args:
+        accepted, rejected: positions ``[n, 2]`` (or states ``[n, >= 2]``, position first).
+        max_points: at most this many data positions are drawn (evenly strided); the
+            numbers use all of them.
+
+    Returns:
+        The numbers written to the JSON.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_edas.experiments.tasks import MazeTask, maze_dataset
+        >>> task = MazeTask("PointMaze_UMaze-v3")
+        >>> data = maze_dataset("PointMaze_UMaze-v3", 3, steps=200)
+        >>> out = plot_maze(task, data, Path(tempfile.mkdtemp()) / "maze",
+        ...                 rejected=torch.tensor([[0.0, 0.0]]))
+        >>> out["ends"]["train_cells_held"] > 0, out["ends"]["test_cells_held"]
+        (True, 0.0)
+        >>> out["rejected"]["in_walls"]
+        1.0
+    """
+    positions = data.get("observation")[:, :2].to(torch.float64)
+    ends = data.get(("next", "observation"))[data.get(("next", "done")).reshape(-1)][:, :2]
+    points = {"data": positions, "ends": ends.to(torch.float64)}
+    for name, value in (("accepted", accepted), ("rejected", rejected)):
+        if value is not None:
+            value = torch.as_tensor(value)
+            if value.ndim != 2 or value.shape[-1] < 2:
+                raise ValueError(f"{name} must be [n, 2] (or [n, >= 2]), got {tuple(value.shape)}")
+            points[name] = value[:, :2].to(torch.float64)
+    fig = Figure(figsize=(0.55 * task.walls.shape[1] + 2, 0.55 * task.walls.shape[0] + 1))
+    ax = fig.subplots()
+    size = task.cell_size
+    for cells, colour in (((task.walls).nonzero(), "0.35"), (task.train_cells, "tab:green"),
+                          (task.test_cells, "tab:blue")):  # fmt: skip
+        alpha = 1.0 if colour == "0.35" else 0.25
+        for x, y in task.cell_to_xy(cells).tolist():
+            ax.add_patch(
+                Rectangle((x - size / 2, y - size / 2), size, size, color=colour, alpha=alpha, lw=0)
+            )
+    stride = max(1, len(positions) // max_points)
+    shown = positions[::stride]
+    ax.scatter(shown[:, 0], shown[:, 1], s=1, c="0.5", alpha=0.3, label="data positions")
+    ax.scatter(ends[:, 0], ends[:, 1], s=12, c="k", marker="x", label="trajectory ends")
+    styles = {"accepted": ("tab:blue", "."), "rejected": ("tab:red", "x")}
+    for name, (colour, marker) in styles.items():
+        if name in points:
+            p = points[name]
+            ax.scatter(p[:, 0], p[:, 1], s=6, c=colour, marker=marker, alpha=0.6, label=name)
+    corners = task.cell_to_xy(torch.tensor([[0, 0], [n - 1 for n in task.walls.shape]]))
+    low, high = corners.min(0).values - size / 2, corners.max(0).values + size / 2
+    ax.set_xlim(low[0].item(), high[0].item())
+    ax.set_ylim(low[1].item(), high[1].item())
+    ax.set_aspect("equal")
+    ax.set_title(f"{task.env_id}: green train goal cells, blue test goal cells", fontsize=9)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8)
+    numbers = {
+        "env_id": task.env_id,
+        "transitions": len(positions),
+        "free_cells": len(task.free_cells),
+        "train_cells": task.train_cells.tolist(),
+        "test_cells": task.test_cells.tolist(),
+        **{name: _maze_cells(task, p) for name, p in points.items()},
     }
     save_figure(fig, path, numbers)
     return numbers

@@ -1,4 +1,5 @@
-"""Goal-conditioned dm_control tasks and the paper's datasets (evaluation: ``..evaluation``)."""
+"""Goal-conditioned dm_control tasks, Point Mazes and their datasets (evaluation: ``..evaluation``,
+for the mazes ``.maze``)."""
 
 import os
 import sys
@@ -18,6 +19,16 @@ from torchrl_edas.experiments.tasks.datasets import (
     reacher_dataset,
 )
 from torchrl_edas.experiments.tasks.env import GoalEnv
+from torchrl_edas.experiments.tasks.maze import (
+    MazeEvaluator,
+    MazeTask,
+    maze_dataset,
+    maze_expert_policy,
+    maze_split_evaluators,
+    ogbench_task_evaluator,
+    translation_error,
+    translation_validity,
+)
 from torchrl_edas.experiments.tasks.physics import BatchedPhysics
 from torchrl_edas.experiments.tasks.point_mass import PointMassTask
 from torchrl_edas.experiments.tasks.reacher import ReacherTask
@@ -28,12 +39,20 @@ __all__ = [
     "GoalConditioning",
     "GoalEnv",
     "GoalTask",
+    "MazeEvaluator",
+    "MazeTask",
     "PointMassTask",
     "ReacherTask",
     "ScriptedController",
     "collect",
+    "maze_dataset",
+    "maze_expert_policy",
+    "maze_split_evaluators",
     "noisy_point_mass_dataset",
+    "ogbench_task_evaluator",
     "point_mass_dataset",
     "reacher_dataset",
     "scripted_policy",
+    "translation_error",
+    "translation_validity",
 ]
