@@ -4,15 +4,17 @@
     python examples/crr_point_mass.py --help     # every setting, from the config below
 
 Dataset (100 noisy scripted trajectories, all ending at rest at (0, 0)) -> dynamics model ->
-learned translation bounds -> offline goal-conditioned CRR trained four ways on the same data
-and seed -> evaluation on train goals (the centre) and test goals (elsewhere in the arena) ->
-figures and ``results.json`` (layout: ``torchrl_edas.experiments.results.results_document``). Every
-stage is cached in ``--output-dir``: a re-run, or a run killed midway, resumes.
+learned translation bounds, certified on held-out trajectories -> offline goal-conditioned
+CRR trained four ways on the same data and seed -> evaluation on train goals (the centre)
+and test goals (elsewhere in the arena) -> figures and ``results.json`` (layout:
+``torchrl_edas.experiments.results.results_document``). Every stage is cached in
+``--output-dir``: a re-run, or a run killed midway, resumes.
 
-Variants: ``none`` (no augmentation), ``edas`` (translations from the learned bounds,
-on the fly, after hindsight relabelling), ``oracle`` (translations over the known arena,
-positions only), ``bc_edas`` (behaviour cloning on the EDAS batches: does the critic matter?);
-``--variants ... bc_none`` adds plain behaviour cloning without augmentation.
+Variants: ``none`` (no augmentation), ``edas`` (translations from the certified bounds, or
+the learned ones as fitted with ``--bounds learned``, on the fly, after hindsight
+relabelling), ``oracle`` (translations over the known arena, positions only), ``bc_edas``
+(behaviour cloning on the EDAS batches: does the critic matter?); ``--variants ... bc_none``
+adds plain behaviour cloning without augmentation.
 Networks read the state and goal, standardized with the data's statistics (the goal with
 the position's), never ``goal - position``, which would make the task translation-invariant
 by construction and hide what EDAS does. Results: docs/results.md.
@@ -23,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 
 from torchrl_edas import TranslationBounds, symmetry_report
-from torchrl_edas.experiments.config import EDASConfig, parse_config
+from torchrl_edas.experiments.config import CertifiedConfig, parse_config
 from torchrl_edas.experiments.evaluation import split_evaluators
 from torchrl_edas.experiments.example import ExampleRun
 from torchrl_edas.experiments.pipeline import Variant
@@ -43,7 +45,7 @@ VARIANTS = ("none", "edas", "oracle", "bc_edas", "bc_none")
 
 
 @dataclasses.dataclass
-class Config(EDASConfig):
+class Config(CertifiedConfig):
     """EDAS + offline CRR on goal-conditioned Point Mass (docs/results.md)."""
 
     output_dir: str = "runs/crr_point_mass"
@@ -78,8 +80,13 @@ def main(cfg: Config) -> dict:
     # Steps 1 and 2: a dynamics model f(s, a) -> s', then the largest translations under
     # which it stays equivariant (Eq. 2), and the entropy-only ablation (Fig. 3a).
     edas = run.learn_bounds(data, state_keys=STATE_KEYS)
-    bounds = edas["bounds"]
-    print(bounds)
+    print(edas["bounds"])
+    # Each dimension cut to the width held-out trajectories support (--bounds learned: not).
+    checked = run.certify(
+        data, edas, lambda: point_mass_dataset(cfg.held_out, seed=1000 + cfg.seed)
+    )
+    bounds = checked["use"]
+    print(f"{cfg.bounds} bounds used:", bounds)
     report = symmetry_report(bounds, data)
     print(report)
     # The oracle knows the arena: positions shift anywhere within it, velocities never.
@@ -121,6 +128,8 @@ def main(cfg: Config) -> dict:
     return run.finish(
         variants=returns,
         bounds=bounds,
+        learned_bounds=edas["bounds"].to_dict(),
+        certificate=checked["certificate"],
         entropy_only_bounds=edas["ablation_bounds"].to_dict(),
         symmetry_report=report.splitlines(),
         claims=point_mass_claims(returns, bounds, data, task),

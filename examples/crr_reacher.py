@@ -8,8 +8,9 @@ the dynamics are equivariant to shoulder offsets, and not to wrist offsets (the 
 sets the arm's inertia and has joint limits) nor to velocity offsets. Data: 100 noisy
 scripted trajectories, each to its own train goal (shoulder in the half circle
 [-pi/2, pi/2)); test goals have the shoulder in the other half (paper Fig. 4, Fig. 5d).
-Variants: CRR with no augmentation (``none``), learned bounds (``edas``) and the known
-symmetry (``oracle``), and behaviour cloning without and with EDAS (``bc_none``,
+Variants: CRR with no augmentation (``none``), the learned bounds certified on held-out
+trajectories (``edas``; ``--bounds learned`` uses them as fitted) and the known symmetry
+(``oracle``), and behaviour cloning without and with EDAS (``bc_none``,
 ``bc_edas``): on this data BC beats CRR (docs/results.md), so the BC pair shows what EDAS
 does for a policy learner that works here. Same stages, caching and ``results.json`` layout
 as ``crr_point_mass.py``.
@@ -21,7 +22,7 @@ import dataclasses
 import math
 
 from torchrl_edas import TranslationBounds, symmetry_report
-from torchrl_edas.experiments.config import EDASConfig, parse_config
+from torchrl_edas.experiments.config import CertifiedConfig, parse_config
 from torchrl_edas.experiments.evaluation import split_evaluators
 from torchrl_edas.experiments.example import ExampleRun
 from torchrl_edas.experiments.pipeline import Variant
@@ -40,7 +41,7 @@ OBJECTIVES = {"equivariance": "Eq. 2", "relative": "Eq. 4"}
 
 
 @dataclasses.dataclass
-class Config(EDASConfig):
+class Config(CertifiedConfig):
     """EDAS + offline CRR on goal-conditioned Planar Reacher (hard) (docs/results.md)."""
 
     output_dir: str = "runs/crr_reacher"
@@ -75,8 +76,15 @@ def main(cfg: Config) -> dict:
 
     # Steps 1 and 2: dynamics model, then bounds and the entropy-only ablation.
     edas = run.learn_bounds(data, state_keys=STATE_KEYS, objective=cfg.objective)
-    bounds = edas["bounds"]
-    print(bounds)
+    print(edas["bounds"])
+    # Each dimension cut to the width held-out trajectories support (--bounds learned: not);
+    # the shoulder is an angle, which the check wraps (a turn past pi is the same state).
+    checked = run.certify(
+        data, edas, lambda: reacher_dataset(cfg.held_out, seed=1000 + cfg.seed),
+        periods={"position": [2 * math.pi, None]},
+    )  # fmt: skip
+    bounds = checked["use"]
+    print(f"{cfg.bounds} bounds used:", bounds)
     report = symmetry_report(bounds, data)
     print(report)
     # The oracle knows the symmetry: any shoulder rotation, nothing else.
@@ -116,6 +124,8 @@ def main(cfg: Config) -> dict:
     return run.finish(
         variants=returns,
         bounds=bounds,
+        learned_bounds=edas["bounds"].to_dict(),
+        certificate=checked["certificate"],
         entropy_only_bounds=edas["ablation_bounds"].to_dict(),
         symmetry_report=report.splitlines(),
         claims=reacher_claims(returns, bounds, data),

@@ -16,7 +16,7 @@ import tyro
 
 from torchrl_edas.experiments.training import TrainConfig
 
-__all__ = ["EDASConfig", "ExperimentConfig", "parse_config"]
+__all__ = ["CertifiedConfig", "EDASConfig", "ExperimentConfig", "parse_config"]
 
 C = TypeVar("C")
 
@@ -52,6 +52,7 @@ class EDASConfig(ExperimentConfig):
     """Gradient steps of the dynamics model (step 1)."""
     bound_steps: int = 1500
     """Adam steps of the bound learner (step 2), also for the comparison fit."""
+
     lambda_e: float | None = None
     """Weight of the bound objective's entropy term (tolerance, for Eq. 4), dimensionless;
     None: BoundLearner's default (docs/design-notes.md says how it was chosen)."""
@@ -123,6 +124,21 @@ class EDASConfig(ExperimentConfig):
             return self.workers
         affinity = getattr(os, "sched_getaffinity", None)
         return len(affinity(0)) if affinity else os.cpu_count() or 1
+
+
+@dataclasses.dataclass
+class CertifiedConfig(EDASConfig):
+    """An EDAS example whose learned bounds are certified on held-out data before use."""
+
+    bounds: str = "certified"
+    """Which bounds EDAS translates by: certified (the learned ones, each dimension cut to the
+    width held-out data support: torchrl_edas.certify_bounds) or learned (Eq. 2 as fitted)."""
+    held_out: int = 20
+    """Held-out trajectories (seed 1000 + seed) that certify the bounds."""
+    ensemble: int = 4
+    """Dynamics models that certify the bounds: step 1's and this many minus one more."""
+
+    QUICK: ClassVar[dict[str, Any]] = {**EDASConfig.QUICK, "held_out": 2, "ensemble": 2}
 
 
 def parse_config(cls: type[C], argv: Sequence[str] | None = None) -> C:

@@ -17,8 +17,13 @@ from typing import Any
 from tensordict import NestedKey, TensorDict, TensorDictBase
 
 from torchrl_edas.bounds import TranslationBounds
-from torchrl_edas.experiments.config import EDASConfig
-from torchrl_edas.experiments.pipeline import Variant, learn_bounds, train_variants
+from torchrl_edas.experiments.config import CertifiedConfig, EDASConfig
+from torchrl_edas.experiments.pipeline import (
+    Variant,
+    certify_learned,
+    learn_bounds,
+    train_variants,
+)
 from torchrl_edas.experiments.results import results_document, write_results
 from torchrl_edas.experiments.stages import start_run
 
@@ -93,6 +98,37 @@ class ExampleRun:
             logger=self.logger if log else None,
             progress=cfg.progress,
         )
+
+    def certify(
+        self,
+        data: TensorDictBase,
+        fit: Mapping[str, Any],
+        held_out: Callable[[], TensorDictBase],
+        *,
+        periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
+    ) -> dict[str, Any]:
+        """The learned bounds of ``fit`` (:meth:`learn_bounds`' result) certified on the
+        transitions ``held_out()`` builds, with an ensemble of ``cfg.ensemble`` dynamics models
+        (:func:`~torchrl_edas.experiments.pipeline.certify_learned`); ``"use"`` holds the
+        bounds ``cfg.bounds`` chooses (``cfg``: a :class:`CertifiedConfig`)."""
+        cfg = self.cfg
+        if not isinstance(cfg, CertifiedConfig):
+            raise TypeError(f"certify needs a CertifiedConfig, got {type(cfg).__name__}")
+        if cfg.bounds not in ("certified", "learned"):
+            raise ValueError(f"bounds must be 'certified' or 'learned', got {cfg.bounds!r}")
+        out = certify_learned(
+            self.stages,
+            held_out(),
+            fit["bounds"],
+            fit["model"],
+            data,
+            ensemble=cfg.ensemble,
+            dynamics_steps=cfg.dynamics_steps,
+            periods=periods,
+            seed=cfg.seed,
+            progress=cfg.progress,
+        )
+        return {**out, "use": out["bounds"] if cfg.bounds == "certified" else fit["bounds"]}
 
     def train(
         self,

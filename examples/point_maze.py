@@ -1,0 +1,217 @@
+"""EDAS in a maze, where the translation symmetry holds in free space but not at the walls.
+
+    python examples/point_maze.py --env-id PointMaze_UMaze-v3   # any PointMaze_* id, or
+    python examples/point_maze.py --env-id pointmaze-medium-navigate-v0   # OGBench's
+    python examples/point_maze.py --help                        # every setting
+
+Dataset (a BFS planner and a noisy PD expert; every trajectory ends at rest on a goal in the
+*train goal cells*, the third of the maze nearest one corner, starting anywhere) -> dynamics
+model -> learned bounds (Eq. 2) -> an ensemble of dynamics models calibrated on held-out
+trajectories, which certifies the bounds per dimension and judges each translated transition
+(:class:`~torchrl_edas.ValidityCheck`) -> the simulator's ground truth of how many translated
+transitions are physically valid, without and with that check -> offline goal-conditioned
+CRR and IQL, each without augmentation, with EDAS and with EDAS + validity -> success on
+train goals and on test goals (the farthest third of the maze, where no trajectory ended).
+Every stage is cached in ``--output-dir``. Results: docs/results.md ("Point Maze").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any, ClassVar
+
+import torch
+
+from torchrl_edas import EquivariantAugment, symmetry_report
+from torchrl_edas.experiments.config import CertifiedConfig, parse_config
+from torchrl_edas.experiments.example import ExampleRun
+from torchrl_edas.experiments.pipeline import Variant
+from torchrl_edas.experiments.plots import plot_maze, plot_returns
+from torchrl_edas.experiments.results import claim
+from torchrl_edas.experiments.tasks import (
+    MazeTask,
+    maze_dataset,
+    maze_split_evaluators,
+    translation_validity,
+)
+from torchrl_edas.experiments.training import offline_buffer
+from torchrl_edas.utils import make_generator
+
+STATE_KEYS = ["observation"]  # [x, y, vx, vy] (OGBench: [x, y])
+# Both goals live in the observation's first two coordinates and move with them.
+GOAL_KEYS = {"desired_goal": ("observation", [0, 1]), "achieved_goal": ("observation", [0, 1])}
+OBS_KEYS = ["observation", "desired_goal"]
+VARIANTS = ("none", "edas", "edas_valid", "iql_none", "iql_edas", "iql_edas_valid")
+
+
+@dataclasses.dataclass
+class Config(CertifiedConfig):
+    """EDAS + offline CRR and IQL on a goal-conditioned Point Maze (docs/results.md)."""
+
+    env_id: str = "PointMaze_UMaze-v3"
+    """The maze: any Gymnasium-Robotics PointMaze_* id or OGBench pointmaze-* id."""
+    output_dir: str = "runs/point_maze"
+    """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
+    num_trajectories: int = 200
+    """Trajectories in the dataset (one goal each, in the train goal cells)."""
+    bounds: str = "learned"
+    """Which bounds EDAS translates by: learned (Eq. 2's one box for the maze, which the
+    validity check then filters per transition) or certified (the box cut, per dimension, to
+    the width held-out data support everywhere: in a maze, the walls)."""
+    ensemble: int = 3
+    """Dynamics models of the validity check: step 1's and this many minus one more."""
+    validity_batches: int = 20
+    """Batches of 256 whose translated transitions the simulator checks (ground truth)."""
+    crr_steps: int = 3000
+    """Gradient steps of each offline policy (CRR and IQL)."""
+    eval_episodes: int = 50
+    """Episodes per split (train goals, test goals), one goal each."""
+    eval_steps: int | None = None
+    """Steps per evaluation episode; None: the env's own episode length."""
+    variants: tuple[str, ...] = VARIANTS
+    """Which of none, edas, edas_valid (CRR) and iql_none, iql_edas, iql_edas_valid."""
+
+    QUICK: ClassVar[dict[str, Any]] = {
+        **CertifiedConfig.QUICK,
+        "num_trajectories": 6,
+        "validity_batches": 2,
+        "eval_episodes": 3,
+    }
+
+
+def main(cfg: Config) -> dict:
+    run = ExampleRun(cfg, "point_maze", known=VARIANTS)
+    task = MazeTask(cfg.env_id)
+    data = run.dataset(lambda: maze_dataset(cfg.env_id, cfg.num_trajectories, seed=cfg.seed,
+                                            task=task, progress=cfg.progress))  # fmt: skip
+
+    # Steps 1 and 2: one box of offsets for the whole maze (Eq. 2).
+    edas = run.learn_bounds(data, state_keys=STATE_KEYS, ablation=None)
+    print(edas["bounds"])
+    # The ensemble that certifies the box per dimension and judges each translation.
+    checked = run.certify(
+        data, edas, lambda: maze_dataset(cfg.env_id, cfg.held_out, seed=1000 + cfg.seed, task=task)
+    )
+    bounds = checked["use"]
+    print(f"{cfg.bounds} bounds used:", bounds)
+    check = checked["check"]
+    report = symmetry_report(bounds, data)
+    print(report)
+
+    # Ground truth: which translated transitions does the simulator itself make?
+    validity = run.stages.run(
+        "validity", lambda: ground_truth(task, data, bounds, check, cfg), kind="json"
+    )
+    for name, row in validity["rates"].items():
+        print(f"{name}: {row['valid']:.1%} physically valid, {row['translated']:.1%} translated")
+
+    crr, iql = {}, {"learner": "iql"}
+    variants = {
+        "none": Variant(**crr),
+        "edas": Variant(bounds=bounds, **crr),
+        "edas_valid": Variant(bounds=bounds, validity=check, **crr),
+        "iql_none": Variant(**iql),
+        "iql_edas": Variant(bounds=bounds, **iql),
+        "iql_edas_valid": Variant(bounds=bounds, validity=check, **iql),
+    }
+    evaluators = maze_split_evaluators(
+        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
+    )
+    returns = run.train(
+        data, variants, evaluators, in_keys=OBS_KEYS, goal_keys=GOAL_KEYS, reward_fn=task.reward,
+        achieved_key="achieved_goal", goal_key="desired_goal",
+    )  # fmt: skip
+    for evaluator in evaluators.values():
+        evaluator.close()
+
+    out = run.output_dir
+    samples = validity["samples"]
+    plot_maze(task, data, out / "maze_validity",
+              accepted=torch.tensor(samples["accepted"]).reshape(-1, 2),
+              rejected=torch.tensor(samples["rejected"]).reshape(-1, 2))  # fmt: skip
+    plot_returns(returns, out / "returns")
+    return run.finish(
+        variants=returns,
+        bounds=bounds,
+        learned_bounds=edas["bounds"].to_dict(),
+        certified_bounds=checked["bounds"].to_dict(),
+        certificate=checked["certificate"],
+        symmetry_report=report.splitlines(),
+        validity=validity["rates"],
+        claims=maze_claims(returns, validity["rates"]),
+    )
+
+
+def ground_truth(task: MazeTask, data, bounds, check, cfg: Config) -> dict:
+    """The simulator's verdict on ``validity_batches`` batches of 256, translated by
+    ``bounds`` alone and with ``check`` after 0, 1 and 3 redraws: the share of translated
+    transitions that are physically valid and the share of the batch that was translated.
+    Plus, for the figure, where one draw of offsets for 3,000 transitions puts them, and
+    whether the check accepts each."""
+    rates = {}
+    for name, validity, redraws in (
+        ("edas", None, 0),
+        ("edas_valid_redraws0", check, 0),
+        ("edas_valid", check, 1),
+        ("edas_valid_redraws3", check, 3),
+    ):
+        rb = offline_buffer(data, batch_size=256, generator=make_generator(seed=cfg.seed))
+        augment = EquivariantAugment(
+            bounds,
+            goal_keys=GOAL_KEYS,
+            validity=validity,
+            redraws=redraws,
+            generator=make_generator(seed=cfg.seed),
+        )
+        valid, moved = [], []
+        for _ in range(cfg.validity_batches):
+            raw = rb.sample()
+            batch = augment(raw.clone())
+            offset = batch["edas", "offset", "observation"]
+            translated = (offset != 0).any(-1)
+            valid.append(translation_validity(task, raw[translated], offset[translated]))
+            moved.append(translated)
+        valid, moved = torch.cat(valid), torch.cat(moved)
+        rates[name] = {
+            "valid": valid.double().mean().item(),
+            "translated": moved.double().mean().item(),
+            "checked": len(valid),
+        }
+    raw = data[torch.randint(len(data), (3000,), generator=make_generator(seed=cfg.seed))]
+    offsets = bounds.sample(3000, generator=make_generator(seed=cfg.seed))["observation"]
+    offsets = offsets.to(raw["observation"].dtype)
+    accepted = check(raw, offsets)
+    target = raw["observation"][:, :2] + offsets[:, :2]
+    samples = {"accepted": target[accepted].tolist(), "rejected": target[~accepted].tolist()}
+    return {"rates": rates, "samples": samples}
+
+
+def maze_claims(variants, rates) -> dict:
+    """The issue's claims for the mazes, checked on this run's numbers (docs/results.md)."""
+    claims = {
+        "validity_99": claim(
+            "with the validity check, >= 99% of the translated transitions are physically valid",
+            rates["edas_valid"]["valid"],
+            rates["edas_valid"]["valid"] >= 0.99,
+        ),
+        "kept_half": claim(
+            "with the validity check, >= half of the translations are kept",
+            {"with": rates["edas_valid"]["translated"], "without": rates["edas"]["translated"]},
+            rates["edas_valid"]["translated"] >= 0.5 * rates["edas"]["translated"],
+        ),
+    }
+    success = {n: {s: v[s]["success"] for s in v} for n, v in variants.items()}
+    for prefix in ("", "iql_"):
+        none, valid = f"{prefix}none", f"{prefix}edas_valid"
+        if none in success and valid in success:
+            claims[f"{valid}_at_least_{none}_on_test"] = claim(
+                "test-goal success with validity at least that of no augmentation",
+                {"edas_valid": success[valid]["test"], "none": success[none]["test"]},
+                success[valid]["test"] >= success[none]["test"],
+            )
+    return claims
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(parse_config(Config))["claims"], indent=2))
