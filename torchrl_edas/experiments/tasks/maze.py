@@ -741,6 +741,25 @@ def maze_dataset(
 # ----- ground truth ----------------------------------------------------------------------
 
 
+def _offsets(task: MazeTask, data: TensorDictBase, offsets: torch.Tensor) -> torch.Tensor:
+    """``offsets`` checked against ``data`` and widened to ``[N, obs_dim]`` float64."""
+    if data.batch_dims != 1:
+        raise ValueError(
+            f"data must have one batch dimension, got batch_size {tuple(data.batch_size)}"
+        )
+    _check_last(data.get("observation"), task.observation_dim, "data['observation']")
+    n = data.batch_size[0]
+    offsets = torch.as_tensor(offsets, dtype=torch.float64)
+    if offsets.shape == (n, 2) and task.observation_dim == 4:
+        offsets = torch.cat([offsets, offsets.new_zeros(n, 2)], -1)
+    if offsets.shape != (n, task.observation_dim):
+        raise ValueError(
+            f"offsets must be [{n}, {task.observation_dim}] (or [{n}, 2], positions only) "
+            f"for {n} transitions, got {tuple(offsets.shape)}"
+        )
+    return offsets
+
+
 def translation_error(
     task: MazeTask, data: TensorDictBase, offsets: torch.Tensor, *, chunk: int = 65536
 ) -> torch.Tensor:
@@ -751,7 +770,8 @@ def translation_error(
     positions only), the simulator is set to ``s + u`` (``qpos = x, y + u[:2]``, ``qvel =
     vx, vy + u[2:]``), steps once under ``a`` as the env steps (same clipping, same frame
     skip; from a cold solver start), and the result is compared with ``s' + u``: the
-    largest absolute difference over the state's coordinates.
+    largest absolute difference over the state's coordinates. ``chunk`` transitions go to
+    ``mujoco.rollout`` at a time.
 
     Examples:
         >>> task = MazeTask("PointMaze_Open-v3")
@@ -760,49 +780,38 @@ def translation_error(
         >>> float(error.max()) < 1e-12
         True
     """
-    obs = data.get("observation")
-    n = obs.shape[0]
-    if data.batch_dims != 1:
-        raise ValueError(
-            f"data must have one batch dimension, got batch_size {tuple(data.batch_size)}"
-        )
-    _check_last(obs, task.observation_dim, "data['observation']")
-    offsets = torch.as_tensor(offsets, dtype=torch.float64)
-    if offsets.ndim == 2 and offsets.shape == (n, 2) and task.observation_dim == 4:
-        offsets = torch.cat([offsets, offsets.new_zeros(n, 2)], -1)
-    if offsets.shape != (n, task.observation_dim):
-        raise ValueError(
-            f"offsets must be [{n}, {task.observation_dim}] (or [{n}, 2], positions only) "
-            f"for {n} transitions, got {tuple(offsets.shape)}"
-        )
-    start = (obs.to(torch.float64) + offsets).numpy()
+    offsets = _offsets(task, data, offsets)
+    start = (data.get("observation").to(torch.float64) + offsets).numpy()
     action = data.get("action").to(torch.float64).numpy()
     target = (data.get(("next", "observation")).to(torch.float64) + offsets).numpy()
-    errors = [
-        np.abs(
-            _rollout_step(task, start[i : i + chunk], action[i : i + chunk]) - target[i : i + chunk]
-        ).max(-1)
-        for i in range(0, n, chunk)
-    ]
-    return (
-        torch.from_numpy(np.concatenate(errors)) if errors else torch.zeros(0, dtype=torch.float64)
-    )
+    errors = [np.zeros(0)]
+    for i in range(0, len(start), chunk):
+        step = _rollout_step(task, start[i : i + chunk], action[i : i + chunk])
+        errors.append(np.abs(step - target[i : i + chunk]).max(-1))
+    return torch.from_numpy(np.concatenate(errors))
 
 
 def translation_validity(
     task: MazeTask, data: TensorDictBase, offsets: torch.Tensor, *, atol: float = 1e-5
 ) -> torch.Tensor:
-    """Whether each translated transition is one the simulator makes: bool ``[N]``.
+    """Whether each translated transition is one the env can make: bool ``[N]``.
 
-    ``translation_error(task, data, offsets) <= atol`` (see :func:`translation_error`).
+    Valid when the simulator reproduces it, ``translation_error(task, data, offsets) <=
+    atol`` (see :func:`translation_error`), and both translated states are ones the ball
+    can be in: its centre in a free cell of the maze. The second condition is needed: the
+    simulator alone lets a ball whose centre sits deep inside a wall block move freely (the
+    nearest face of the block is then its bottom, at the height of the ball's centre, and
+    the contact pushes along z only), and a ball outside the maze is in free space.
+
     Why ``atol = 1e-5``: the errors fall in two groups, far apart. Translations that keep
     the ball in free space reproduce the data to rounding (~1e-15); so do untranslated
     transitions, but for those in wall contact, where the env's solver starts from the
     previous step's accelerations and the check from zero, which moves them by up to
-    ~4e-6 (measured on Medium). A translation that changes a contact (a ball put into a
-    wall, or one pulled off it) changes the step by 1e-4 to 1 (most by > 1e-2), and a
-    velocity offset ``du`` by ~``dt * du`` (1e-3 for 0.1 m/s on Gymnasium's 0.01 s step):
-    damping and the position update see it. ``1e-5`` sits in the gap.
+    ~4e-6 (measured on Medium under random actions; the expert's data has no such
+    transitions). A translation that changes a contact (a ball pushed into a wall, or one
+    pulled off it) changes the step by 1e-4 to several units (most by > 1e-2), and a
+    velocity offset ``du`` by about ``dt * du`` (1e-3 for 0.1 m/s on Gymnasium's 0.01 s
+    step): damping and the position update both see it. ``1e-5`` sits in the gap.
 
     Examples:
         >>> task = MazeTask("PointMaze_Open-v3")
@@ -815,7 +824,12 @@ def translation_validity(
     """
     if atol <= 0:
         raise ValueError(f"atol must be > 0, got {atol}")
-    return translation_error(task, data, offsets) <= atol
+    offsets = _offsets(task, data, offsets)
+    admissible = [
+        task.is_free(task.xy_to_cell(data.get(key).to(torch.float64)[:, :2] + offsets[:, :2]))
+        for key in ("observation", ("next", "observation"))
+    ]
+    return (translation_error(task, data, offsets) <= atol) & admissible[0] & admissible[1]
 
 
 # ----- evaluation ------------------------------------------------------------------------
