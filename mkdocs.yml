@@ -28,6 +28,7 @@ nav:
       - Per-trajectory offsets with SliceSampler: how-to/per-trajectory-offsets.md
       - A custom dynamics model: how-to/custom-dynamics-model.md
       - Save and load bounds: how-to/save-load-bounds.md
+      - Certified bounds and per-sample validity: how-to/certify-and-validity.md
       - TorchRL dataset classes (Minari, D4RL): how-to/torchrl-datasets.md
   - Results: results.md
   - Reliability: reliability.md
@@ -38,6 +39,8 @@ nav:
           - TranslationBounds, uniform_offsets: api/bounds.md
           - DynamicsModel: api/dynamics.md
           - BoundLearner, symmetry_report: api/learner.md
+          - certify_bounds, Certificate: api/certify.md
+          - ValidityCheck, equivariance_errors: api/validity.md
           - EquivariantAugment, augment: api/augment.md
           - HindsightRelabel: api/relabel.md
           - Networks: api/networks.md

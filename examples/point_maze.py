@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from torchrl_edas import EquivariantAugment, symmetry_report
+from torchrl_edas import EquivariantAugment, TranslationBounds, symmetry_report
 from torchrl_edas.experiments.config import CertifiedConfig, parse_config
 from torchrl_edas.experiments.example import ExampleRun
 from torchrl_edas.experiments.pipeline import Variant
@@ -55,16 +55,12 @@ class Config(CertifiedConfig):
     """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
     num_trajectories: int = 200
     """Trajectories in the dataset (one goal each, in the train goal cells)."""
-    bounds: str = "learned"
-    """Which bounds EDAS translates by: learned (Eq. 2's one box for the maze, which the
-    validity check then filters per transition) or certified (the box cut, per dimension, to
-    the width held-out data support everywhere: in a maze, the walls)."""
     ensemble: int = 3
     """Dynamics models of the validity check: step 1's and this many minus one more."""
     validity_batches: int = 20
     """Batches of 256 whose translated transitions the simulator checks (ground truth)."""
-    crr_steps: int = 3000
-    """Gradient steps of each offline policy (CRR and IQL)."""
+    crr_steps: int = 1500
+    """Gradient steps of each offline policy (CRR and IQL; docs/results.md, "Point Maze")."""
     eval_episodes: int = 50
     """Episodes per split (train goals, test goals), one goal each."""
     eval_steps: int | None = None
@@ -100,8 +96,13 @@ def main(cfg: Config) -> dict:
     print(report)
 
     # Ground truth: which translated transitions does the simulator itself make?
+    boxes = {
+        "learned": edas["bounds"],
+        "certified": checked["bounds"],
+        "learned_positions": positions_from(edas["bounds"], checked["bounds"], task),
+    }
     validity = run.stages.run(
-        "validity", lambda: ground_truth(task, data, bounds, check, cfg), kind="json"
+        "validity", lambda: ground_truth(task, data, boxes, check, cfg), kind="json"
     )
     for name, row in validity["rates"].items():
         print(f"{name}: {row['valid']:.1%} physically valid, {row['translated']:.1%} translated")
@@ -139,56 +140,82 @@ def main(cfg: Config) -> dict:
         certificate=checked["certificate"],
         symmetry_report=report.splitlines(),
         validity=validity["rates"],
-        claims=maze_claims(returns, validity["rates"]),
+        check_vs_truth=validity["samples"]["check_vs_truth"],
+        claims=maze_claims(returns, validity["rates"], cfg.bounds),
     )
 
 
-def ground_truth(task: MazeTask, data, bounds, check, cfg: Config) -> dict:
-    """The simulator's verdict on ``validity_batches`` batches of 256, translated by
-    ``bounds`` alone and with ``check`` after 0, 1 and 3 redraws: the share of translated
-    transitions that are physically valid and the share of the batch that was translated.
-    Plus, for the figure, where one draw of offsets for 3,000 transitions puts them, and
-    whether the check accepts each."""
+def positions_from(learned, certified, task: MazeTask):
+    """The learned box's positions with the certified box's velocities: a box as wide as
+    Eq. 2 makes it where the walls matter, and nothing where no translation is valid."""
+    low, high = certified.flat()
+    wide_low, wide_high = learned.flat()
+    low, high = low.clone(), high.clone()
+    low[: task.position_dim], high[: task.position_dim] = (
+        wide_low[: task.position_dim],
+        wide_high[: task.position_dim],
+    )
+    return TranslationBounds.from_flat(low, high, keys=learned.keys, shapes=learned.shapes)
+
+
+def ground_truth(task: MazeTask, data, boxes, check, cfg: Config) -> dict:
+    """The simulator's verdict on ``validity_batches`` batches of 256 translated by each box
+    of ``boxes`` (``{name: TranslationBounds}``), alone and with ``check`` after 0, 1 and 3
+    redraws: the share of translated transitions that are physically valid and the share of
+    the batch that was translated. Plus, for the figure, where one draw of offsets from the
+    box in use puts 3,000 transitions, and whether the check accepts each."""
     rates = {}
-    for name, validity, redraws in (
-        ("edas", None, 0),
-        ("edas_valid_redraws0", check, 0),
-        ("edas_valid", check, 1),
-        ("edas_valid_redraws3", check, 3),
-    ):
-        rb = offline_buffer(data, batch_size=256, generator=make_generator(seed=cfg.seed))
-        augment = EquivariantAugment(
-            bounds,
-            goal_keys=GOAL_KEYS,
-            validity=validity,
-            redraws=redraws,
-            generator=make_generator(seed=cfg.seed),
-        )
-        valid, moved = [], []
-        for _ in range(cfg.validity_batches):
-            raw = rb.sample()
-            batch = augment(raw.clone())
-            offset = batch["edas", "offset", "observation"]
-            translated = (offset != 0).any(-1)
-            valid.append(translation_validity(task, raw[translated], offset[translated]))
-            moved.append(translated)
-        valid, moved = torch.cat(valid), torch.cat(moved)
-        rates[name] = {
-            "valid": valid.double().mean().item(),
-            "translated": moved.double().mean().item(),
-            "checked": len(valid),
-        }
+    for box, bounds in boxes.items():
+        for suffix, validity, redraws in (
+            ("", None, 0),
+            ("_valid_redraws0", check, 0),
+            ("_valid", check, 1),
+            ("_valid_redraws3", check, 3),
+        ):
+            rb = offline_buffer(data, batch_size=256, generator=make_generator(seed=cfg.seed))
+            augment = EquivariantAugment(
+                bounds,
+                goal_keys=GOAL_KEYS,
+                validity=validity,
+                redraws=redraws,
+                generator=make_generator(seed=cfg.seed),
+            )
+            valid, moved = [], []
+            for _ in range(cfg.validity_batches):
+                raw = rb.sample()
+                batch = augment(raw.clone())
+                offset = batch["edas", "offset", "observation"]
+                translated = (offset != 0).any(-1)
+                valid.append(translation_validity(task, raw[translated], offset[translated]))
+                moved.append(translated)
+            valid, moved = torch.cat(valid), torch.cat(moved)
+            rates[f"{box}{suffix}"] = {
+                "valid": valid.double().mean().item(),
+                "translated": moved.double().mean().item(),
+                "checked": len(valid),
+            }
     raw = data[torch.randint(len(data), (3000,), generator=make_generator(seed=cfg.seed))]
-    offsets = bounds.sample(3000, generator=make_generator(seed=cfg.seed))["observation"]
-    offsets = offsets.to(raw["observation"].dtype)
+    offsets = boxes[cfg.bounds].sample(3000, generator=make_generator(seed=cfg.seed))
+    offsets = offsets["observation"].to(raw["observation"].dtype)
     accepted = check(raw, offsets)
-    target = raw["observation"][:, :2] + offsets[:, :2]
-    samples = {"accepted": target[accepted].tolist(), "rejected": target[~accepted].tolist()}
+    truth = translation_validity(task, raw, offsets)
+    target = (raw["observation"][:, :2] + offsets[:, :2]).tolist()
+    samples = {
+        "accepted": [p for p, a in zip(target, accepted.tolist(), strict=True) if a],
+        "rejected": [p for p, a in zip(target, accepted.tolist(), strict=True) if not a],
+        "check_vs_truth": {
+            "accepted_valid": int((accepted & truth).sum()),
+            "accepted_invalid": int((accepted & ~truth).sum()),
+            "rejected_valid": int((~accepted & truth).sum()),
+            "rejected_invalid": int((~accepted & ~truth).sum()),
+        },
+    }
     return {"rates": rates, "samples": samples}
 
 
-def maze_claims(variants, rates) -> dict:
+def maze_claims(variants, rates, box: str) -> dict:
     """The issue's claims for the mazes, checked on this run's numbers (docs/results.md)."""
+    rates = {name.replace(box, "edas", 1): r for name, r in rates.items() if name.startswith(box)}
     claims = {
         "validity_99": claim(
             "with the validity check, >= 99% of the translated transitions are physically valid",

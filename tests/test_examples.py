@@ -26,6 +26,10 @@ EXAMPLES = {  # script: (variants, figures)
         ["fig4_bounds", "fig5d_returns"],
     ),
     "noisy_point_mass.py": (("none", "edas"), ["fig6b_bounds", "returns"]),
+    "point_maze.py": (
+        ("none", "edas", "edas_valid", "iql_none", "iql_edas", "iql_edas_valid"),
+        ["maze_validity", "returns"],
+    ),
 }
 STAGES = ["dataset", "dynamics", "bounds"]
 
@@ -70,6 +74,9 @@ def test_quick_run_writes_results_and_figures(script, tmp_path):
         assert (tmp_path / f"{name}.png").stat().st_size > 0
         json.loads((tmp_path / f"{name}.json").read_text())
     assert "test return" in proc.stdout  # the final table
+    if script != "noisy_point_mass.py":  # its bound objectives are the experiment
+        certified = results["certificate"]["bounds"]
+        assert results["bounds"] == certified  # the default: the certified bounds
     assert list((tmp_path / "logs").rglob("*.csv")), "no CSV metrics logged"
 
 
@@ -142,6 +149,18 @@ def _help(script: str) -> str:
     assert proc.returncode == 0, proc.stderr[-2000:]
     # tyro draws its help in a box: the text between the box's borders, as one line.
     return " ".join(proc.stdout.replace("│", " ").split())
+
+
+def test_the_maze_example_takes_any_env_id_and_reports_ground_truth(tmp_path):
+    args = ["--quick", "--no-progress", "--variants", "none", "edas_valid"]
+    run("point_maze.py", tmp_path, "--env-id", "PointMaze_Open-v3", *args)
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["config"]["env_id"] == "PointMaze_Open-v3"
+    for box in ("learned", "certified", "learned_positions"):
+        for suffix in ("", "_valid", "_valid_redraws0", "_valid_redraws3"):
+            rate = results["validity"][f"{box}{suffix}"]
+            assert 0 <= rate["valid"] <= 1 and 0 <= rate["translated"] <= 1
+    assert sum(results["check_vs_truth"].values()) == 3000
 
 
 def test_help_comes_from_the_config_docstrings():
