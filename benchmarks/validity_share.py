@@ -1,0 +1,124 @@
+"""What per-sample validity costs inside ``rb.sample()``, as a share of a full training step.
+
+Reads a run of ``examples/point_maze.py`` (``--run``, its cached stages: the dataset, the
+ensemble of the validity check and the certified bounds) and times, interleaved, the same
+buffer sampled with an identity Transform, with ``EquivariantAugment`` (the certified box)
+and with ``EquivariantAugment(validity=check)`` after 0, 1 and 3 redraws; then a full CRR step
+(sample with validity + CRRLoss forward and backward + Adam + SoftUpdate, the example's
+networks). Printed: each sampling time, the step's, and what the check adds as a share of the
+step, with the share of the batch translated.
+
+    python benchmarks/validity_share.py --run runs/maze/umaze-0 [--repeats 9] [--calls 100]
+        [--steps 30] [--batch 256] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from _common import buffer, sample_seconds
+from torchrl.envs.transforms import Transform
+from torchrl.objectives import SoftUpdate
+
+from torchrl_edas import (
+    CRRLoss,
+    EquivariantAugment,
+    TranslationBounds,
+    goal_conditioned_actor,
+    goal_conditioned_qvalue,
+)
+from torchrl_edas.experiments.stages import Stages
+
+GOALS = {"desired_goal": ("observation", [0, 1]), "achieved_goal": ("observation", [0, 1])}
+IN_KEYS = ["observation", "desired_goal"]
+
+
+class Identity(Transform):
+    def forward(self, tensordict):
+        return tensordict
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", required=True, help="an examples/point_maze.py output dir")
+    parser.add_argument("--repeats", type=int, default=9)
+    parser.add_argument("--calls", type=int, default=100, help="rb.sample() calls per repeat")
+    parser.add_argument("--steps", type=int, default=30, help="full steps per repeat")
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    # The run's own config opens its stages (a Stages with another config refuses them).
+    config = json.loads((Path(args.run) / "config.json").read_text())
+    stages = Stages(args.run, config)
+    data = stages.run("dataset", None, kind="tensordict").clone()
+    check = stages.run("ensemble", None, kind="torch")
+    bounds = TranslationBounds(**stages.run("certified", None)["bounds"])
+    transforms = {"identity": Identity(), "edas": EquivariantAugment(bounds, goal_keys=GOALS)}
+    for redraws in (0, 1, 3):
+        transforms[f"edas+validity, {redraws} redraws"] = EquivariantAugment(
+            bounds, goal_keys=GOALS, validity=check, redraws=redraws
+        )
+    rbs = {name: buffer(data, args.batch, t) for name, t in transforms.items()}
+    kept = {
+        name: rb.sample()["edas", "valid"].float().mean().item()
+        for name, rb in rbs.items()
+        if "validity" in name
+    }
+
+    nets = {"in_keys": IN_KEYS, "num_cells": tuple(config["num_cells"]), "goal_keys": GOALS}
+    loss = CRRLoss(goal_conditioned_actor(data, **nets), goal_conditioned_qvalue(data, **nets))
+    loss.make_value_estimator(gamma=0.99)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+    updater = SoftUpdate(loss, tau=0.005)
+    full = rbs["edas+validity, 1 redraws"]
+
+    def steps(n: int) -> float:
+        start = time.perf_counter()
+        for _ in range(n):
+            out = loss(full.sample())
+            total = out["loss_actor"] + out["loss_qvalue"]
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            optimizer.step()
+            updater.step()
+        return (time.perf_counter() - start) / n
+
+    for rb in rbs.values():
+        sample_seconds(rb, 10)
+    steps(5)
+    sampled = {name: [] for name in rbs}
+    stepped = []
+    for _ in range(args.repeats):
+        for name, rb in rbs.items():
+            sampled[name].append(sample_seconds(rb, args.calls))
+        stepped.append(steps(args.steps))
+    med = {name: statistics.median(t) * 1e6 for name, t in sampled.items()}
+    step = statistics.median(stepped) * 1e6
+    print(
+        f"{args.run}: {len(check.models)} models, torch {torch.__version__}, "
+        f"{args.threads} thread(s), batch {args.batch}, networks {tuple(config['num_cells'])}, "
+        f"medians of {args.repeats} interleaved repeats"
+    )
+    for name, us in med.items():
+        share = f", {kept[name]:.1%} of the batch translated" if name in kept else ""
+        print(f"rb.sample() with {name:<28} {us:9.1f} us{share}")
+    print(
+        f"full step (sample with validity, 1 redraw + CRRLoss + Adam + SoftUpdate) {step:9.1f} us"
+    )
+    for name in med:
+        if "validity" in name:
+            extra = med[name] - med["edas"]
+            print(f"{name} - edas: {extra:.1f} us = {100 * extra / step:.2f}% of a full step")
+    extra = med["edas"] - med["identity"]
+    print(f"edas - identity: {extra:.1f} us = {100 * extra / step:.2f}% of a full step")
+
+
+if __name__ == "__main__":
+    main()
