@@ -1,6 +1,8 @@
 """Point Maze tasks (Gymnasium-Robotics' PointMaze_*, OGBench's pointmaze-*): the maze and its
 split, the expert, the datasets, the simulator's verdict on translations, the evaluators."""
 
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -61,6 +63,15 @@ def _in(cells, group):
 )
 def test_wrong_env_ids_are_named(env_id, message):
     with pytest.raises(ValueError, match=message):
+        MazeTask(env_id)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "module"), [("PointMaze_UMaze-v3", "gymnasium_robotics"), (OGBENCH, "ogbench")]
+)
+def test_a_missing_maze_package_is_named(env_id, module, monkeypatch):
+    monkeypatch.setitem(sys.modules, module, None)  # its import raises ImportError
+    with pytest.raises(ImportError, match=f"needs {module.replace('_', '-')}, which is not"):
         MazeTask(env_id)
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import hashlib
+import importlib
 from pathlib import Path
 
 import gymnasium as gym
@@ -52,8 +53,19 @@ GYMNASIUM_VELOCITY_LIMIT = 5.0
 OGBENCH_ACTION_SCALE = 0.2
 OGBENCH_DATASET_TYPES = ("navigate", "stitch", "explore")
 
-# The two neighbours' order breaks ties between equally short paths, the same way everywhere.
+# The order of the four moves breaks ties between equally short paths, the same way everywhere.
 _MOVES = ((-1, 0), (0, -1), (1, 0), (0, 1))
+
+
+def _import(module: str, package: str, env_id: str):
+    # Imported here, not at the top: only the mazes need them, each only its own.
+    try:
+        return importlib.import_module(module)
+    except ImportError as error:
+        raise ImportError(
+            f"{env_id!r} needs {package}, which is not installed: "
+            f'pip install "torchrl_edas[examples]" (or pip install {package})'
+        ) from error
 
 
 def _resolve(env_id: str) -> tuple[str, str]:
@@ -61,14 +73,11 @@ def _resolve(env_id: str) -> tuple[str, str]:
     if not isinstance(env_id, str):
         raise TypeError(f"env_id must be a string, got {type(env_id).__name__}")
     if env_id.startswith("PointMaze_"):
-        import gymnasium_robotics
-
-        gym.register_envs(gymnasium_robotics)
+        gym.register_envs(_import("gymnasium_robotics", "gymnasium-robotics", env_id))
         make_id = env_id
         backend = "gymnasium"
     elif env_id.startswith("pointmaze-"):
-        import ogbench  # noqa: F401  (registers the pointmaze-* envs)
-
+        _import("ogbench", "ogbench", env_id)  # which registers the pointmaze-* envs
         parts = env_id.split("-")
         # OGBench names a dataset "<env>-<dataset type>-v0" and its env "<env>-v0".
         if len(parts) == 4 and parts[2] in OGBENCH_DATASET_TYPES:
@@ -114,7 +123,8 @@ class MazeTask:
 
     States are the env's observation: ``[x, y, vx, vy]`` for Gymnasium, ``[x, y]`` for
     OGBench (its point agent has no velocity: each step moves it by ``0.2 * action`` and
-    zeroes its velocity). Goals are ``[x, y]``.
+    zeroes its velocity). Goals are ``[x, y]``. The reward is the envs' sparse one, also
+    for Gymnasium's ``Dense`` ids.
 
     Args:
         env_id: the env (or OGBench dataset) id.
@@ -130,6 +140,17 @@ class MazeTask:
             docstring of :meth:`scripted_action`).
         align: how far (in cells) the ball may be off the centre line of its next corridor
             before the expert lets it move along that corridor.
+
+    Attributes:
+        backend, make_id: ``"gymnasium"`` or ``"ogbench"``, and the id ``gym.make`` gets.
+        walls: bool ``[rows, cols]``, the map (True: wall).
+        free_cells, train_cells, test_cells: long ``[k, 2]`` cells (row, col); the split's
+            cells in order of their distance from ``corner``.
+        cell_distance: long ``[C, C]``, BFS distances between ``free_cells``.
+        cell_size, success_radius, goal_noise, max_episode_steps: the env's.
+        observation_dim: 4 (Gymnasium) or 2 (OGBench).
+        tasks: OGBench's evaluation tasks, long ``[5, 2 (start, goal), 2]`` cells (Gymnasium:
+            None).
 
     Examples:
         >>> task = MazeTask("PointMaze_UMaze-v3")
@@ -194,6 +215,7 @@ class MazeTask:
             self.observation_dim = 4
             self._model = unwrapped.point_env.model
             self._frame_skip = int(unwrapped.point_env.frame_skip)
+            self.tasks = None
             default_kp, default_kd = 10.0, 2.0
         else:
             walls = (np.asarray(unwrapped.maze_map) == 1).tolist()
@@ -295,8 +317,8 @@ class MazeTask:
         return torch.where(inside, index, -1)
 
     def _free_index(self, xy: torch.Tensor) -> torch.Tensor:
-        """The free cell of each position ``[..., 2]``; the nearest free cell's centre where the
-        position is in a wall (a ball pressed into one) or outside the maze."""
+        """The free cell of each position ``[..., 2]``; where the position is in a wall or
+        outside the maze, the free cell whose centre is nearest."""
         index = self._cell_index(self.xy_to_cell(xy))
         if (index < 0).any():
             nearest = (xy[..., None, :].double() - self._centres).norm(dim=-1).argmin(-1)
@@ -308,6 +330,12 @@ class MazeTask:
         cells = torch.as_tensor(cells)
         _check_last(cells, 2, "cells")
         return self._cell_index(cells.long()) >= 0
+
+    def in_free_cell(self, xy: torch.Tensor) -> torch.Tensor:
+        """Whether each position ``[..., 2]`` lies in a free cell: where the ball's centre can
+        be (it never crosses into a wall cell: the deepest the data presses the ball into a
+        wall is about half its radius)."""
+        return self.is_free(self.xy_to_cell(xy))
 
     def _plan(self) -> None:
         """All-pairs BFS: ``cell_distance [C, C]`` (in cells, -1 if unreachable), the next
@@ -585,8 +613,10 @@ def _rollout_step(task: MazeTask, observation: np.ndarray, action: np.ndarray) -
     template = np.empty(mujoco.mj_stateSize(model, spec))
     mujoco.mj_getState(model, data, template, spec)
     state = np.tile(template, (n, 1))
-    # The full-physics state is [time, qpos (2), qvel (2), ...] for these models.
-    qpos, qvel = slice(1, 3), slice(3, 5)
+    # The full-physics state holds time, qpos, qvel, ... in the order of their mjtState bits.
+    size = mujoco.mj_stateSize
+    t, nq = size(model, mujoco.mjtState.mjSTATE_TIME), size(model, mujoco.mjtState.mjSTATE_QPOS)
+    qpos, qvel = slice(t, t + nq), slice(t + nq, t + nq + model.nv)
     if task.backend == "gymnasium":
         state[:, qpos] = observation[:, :2]
         limit = GYMNASIUM_VELOCITY_LIMIT
@@ -826,7 +856,7 @@ def translation_validity(
         raise ValueError(f"atol must be > 0, got {atol}")
     offsets = _offsets(task, data, offsets)
     admissible = [
-        task.is_free(task.xy_to_cell(data.get(key).to(torch.float64)[:, :2] + offsets[:, :2]))
+        task.in_free_cell(data.get(key).to(torch.float64)[:, :2] + offsets[:, :2])
         for key in ("observation", ("next", "observation"))
     ]
     return (translation_error(task, data, offsets) <= atol) & admissible[0] & admissible[1]
