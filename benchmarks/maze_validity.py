@@ -109,6 +109,7 @@ def main() -> None:
         task = MazeTask(args.env_id)
     except ValueError as error:
         raise SystemExit(str(error)) from None
+    learned = None if args.bounds is None else learned_box(args.bounds, task)
     start = time.perf_counter()
     data = maze_dataset(args.env_id, args.trajectories, seed=args.seed, steps=args.steps,
                         task=task)  # fmt: skip
@@ -118,10 +119,9 @@ def main() -> None:
     results = {}
     for i, (name, half) in enumerate(boxes(task).items()):
         results[name] = measure(task, data, -half, half, atol=args.atol, seed=args.seed + i)
-    if args.bounds is not None:
-        low, high = learned_box(args.bounds, task)
+    if learned is not None:
         results[f"learned ({args.bounds})"] = measure(
-            task, data, low, high, atol=args.atol, seed=args.seed + 100
+            task, data, *learned, atol=args.atol, seed=args.seed + 100
         )
     print(f"{'box':34s} {'valid':>7s} {'reproduced':>11s} {'admissible':>11s} "
           f"{'median error':>13s} {'checks/s':>9s}")  # fmt: skip

@@ -1,7 +1,10 @@
 """Point Maze tasks (Gymnasium-Robotics' PointMaze_*, OGBench's pointmaze-*): the maze and its
 split, the expert, the datasets, the simulator's verdict on translations, the evaluators."""
 
+import json
+import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -444,3 +447,27 @@ def test_noise_free_expert_reaches_every_goal_from_every_start(env_id):
                     generator=generator, progress=False)  # fmt: skip
     reached = data["next", "reward"].reshape(len(pairs), -1).any(-1)
     assert reached.all(), task.free_cells[pairs[~reached][:5]].tolist()
+
+
+def test_validity_benchmark_measures_hand_set_and_learned_boxes(tmp_path):
+    from torchrl_edas import TranslationBounds
+
+    bounds = tmp_path / "bounds.pt"
+    TranslationBounds({"observation": ([-0.05, -0.05, 0.0, 0.0], [0.05, 0.05, 0.0, 0.0])}).save(
+        bounds
+    )
+    root = Path(__file__).resolve().parents[1]
+    command = [sys.executable, str(root / "benchmarks/maze_validity.py"), "--env-id",
+               "PointMaze_UMaze-v3", "--trajectories", "3", "--steps", "50", "--bounds",
+               str(bounds), "--out", str(tmp_path)]  # fmt: skip
+    subprocess.run(command, check=True, capture_output=True, text=True, cwd=root)
+    numbers = json.loads((tmp_path / "maze_validity_PointMaze_UMaze-v3.json").read_text())
+    boxes = numbers["boxes"]
+    assert boxes["zero"]["valid"] == 1.0 and boxes["velocities, 0.1"]["valid"] == 0.0
+    assert boxes[f"learned ({bounds})"]["high"] == pytest.approx([0.05, 0.05, 0.0, 0.0])
+    assert boxes[f"learned ({bounds})"]["valid"] == 1.0
+    bad = tmp_path / "bad.pt"
+    TranslationBounds({"position": ([-0.1], [0.1])}).save(bad)
+    command[command.index(str(bounds))] = str(bad)
+    run = subprocess.run(command, capture_output=True, text=True, cwd=root)
+    assert run.returncode != 0 and "hold ['position'], not 'observation'" in run.stderr
