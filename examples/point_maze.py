@@ -86,9 +86,12 @@ def main(cfg: Config) -> dict:
     edas = run.learn_bounds(data, state_keys=STATE_KEYS, ablation=None)
     print(edas["bounds"])
     # The ensemble that certifies the box per dimension and judges each translation.
+    # Translated positions must stay where the data's positions have been: no model that
+    # never saw the inside of a wall can say what happens there.
     checked = run.certify(
-        data, edas, lambda: maze_dataset(cfg.env_id, cfg.held_out, seed=1000 + cfg.seed, task=task)
-    )
+        data, edas, lambda: maze_dataset(cfg.env_id, cfg.held_out, seed=1000 + cfg.seed, task=task),
+        support_dims=list(range(task.position_dim)),
+    )  # fmt: skip
     bounds = checked["use"]
     print(f"{cfg.bounds} bounds used:", bounds)
     check = checked["check"]

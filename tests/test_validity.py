@@ -151,6 +151,31 @@ def test_validity_needs_a_calibration_and_matching_keys(wall_check):
         EquivariantAugment(position, goal_keys={}, validity=lambda td, u: True)
 
 
+def test_support_keeps_translated_states_where_the_data_have_been(wall_check):
+    # Two corridors, y in [-1, -0.5] and [0.5, 1], with a block between them the data never
+    # enter: free motion inside the corridors, the models would interpolate it in the block.
+    data = walled(4000, 10)
+    corridor = data[data["position"][:, 1].abs() > 0.5]
+    check = ValidityCheck(list(wall_check.models), state_keys=["position"], support_dims=[1])
+    check.calibrate(walled(2000, 1), support=corridor)
+    moves = corridor[:200]
+    into_block = torch.zeros(200, 2, dtype=torch.float64)
+    into_block[:, 1] = -moves["position"][:, 1]  # every state moved to y = 0
+    along = torch.zeros(200, 2, dtype=torch.float64)
+    along[:, 0] = -0.3 * moves["position"][:, 0].sign()  # along x, toward the middle
+    assert not check(moves, into_block).any()
+    assert wall_check(moves, into_block).double().mean() > 0.5  # the models alone accept
+    assert check(moves, along).double().mean() > 0.9
+    state = check.state_dict()
+    assert state["support_cells"].dtype == torch.long and len(state["support_cells"]) > 0
+    with pytest.raises(ValueError, match="support_dims must be distinct"):
+        ValidityCheck(list(wall_check.models), state_keys=["position"], support_dims=[1, 1])
+    with pytest.raises(ValueError, match=r"support_dims \[5\] name features beyond"):
+        ValidityCheck(list(wall_check.models), state_keys=["position"], support_dims=[5]).calibrate(
+            corridor
+        )
+
+
 def test_check_construction_errors_name_what_is_wrong():
     blind = TensorDictModule(lambda p: p, in_keys=["position"], out_keys=[("next", "other")])
     with pytest.raises(ValueError, match=r"model 0 does not predict \['next.position'\]"):

@@ -112,7 +112,12 @@ class ValidityCheck(nn.Module):
       most ``max_error``,
     - and, with two models or more, their disagreement there (the variance of their
       predicted steps, averaged over dimensions, in the same units) is at most
-      ``max_disagreement``: where they disagree, the data never told them what happens.
+      ``max_disagreement``: where they disagree, the data never told them what happens;
+    - and, with ``support_dims``, the translated state lies where the data have been: in a
+      cell, of a grid over those dimensions (``support_width`` standard deviations of each
+      wide), that holds a state of the support data. Models that agree can still both be
+      wrong where no data ever was: inside a maze's walls, which free corridors surround,
+      they interpolate free motion.
 
     :meth:`calibrate` sets both thresholds to the ``quantile`` of the same statistics on
     untranslated transitions: a translation is kept when it looks like the data itself to
@@ -133,6 +138,9 @@ class ValidityCheck(nn.Module):
         periods: ``{state_key: [period or None per feature]}`` for coordinates that are
             angles (e.g. ``{"position": [2 * math.pi, None]}``): translated values are
             wrapped into ``[-period / 2, period / 2)`` before the models see them.
+        support_dims: flat indices of the state features whose occupied region a translated
+            state must stay in (e.g. ``[0, 1]``, a maze's position); ``None``: no such test.
+        support_width: the grid's cell size, in standard deviations of each support feature.
 
     Examples:
         >>> import torch
@@ -159,6 +167,8 @@ class ValidityCheck(nn.Module):
         next_key: str = "next",
         quantile: float = 0.99,
         periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
+        support_dims: Sequence[int] | None = None,
+        support_width: float = 0.25,
     ) -> None:
         super().__init__()
         models = list(models)
@@ -184,12 +194,25 @@ class ValidityCheck(nn.Module):
         self._periods = {unravel_key(k): list(v) for k, v in (periods or {}).items()}
         if unknown := [key_str(k) for k in self._periods if k not in self.state_keys]:
             raise ValueError(f"periods names {unknown}, not among the state keys")
+        if support_dims is not None:
+            support_dims = [int(d) for d in support_dims]
+            if not support_dims or len(set(support_dims)) != len(support_dims):
+                raise ValueError(f"support_dims must be distinct flat indices, got {support_dims}")
+        if not support_width > 0:
+            raise ValueError(f"support_width must be > 0, got {support_width}")
+        self.support_dims, self.support_width = support_dims, float(support_width)
         self.models = nn.ModuleList(models)
         self.quantile = float(quantile)
         self.register_buffer("delta_scale", torch.empty(0))
         self.register_buffer("periods", torch.empty(0))
         self.register_buffer("max_error", torch.tensor(float("nan")))
         self.register_buffer("max_disagreement", torch.tensor(float("nan")))
+        # The occupied cells of a grid over the support dimensions (sorted cell ids), its
+        # origin, cell size and shape.
+        self.register_buffer("support_cells", torch.empty(0, dtype=torch.long))
+        self.register_buffer("support_origin", torch.empty(0))
+        self.register_buffer("support_cell", torch.empty(0))
+        self.register_buffer("support_shape", torch.empty(0, dtype=torch.long))
 
     @classmethod
     def fit(
@@ -247,9 +270,17 @@ class ValidityCheck(nn.Module):
         disagreement = steps.var(0).mean(-1) if len(steps) > 1 else torch.zeros_like(error)
         return error, disagreement
 
-    def calibrate(self, data: TensorDictBase | ReplayBuffer) -> ValidityCheck:
+    def calibrate(
+        self,
+        data: TensorDictBase | ReplayBuffer,
+        *,
+        support: TensorDictBase | ReplayBuffer | None = None,
+    ) -> ValidityCheck:
         """Sets the units and thresholds from ``data`` (transitions ``[N]``, ideally held
-        out); returns ``self``."""
+        out) and, with ``support_dims``, the occupied grid from the states of ``support``
+        (default ``data``; the whole training set covers more); returns ``self``."""
+        if self.support_dims is not None:
+            self._occupy(self._transitions(data if support is None else support))
         data = self._transitions(data)
         n = data.batch_size
         states = flatten([data.get(k) for k in self.state_keys], n)
@@ -276,7 +307,49 @@ class ValidityCheck(nn.Module):
         """``[N]`` bool: which transitions of ``data`` stay valid translated by ``offsets``
         (``[N, D]``, the state keys' features flattened in order)."""
         error, disagreement = self.statistics(data, offsets)
-        return (error <= self.max_error) & (disagreement <= self.max_disagreement)
+        valid = (error <= self.max_error) & (disagreement <= self.max_disagreement)
+        if self.support_dims is not None:
+            n = data.batch_size
+            moved = flatten([data.get(k) for k in self.state_keys], n) + offsets
+            valid &= self._occupied(moved)
+        return valid
+
+    def _cell_ids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = states[..., self.support_dims].double()
+        index = ((x - self.support_origin) / self.support_cell).floor().long()
+        inside = ((index >= 0) & (index < self.support_shape)).all(-1)
+        index = torch.minimum(index.clamp_min(0), self.support_shape - 1)
+        strides = torch.cumprod(
+            torch.cat([self.support_shape.new_ones(1), self.support_shape[:-1]]), 0
+        )
+        return (index * strides).sum(-1), inside
+
+    def _occupy(self, data: TensorDictBase) -> None:
+        states = flatten([data.get(k) for k in self.state_keys], data.batch_size)
+        if max(self.support_dims) >= states.shape[-1] or min(self.support_dims) < 0:
+            raise ValueError(
+                f"support_dims {self.support_dims} name features beyond the state's "
+                f"{states.shape[-1]}"
+            )
+        x = states[..., self.support_dims].double()
+        cell = (x.std(0) * self.support_width).clamp_min(torch.finfo(torch.float64).tiny)
+        self.support_origin = x.amin(0) - cell
+        self.support_cell = cell
+        self.support_shape = ((x.amax(0) + cell - self.support_origin) / cell).ceil().long() + 1
+        if math.prod(self.support_shape.tolist()) >= 2**62:
+            raise ValueError(
+                f"a grid of {self.support_shape.tolist()} cells over support_dims "
+                f"{self.support_dims} is too large: choose fewer dimensions or a wider "
+                "support_width"
+            )
+        ids, _ = self._cell_ids(states)
+        self.support_cells = torch.unique(ids)
+
+    def _occupied(self, states: torch.Tensor) -> torch.Tensor:
+        """Whether each state's grid cell holds a state of the support data."""
+        ids, inside = self._cell_ids(states)
+        where = torch.searchsorted(self.support_cells, ids).clamp_max(len(self.support_cells) - 1)
+        return inside & (self.support_cells[where] == ids)
 
     def extra_repr(self) -> str:
         return (

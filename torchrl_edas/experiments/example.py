@@ -106,6 +106,7 @@ class ExampleRun:
         held_out: Callable[[], TensorDictBase],
         *,
         periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
+        support_dims: Sequence[int] | None = None,
     ) -> dict[str, Any]:
         """The learned bounds of ``fit`` (:meth:`learn_bounds`' result) certified on the
         transitions ``held_out()`` builds, with an ensemble of ``cfg.ensemble`` dynamics models
@@ -125,6 +126,7 @@ class ExampleRun:
             ensemble=cfg.ensemble,
             dynamics_steps=cfg.dynamics_steps,
             periods=periods,
+            support_dims=support_dims,
             seed=cfg.seed,
             progress=cfg.progress,
         )

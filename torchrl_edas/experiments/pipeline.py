@@ -136,6 +136,7 @@ def certify_learned(
     ensemble: int = 4,
     dynamics_steps: int,
     periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
+    support_dims: Sequence[int] | None = None,
     seed: int = 0,
     prefix: str = "",
     progress: bool = True,
@@ -146,7 +147,10 @@ def certify_learned(
     The ensemble is ``model`` (step 1's) and ``ensemble - 1`` more fitted on ``data`` like it
     (``dynamics_steps``, seeds drawn from ``seed``); :class:`~torchrl_edas.ValidityCheck` is
     calibrated and :func:`~torchrl_edas.certify_bounds` run on ``held_out``, transitions the
-    models never saw.
+    models never saw; with ``support_dims`` the check also keeps translated states inside
+    the region ``data`` occupies over those state features (``ValidityCheck``'s
+    ``support_dims``). The check is rebuilt around the stage's models each time (calibrating
+    takes a second), so its settings can change without refitting them.
 
     Returns:
         ``{"check": ValidityCheck, "certificate": dict (Certificate.to_dict()),
@@ -181,9 +185,12 @@ def certify_learned(
                 progress=progress,
             )
             models += list(more.models)
-        return ValidityCheck(models, state_keys=state_keys, periods=periods).calibrate(held_out)
+        return ValidityCheck(models, state_keys=state_keys)
 
-    check = stages.run(f"{prefix}ensemble", fit_ensemble, kind="torch")
+    models = list(stages.run(f"{prefix}ensemble", fit_ensemble, kind="torch").models)
+    check = ValidityCheck(
+        models, state_keys=state_keys, periods=periods, support_dims=support_dims
+    ).calibrate(held_out, support=data)
 
     def certify() -> dict:
         return certify_bounds(bounds, held_out, check, seed=seed).to_dict()
