@@ -10,8 +10,10 @@ model -> learned bounds (Eq. 2) -> an ensemble of dynamics models calibrated on 
 trajectories, which certifies the bounds per dimension and judges each translated transition
 (:class:`~torchrl_edas.ValidityCheck`) -> the simulator's ground truth of how many translated
 transitions are physically valid, without and with that check -> offline goal-conditioned
-CRR and IQL, each without augmentation, with EDAS and with EDAS + validity -> success on
-train goals and on test goals (the farthest third of the maze, where no trajectory ended).
+CRR and IQL, each without augmentation (``none``), with EDAS on the certified box (``edas``)
+and with EDAS + validity (``edas_valid``: Eq. 2's position bounds, the certified velocity
+bounds, every translated transition judged by the check) -> success on train goals and on
+test goals (the farthest third of the maze, where no trajectory ended).
 Every stage is cached in ``--output-dir``. Results: docs/results.md ("Point Maze").
 """
 
@@ -33,6 +35,7 @@ from torchrl_edas.experiments.tasks import (
     MazeTask,
     maze_dataset,
     maze_split_evaluators,
+    ogbench_task_evaluator,
     translation_validity,
 )
 from torchrl_edas.experiments.training import offline_buffer
@@ -99,11 +102,11 @@ def main(cfg: Config) -> dict:
     print(report)
 
     # Ground truth: which translated transitions does the simulator itself make?
-    boxes = {
-        "learned": edas["bounds"],
-        "certified": checked["bounds"],
-        "learned_positions": positions_from(edas["bounds"], checked["bounds"], task),
-    }
+    # The box the validity check filters: Eq. 2's positions, the certified velocities (no
+    # velocity offset is valid anywhere, so none is left to a per-sample check).
+    wide = positions_from(edas["bounds"], checked["bounds"], task)
+    print("filtered box:", wide)
+    boxes = {"learned": edas["bounds"], "certified": checked["bounds"], "learned_positions": wide}
     validity = run.stages.run(
         "validity", lambda: ground_truth(task, data, boxes, check, cfg), kind="json"
     )
@@ -114,14 +117,19 @@ def main(cfg: Config) -> dict:
     variants = {
         "none": Variant(**crr),
         "edas": Variant(bounds=bounds, **crr),
-        "edas_valid": Variant(bounds=bounds, validity=check, **crr),
+        "edas_valid": Variant(bounds=wide, validity=check, **crr),
         "iql_none": Variant(**iql),
         "iql_edas": Variant(bounds=bounds, **iql),
-        "iql_edas_valid": Variant(bounds=bounds, validity=check, **iql),
+        "iql_edas_valid": Variant(bounds=wide, validity=check, **iql),
     }
     evaluators = maze_split_evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
     )
+    if task.backend == "ogbench":  # its own 5 evaluation tasks, success as OGBench counts it
+        evaluators["ogbench_tasks"] = ogbench_task_evaluator(
+            task, episodes_per_task=max(1, cfg.eval_episodes // 5), steps=cfg.eval_steps,
+            seed=cfg.seed,
+        )  # fmt: skip
     returns = run.train(
         data, variants, evaluators, in_keys=OBS_KEYS, goal_keys=GOAL_KEYS, reward_fn=task.reward,
         achieved_key="achieved_goal", goal_key="desired_goal",
@@ -144,7 +152,7 @@ def main(cfg: Config) -> dict:
         symmetry_report=report.splitlines(),
         validity=validity["rates"],
         check_vs_truth=validity["samples"]["check_vs_truth"],
-        claims=maze_claims(returns, validity["rates"], cfg.bounds),
+        claims=maze_claims(returns, validity["rates"]),
     )
 
 
@@ -198,7 +206,7 @@ def ground_truth(task: MazeTask, data, boxes, check, cfg: Config) -> dict:
                 "checked": len(valid),
             }
     raw = data[torch.randint(len(data), (3000,), generator=make_generator(seed=cfg.seed))]
-    offsets = boxes[cfg.bounds].sample(3000, generator=make_generator(seed=cfg.seed))
+    offsets = boxes["learned_positions"].sample(3000, generator=make_generator(seed=cfg.seed))
     offsets = offsets["observation"].to(raw["observation"].dtype)
     accepted = check(raw, offsets)
     truth = translation_validity(task, raw, offsets)
@@ -216,9 +224,14 @@ def ground_truth(task: MazeTask, data, boxes, check, cfg: Config) -> dict:
     return {"rates": rates, "samples": samples}
 
 
-def maze_claims(variants, rates, box: str) -> dict:
-    """The issue's claims for the mazes, checked on this run's numbers (docs/results.md)."""
-    rates = {name.replace(box, "edas", 1): r for name, r in rates.items() if name.startswith(box)}
+def maze_claims(variants, rates) -> dict:
+    """The issue's claims for the mazes, checked on this run's numbers (docs/results.md): the
+    validity check on the box it filters (``edas_valid``'s)."""
+    rates = {
+        name.replace("learned_positions", "edas", 1): r
+        for name, r in rates.items()
+        if name.startswith("learned_positions")
+    }
     claims = {
         "validity_99": claim(
             "with the validity check, >= 99% of the translated transitions are physically valid",
