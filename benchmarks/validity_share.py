@@ -1,10 +1,11 @@
 """What per-sample validity costs inside ``rb.sample()``, as a share of a full training step.
 
 Reads a run of ``examples/point_maze.py`` (``--run``, its cached stages: the dataset, the
-ensemble of the validity check and the certified bounds) and times, interleaved, the same
-buffer sampled with an identity Transform, with ``EquivariantAugment`` (the certified box)
-and with ``EquivariantAugment(validity=check)`` after 0, 1 and 3 redraws; then a full CRR step
-(sample with validity + CRRLoss forward and backward + Adam + SoftUpdate, the example's
+ensemble of the validity check, the learned and certified bounds) and times, interleaved, the
+same buffer sampled with an identity Transform, with ``EquivariantAugment`` (the box that
+``edas_valid`` filters: Eq. 2's positions, the certified velocities) and with
+``EquivariantAugment(validity=check)`` after 0, 1 and 3 redraws; then a full CRR step (sample
+with validity + CRRLoss forward and backward + Adam + SoftUpdate, the example's
 networks). Printed: each sampling time, the step's, and what the check adds as a share of the
 step, with the share of the batch translated.
 
@@ -32,7 +33,9 @@ from torchrl_edas import (
     goal_conditioned_actor,
     goal_conditioned_qvalue,
 )
+from torchrl_edas.experiments.pipeline import certify_learned
 from torchrl_edas.experiments.stages import Stages
+from torchrl_edas.experiments.tasks import MazeTask, maze_dataset
 
 GOALS = {"desired_goal": ("observation", [0, 1]), "achieved_goal": ("observation", [0, 1])}
 IN_KEYS = ["observation", "desired_goal"]
@@ -54,12 +57,25 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    # The run's own config opens its stages (a Stages with another config refuses them).
+    # The run's own config opens its stages (a Stages with another config refuses them); the
+    # check is rebuilt around its ensemble as the example does (certify_learned).
     config = json.loads((Path(args.run) / "config.json").read_text())
     stages = Stages(args.run, config)
     data = stages.run("dataset", None, kind="tensordict").clone()
-    check = stages.run("ensemble", None, kind="torch")
-    bounds = TranslationBounds(**stages.run("certified", None)["bounds"])
+    task = MazeTask(config["env_id"])
+    held_out = maze_dataset(config["env_id"], config["held_out"], seed=1000 + config["seed"])
+    checked = certify_learned(
+        stages, held_out, TranslationBounds(**stages.run("bounds", None)["bounds"]),
+        stages.run("dynamics", None, kind="torch"), data, ensemble=config["ensemble"],
+        dynamics_steps=config["dynamics_steps"], seed=config["seed"],
+        support_dims=list(range(task.position_dim)), progress=False,
+    )  # fmt: skip
+    check = checked["check"]
+    learned = TranslationBounds(**stages.run("bounds", None)["bounds"])
+    # The box the example's edas_valid filters: Eq. 2's positions, the certified velocities.
+    low, high = (b.clone() for b in checked["bounds"].flat())
+    low[:2], high[:2] = learned.flat()[0][:2], learned.flat()[1][:2]
+    bounds = TranslationBounds.from_flat(low, high, keys=learned.keys, shapes=learned.shapes)
     transforms = {"identity": Identity(), "edas": EquivariantAugment(bounds, goal_keys=GOALS)}
     for redraws in (0, 1, 3):
         transforms[f"edas+validity, {redraws} redraws"] = EquivariantAugment(

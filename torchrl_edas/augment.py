@@ -251,7 +251,7 @@ class EquivariantAugment(Transform):
         """The offsets with rejected ones redrawn, then zeroed; and which were kept."""
         batch_shape = tensordict.batch_size
         flat = flat.reshape(-1, flat.shape[-1]).clone()
-        view = tensordict.reshape(-1)
+        view = tensordict.select(*self.validity.in_keys).reshape(-1)
         pending = (flat != 0).any(-1).nonzero().squeeze(-1)
         for attempt in range(self.redraws + 1):
             if not len(pending):

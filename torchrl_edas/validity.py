@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.data import ReplayBuffer
 
@@ -90,17 +90,32 @@ def equivariance_errors(
         wrapped = torch.remainder(moved_flat + periods / 2, periods) - periods / 2
         moved_flat = torch.where(torch.isfinite(periods), wrapped, moved_flat)
     moved = unflatten(moved_flat, shapes)
+    given = dict(zip(state_keys, moved, strict=True))
     errors, steps = [], []
     for model in models:
-        inputs = data.select(*model.in_keys, strict=False)
-        for key, value in zip(state_keys, moved, strict=True):
-            inputs.set(key, value)
-        out = model(inputs)
-        step = (flatten([out.get(k) for k in next_keys], n) - moved_flat).to(torch.float32)
+        step = flatten(_predict(model, data, given, next_keys), n) - moved_flat
+        step = step.to(torch.float32)
         step = step / delta_scale
         steps.append(step)
         errors.append((step - observed.to(torch.float32) / delta_scale).pow(2).mean(-1))
     return torch.stack(errors), torch.stack(steps)
+
+
+def _predict(model, data: TensorDictBase, given: dict, keys: list) -> list[torch.Tensor]:
+    """``model``'s outputs ``keys`` on ``data`` with the entries ``given`` replaced."""
+    if type(model) is TensorDictModule or isinstance(model, DynamicsModel):
+        # A TensorDictModule's contract: its module maps the in_keys' tensors to the
+        # out_keys' outputs. Calling it directly skips the tensordict round trip, which
+        # costs more than these small networks (inside rb.sample(), at every batch).
+        inputs = [given[k] if k in given else data.get(k) for k in map(unravel_key, model.in_keys)]
+        out = model.module(*inputs)
+        out = dict(zip(map(unravel_key, model.out_keys), (out,) if torch.is_tensor(out) else out))
+        return [out[k] for k in keys]
+    inputs = data.select(*model.in_keys, strict=False)
+    for key, value in given.items():
+        inputs.set(key, value)
+    out = model(inputs)
+    return [out.get(k) for k in keys]
 
 
 class ValidityCheck(nn.Module):
@@ -240,9 +255,14 @@ class ValidityCheck(nn.Module):
             models.append(model)
         return cls(models, state_keys=state_keys, **(check_kwargs or {}))
 
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """Every entry the check reads: the models' inputs, the states and next states."""
+        inputs = [unravel_key(k) for m in self.models for k in m.in_keys]
+        return list(dict.fromkeys([*inputs, *self.state_keys, *self.next_keys]))
+
     def _transitions(self, data: TensorDictBase | ReplayBuffer) -> TensorDictBase:
-        inputs = {unravel_key(k) for m in self.models for k in m.in_keys}
-        return transitions(data, list(dict.fromkeys([*inputs, *self.state_keys, *self.next_keys])))
+        return transitions(data, self.in_keys)
 
     @torch.no_grad()
     def statistics(
@@ -260,7 +280,7 @@ class ValidityCheck(nn.Module):
             state_keys=self.state_keys,
             delta_scale=self.delta_scale,
             next_key=self.next_key,
-            periods=self.periods,
+            periods=self.periods if torch.isfinite(self.periods).any() else None,
         )
         n = data.batch_size
         observed = flatten([data.get(k) for k in self.next_keys], n) - flatten(
