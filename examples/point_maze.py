@@ -60,6 +60,8 @@ class Config(CertifiedConfig):
     """Trajectories in the dataset (one goal each, in the train goal cells)."""
     ensemble: int = 3
     """Dynamics models of the validity check: step 1's and this many minus one more."""
+    redraws: int = 3
+    """Fresh offsets a translation the check rejects gets before it stays untranslated."""
     validity_batches: int = 20
     """Batches of 256 whose translated transitions the simulator checks (ground truth)."""
     crr_steps: int = 1500
@@ -117,10 +119,10 @@ def main(cfg: Config) -> dict:
     variants = {
         "none": Variant(**crr),
         "edas": Variant(bounds=bounds, **crr),
-        "edas_valid": Variant(bounds=wide, validity=check, **crr),
+        "edas_valid": Variant(bounds=wide, validity=check, redraws=cfg.redraws, **crr),
         "iql_none": Variant(**iql),
         "iql_edas": Variant(bounds=bounds, **iql),
-        "iql_edas_valid": Variant(bounds=wide, validity=check, **iql),
+        "iql_edas_valid": Variant(bounds=wide, validity=check, redraws=cfg.redraws, **iql),
     }
     evaluators = maze_split_evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
@@ -152,7 +154,7 @@ def main(cfg: Config) -> dict:
         symmetry_report=report.splitlines(),
         validity=validity["rates"],
         check_vs_truth=validity["samples"]["check_vs_truth"],
-        claims=maze_claims(returns, validity["rates"]),
+        claims=maze_claims(returns, validity["rates"], cfg.redraws),
     )
 
 
@@ -171,18 +173,15 @@ def positions_from(learned, certified, task: MazeTask):
 
 def ground_truth(task: MazeTask, data, boxes, check, cfg: Config) -> dict:
     """The simulator's verdict on ``validity_batches`` batches of 256 translated by each box
-    of ``boxes`` (``{name: TranslationBounds}``), alone and with ``check`` after 0, 1 and 3
-    redraws: the share of translated transitions that are physically valid and the share of
-    the batch that was translated. Plus, for the figure, where one draw of offsets from the
-    box in use puts 3,000 transitions, and whether the check accepts each."""
+    of ``boxes`` (``{name: TranslationBounds}``), alone and with ``check`` after 0, 1, 3 and
+    ``cfg.redraws`` redraws: the share of translated transitions that are physically valid and
+    the share of the batch that was translated. Plus, for the figure, where one draw of
+    offsets from the filtered box puts 3,000 transitions, and whether the check accepts each."""
     rates = {}
     for box, bounds in boxes.items():
-        for suffix, validity, redraws in (
-            ("", None, 0),
-            ("_valid_redraws0", check, 0),
-            ("_valid", check, 1),
-            ("_valid_redraws3", check, 3),
-        ):
+        settings = [("", None, 0)]
+        settings += [(f"_valid_redraws{r}", check, r) for r in sorted({0, 1, 3, cfg.redraws})]
+        for suffix, validity, redraws in settings:
             rb = offline_buffer(data, batch_size=256, generator=make_generator(seed=cfg.seed))
             augment = EquivariantAugment(
                 bounds,
@@ -224,13 +223,12 @@ def ground_truth(task: MazeTask, data, boxes, check, cfg: Config) -> dict:
     return {"rates": rates, "samples": samples}
 
 
-def maze_claims(variants, rates) -> dict:
+def maze_claims(variants, rates, redraws: int) -> dict:
     """The issue's claims for the mazes, checked on this run's numbers (docs/results.md): the
-    validity check on the box it filters (``edas_valid``'s)."""
+    validity check on the box it filters (``edas_valid``'s), with ``redraws``."""
     rates = {
-        name.replace("learned_positions", "edas", 1): r
-        for name, r in rates.items()
-        if name.startswith("learned_positions")
+        "edas": rates["learned_positions"],
+        "edas_valid": rates[f"learned_positions_valid_redraws{redraws}"],
     }
     claims = {
         "validity_99": claim(

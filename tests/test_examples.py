@@ -157,7 +157,7 @@ def test_the_maze_example_takes_any_env_id_and_reports_ground_truth(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["config"]["env_id"] == "PointMaze_Open-v3"
     for box in ("learned", "certified", "learned_positions"):
-        for suffix in ("", "_valid", "_valid_redraws0", "_valid_redraws3"):
+        for suffix in ("", "_valid_redraws0", "_valid_redraws1", "_valid_redraws3"):
             rate = results["validity"][f"{box}{suffix}"]
             assert 0 <= rate["valid"] <= 1 and 0 <= rate["translated"] <= 1
     assert sum(results["check_vs_truth"].values()) == 3000

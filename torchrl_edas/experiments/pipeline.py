@@ -216,6 +216,8 @@ class Variant:
     """Translate every sample by offsets from these bounds; None: no augmentation."""
     validity: ValidityCheck | None = None
     """Keep only the translations this check accepts (EquivariantAugment's validity)."""
+    redraws: int = 1
+    """Fresh offsets a rejected translation gets before it stays untranslated."""
     learner: str = "crr"
     """The learner (:data:`~torchrl_edas.experiments.training.LEARNERS`)."""
     relabel_ratio: float | None = None
@@ -295,6 +297,7 @@ def train_variants(
                 in_keys=in_keys,
                 bounds=variant.bounds,
                 validity=variant.validity,
+                redraws=variant.redraws,
                 goal_keys=goal_keys,
                 reward_fn=reward_fn,
                 achieved_key=achieved_key,

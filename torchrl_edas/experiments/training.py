@@ -180,6 +180,7 @@ def offline_buffer(
     generator: torch.Generator | None = None,
     sampler_generator: torch.Generator | None = None,
     validity: ValidityCheck | None = None,
+    redraws: int = 1,
 ) -> TensorDictReplayBuffer:
     """A replay buffer over ``data``: hindsight relabelling, then EDAS translation.
 
@@ -199,7 +200,7 @@ def offline_buffer(
         sampler_generator: draws the sampled indices (default: one seeded from
             ``generator``).
         validity: keep only the translations this :class:`~torchrl_edas.ValidityCheck`
-            accepts (see :class:`EquivariantAugment`).
+            accepts (see :class:`EquivariantAugment`), after ``redraws`` fresh draws.
 
     Examples:
         >>> import torch
@@ -411,6 +412,7 @@ def train_policy(
     goal_keys: Mapping[NestedKey, NestedKey] | None = None,
     reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
     validity: ValidityCheck | None = None,
+    redraws: int = 1,
     achieved_key: NestedKey = "position",
     goal_key: NestedKey = "goal",
     generator: torch.Generator | None = None,
@@ -431,7 +433,8 @@ def train_policy(
     ``LossModule`` with an ``actor_network``, is trained instead), :func:`offline_buffer` the
     batches (hindsight relabelling of ``goal_key`` from ``achieved_key`` when
     ``config.relabel_ratio > 0``, then translation by ``bounds`` when given, keeping only
-    what ``validity`` accepts when given), :func:`train_offline` runs the loop. Every learner
+    what ``validity`` accepts after ``redraws`` fresh draws when given), :func:`train_offline`
+    runs the loop. Every learner
     but CRR gets the data cast to its networks' dtype (``CRRLoss`` casts each batch itself, so
     relabelling and translation run in the data's own precision). Initialization draws from
     torch's global generator: seed it first; sampling, relabelling and translation draw
@@ -481,6 +484,7 @@ def train_policy(
         generator=generator,
         sampler_generator=sampler,
         validity=validity,
+        redraws=redraws,
     )
     optimizer = adam(loss, config.lr)
     updater = soft_update(loss, config.tau)  # before the targets load: it copies into them
