@@ -26,11 +26,8 @@ EXAMPLES = {  # script: (variants, figures)
         ["fig4_bounds", "fig5d_returns"],
     ),
     "noisy_point_mass.py": (("none", "edas"), ["fig6b_bounds", "returns"]),
-    "point_maze.py": (
-        ("none", "edas", "edas_valid", "iql_none", "iql_edas", "iql_edas_valid"),
-        ["maze_validity", "returns"],
-    ),
 }
+MAZE_VARIANTS = ("none", "edas", "edas_valid", "iql_none", "iql_edas", "iql_edas_valid")
 STAGES = ["dataset", "dynamics", "bounds"]
 
 
@@ -92,6 +89,8 @@ def test_rerun_resumes_from_cached_stages(tmp_path):
         "dynamics",
         "bounds",
         "bounds_entropy",
+        "ensemble",
+        "certified",
         "train_none",
     }
     assert second["variants"] == first["variants"]
@@ -152,15 +151,19 @@ def _help(script: str) -> str:
 
 
 def test_the_maze_example_takes_any_env_id_and_reports_ground_truth(tmp_path):
-    args = ["--quick", "--no-progress", "--variants", "none", "edas_valid"]
-    run("point_maze.py", tmp_path, "--env-id", "PointMaze_Open-v3", *args)
+    run("point_maze.py", tmp_path, "--quick", "--no-progress", "--env-id", "PointMaze_Open-v3")
     results = json.loads((tmp_path / "results.json").read_text())
+    check_layout(results, MAZE_VARIANTS)
     assert results["config"]["env_id"] == "PointMaze_Open-v3"
+    assert results["bounds"] == results["certificate"]["bounds"]
     for box in ("learned", "certified", "learned_positions"):
         for suffix in ("", "_valid_redraws0", "_valid_redraws1", "_valid_redraws3"):
             rate = results["validity"][f"{box}{suffix}"]
             assert 0 <= rate["valid"] <= 1 and 0 <= rate["translated"] <= 1
     assert sum(results["check_vs_truth"].values()) == 3000
+    for name in ("maze_validity", "returns"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 0
+        json.loads((tmp_path / f"{name}.json").read_text())
 
 
 def test_help_comes_from_the_config_docstrings():
