@@ -1,4 +1,5 @@
-"""Helpers the benchmark scripts share: code at a git revision, Point Mass-sized data, buffers."""
+"""Helpers the benchmark scripts share: code at a git revision, Point Mass-sized data, buffers,
+a finished run of the maze example."""
 
 from __future__ import annotations
 
@@ -82,3 +83,34 @@ def sample_seconds(rb: TensorDictReplayBuffer, calls: int) -> float:
     for _ in range(calls):
         rb.sample()
     return (time.perf_counter() - start) / calls
+
+
+def maze_run(path: str | Path) -> dict:
+    """The pieces of a finished ``examples/point_maze.py`` run (``path``, its output dir): its
+    config, task, dataset, held-out data, step 1's model and the ensemble's models (from the
+    cached stages, opened with the run's own config), the learned and certified bounds, and
+    ``wide``, the box its ``edas_valid`` filters (Eq. 2's positions, certified velocities)."""
+    import json
+
+    from torchrl_edas import TranslationBounds
+    from torchrl_edas.experiments.stages import Stages
+    from torchrl_edas.experiments.tasks import MazeTask, maze_dataset
+
+    config = json.loads((Path(path) / "config.json").read_text())
+    stages = Stages(path, config)
+    task = MazeTask(config["env_id"])
+    learned = TranslationBounds(**stages.run("bounds", None)["bounds"])
+    certified = TranslationBounds(**stages.run("certified", None)["bounds"])
+    low, high = (b.clone() for b in certified.flat())
+    dims = task.position_dim
+    low[:dims], high[:dims] = learned.flat()[0][:dims], learned.flat()[1][:dims]
+    return {
+        "config": config,
+        "task": task,
+        "data": stages.run("dataset", None, kind="tensordict").clone(),
+        "held_out": maze_dataset(config["env_id"], config["held_out"], seed=1000 + config["seed"]),
+        "models": list(stages.run("ensemble", None, kind="torch").models),
+        "learned": learned,
+        "certified": certified,
+        "wide": TranslationBounds.from_flat(low, high, keys=learned.keys, shapes=learned.shapes),
+    }

@@ -16,26 +16,21 @@ step, with the share of the batch translated.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
-from pathlib import Path
 
 import torch
-from _common import buffer, sample_seconds
+from _common import buffer, maze_run, sample_seconds
 from torchrl.envs.transforms import Transform
 from torchrl.objectives import SoftUpdate
 
 from torchrl_edas import (
     CRRLoss,
     EquivariantAugment,
-    TranslationBounds,
+    ValidityCheck,
     goal_conditioned_actor,
     goal_conditioned_qvalue,
 )
-from torchrl_edas.experiments.pipeline import certify_learned
-from torchrl_edas.experiments.stages import Stages
-from torchrl_edas.experiments.tasks import MazeTask, maze_dataset
 
 GOALS = {"desired_goal": ("observation", [0, 1]), "achieved_goal": ("observation", [0, 1])}
 IN_KEYS = ["observation", "desired_goal"]
@@ -57,25 +52,13 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    # The run's own config opens its stages (a Stages with another config refuses them); the
-    # check is rebuilt around its ensemble as the example does (certify_learned).
-    config = json.loads((Path(args.run) / "config.json").read_text())
-    stages = Stages(args.run, config)
-    data = stages.run("dataset", None, kind="tensordict").clone()
-    task = MazeTask(config["env_id"])
-    held_out = maze_dataset(config["env_id"], config["held_out"], seed=1000 + config["seed"])
-    checked = certify_learned(
-        stages, held_out, TranslationBounds(**stages.run("bounds", None)["bounds"]),
-        stages.run("dynamics", None, kind="torch"), data, ensemble=config["ensemble"],
-        dynamics_steps=config["dynamics_steps"], seed=config["seed"],
-        support_dims=list(range(task.position_dim)), progress=False,
-    )  # fmt: skip
-    check = checked["check"]
-    learned = TranslationBounds(**stages.run("bounds", None)["bounds"])
-    # The box the example's edas_valid filters: Eq. 2's positions, the certified velocities.
-    low, high = (b.clone() for b in checked["bounds"].flat())
-    low[:2], high[:2] = learned.flat()[0][:2], learned.flat()[1][:2]
-    bounds = TranslationBounds.from_flat(low, high, keys=learned.keys, shapes=learned.shapes)
+    run = maze_run(args.run)
+    config, data, bounds = run["config"], run["data"], run["wide"]
+    check = ValidityCheck(
+        run["models"],
+        state_keys=["observation"],
+        support_dims=list(range(run["task"].position_dim)),
+    ).calibrate(run["held_out"], support=data)
     transforms = {"identity": Identity(), "edas": EquivariantAugment(bounds, goal_keys=GOALS)}
     for redraws in (0, 1, 3):
         transforms[f"edas+validity, {redraws} redraws"] = EquivariantAugment(

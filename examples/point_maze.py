@@ -60,8 +60,12 @@ class Config(CertifiedConfig):
     """Trajectories in the dataset (one goal each, in the train goal cells)."""
     ensemble: int = 3
     """Dynamics models of the validity check: step 1's and this many minus one more."""
-    redraws: int = 3
+    redraws: int = 6
     """Fresh offsets a translation the check rejects gets before it stays untranslated."""
+    support_width: float = 0.15
+    """Cell size of the check's grid of visited positions, in standard deviations of the data's
+    positions (docs/results.md, "Point Maze": 0.25 let 1% to 3% of invalid translations through
+    on Medium)."""
     validity_batches: int = 20
     """Batches of 256 whose translated transitions the simulator checks (ground truth)."""
     crr_steps: int = 1500
@@ -95,7 +99,7 @@ def main(cfg: Config) -> dict:
     # never saw the inside of a wall can say what happens there.
     checked = run.certify(
         data, edas, lambda: maze_dataset(cfg.env_id, cfg.held_out, seed=1000 + cfg.seed, task=task),
-        support_dims=list(range(task.position_dim)),
+        support_dims=list(range(task.position_dim)), support_width=cfg.support_width,
     )  # fmt: skip
     bounds = checked["use"]
     print(f"{cfg.bounds} bounds used:", bounds)

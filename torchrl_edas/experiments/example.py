@@ -107,6 +107,7 @@ class ExampleRun:
         *,
         periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
         support_dims: Sequence[int] | None = None,
+        support_width: float = 0.25,
     ) -> dict[str, Any]:
         """The learned bounds of ``fit`` (:meth:`learn_bounds`' result) certified on the
         transitions ``held_out()`` builds, with an ensemble of ``cfg.ensemble`` dynamics models
@@ -127,6 +128,7 @@ class ExampleRun:
             dynamics_steps=cfg.dynamics_steps,
             periods=periods,
             support_dims=support_dims,
+            support_width=support_width,
             seed=cfg.seed,
             progress=cfg.progress,
         )

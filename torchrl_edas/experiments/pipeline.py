@@ -137,6 +137,7 @@ def certify_learned(
     dynamics_steps: int,
     periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
     support_dims: Sequence[int] | None = None,
+    support_width: float = 0.25,
     seed: int = 0,
     prefix: str = "",
     progress: bool = True,
@@ -149,8 +150,8 @@ def certify_learned(
     calibrated and :func:`~torchrl_edas.certify_bounds` run on ``held_out``, transitions the
     models never saw; with ``support_dims`` the check also keeps translated states inside
     the region ``data`` occupies over those state features (``ValidityCheck``'s
-    ``support_dims``). The check is rebuilt around the stage's models each time (calibrating
-    takes a second), so its settings can change without refitting them.
+    ``support_dims`` and ``support_width``). The check is rebuilt around the stage's models
+    each time (calibrating takes a second), so its settings can change without refitting them.
 
     Returns:
         ``{"check": ValidityCheck, "certificate": dict (Certificate.to_dict()),
@@ -189,7 +190,11 @@ def certify_learned(
 
     models = list(stages.run(f"{prefix}ensemble", fit_ensemble, kind="torch").models)
     check = ValidityCheck(
-        models, state_keys=state_keys, periods=periods, support_dims=support_dims
+        models,
+        state_keys=state_keys,
+        periods=periods,
+        support_dims=support_dims,
+        support_width=support_width,
     ).calibrate(held_out, support=data)
 
     def certify() -> dict:
