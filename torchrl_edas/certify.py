@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import ReplayBuffer
 
 from torchrl_edas.bounds import TranslationBounds, uniform_offsets
+from torchrl_edas.data import transitions
 from torchrl_edas.utils import check_positive, key_str, make_generator
 from torchrl_edas.validity import ValidityCheck
 
@@ -167,7 +168,7 @@ def certify_bounds(
     if not isinstance(bounds, TranslationBounds):
         raise TypeError(f"bounds must be a TranslationBounds, got {type(bounds)}")
     if isinstance(models, ValidityCheck):
-        periods = periods if periods is not None else models._periods
+        periods = periods if periods is not None else models.periods_by_key
         models = list(models.models)
     elif isinstance(models, TensorDictModuleBase):
         models = [models]
@@ -179,7 +180,7 @@ def certify_bounds(
     keys = bounds.keys
     # A check of its own, calibrated on the held-out data: the caller's is left as it is.
     check = ValidityCheck(models, state_keys=keys, next_key=next_key, periods=periods)
-    data = check._transitions(data)
+    data = transitions(data, check.in_keys)
     n = data.batch_size[0]
     if n < 2:
         raise ValueError(f"need at least 2 held-out transitions, got {n}")

@@ -206,8 +206,9 @@ class ValidityCheck(nn.Module):
                     f"model {i} does not predict {sorted(map(key_str, missing))}: every model "
                     "must write (next_key, k) for every state key"
                 )
-        self._periods = {unravel_key(k): list(v) for k, v in (periods or {}).items()}
-        if unknown := [key_str(k) for k in self._periods if k not in self.state_keys]:
+        # The periods as given, per key; calibrate flattens them into the buffer ``periods``.
+        self.periods_by_key = {unravel_key(k): list(v) for k, v in (periods or {}).items()}
+        if unknown := [key_str(k) for k in self.periods_by_key if k not in self.state_keys]:
             raise ValueError(f"periods names {unknown}, not among the state keys")
         if support_dims is not None:
             support_dims = [int(d) for d in support_dims]
@@ -310,7 +311,7 @@ class ValidityCheck(nn.Module):
         periods = []
         for key in self.state_keys:
             size = data.get(key)[0].numel()
-            given = self._periods.get(key, [None] * size)
+            given = self.periods_by_key.get(key, [None] * size)
             if len(given) != size:
                 raise ValueError(
                     f"periods[{key_str(key)!r}] has {len(given)} entries, the key {size} features"
