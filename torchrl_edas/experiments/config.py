@@ -16,7 +16,13 @@ import tyro
 
 from torchrl_edas.experiments.training import TrainConfig
 
-__all__ = ["CertifiedConfig", "EDASConfig", "ExperimentConfig", "parse_config"]
+__all__ = [
+    "CertifiedConfig",
+    "EDASConfig",
+    "ExperimentConfig",
+    "parse_config",
+    "resolve_workers",
+]
 
 C = TypeVar("C")
 
@@ -118,12 +124,7 @@ class EDASConfig(ExperimentConfig):
             >>> EDASConfig(workers=3).variant_workers()
             3
         """
-        if self.workers < 0:
-            raise ValueError(f"workers must be >= 0, got {self.workers}")
-        if self.workers:
-            return self.workers
-        affinity = getattr(os, "sched_getaffinity", None)
-        return len(affinity(0)) if affinity else os.cpu_count() or 1
+        return resolve_workers(self.workers)
 
 
 @dataclasses.dataclass
@@ -139,6 +140,21 @@ class CertifiedConfig(EDASConfig):
     """Dynamics models that certify the bounds: step 1's and this many minus one more."""
 
     QUICK: ClassVar[dict[str, Any]] = {**EDASConfig.QUICK, "held_out": 2, "ensemble": 2}
+
+
+def resolve_workers(workers: int) -> int:
+    """``workers``, with 0 resolved to the CPU cores this process may use.
+
+    Examples:
+        >>> resolve_workers(3), resolve_workers(0) >= 1
+        (3, True)
+    """
+    if workers < 0:
+        raise ValueError(f"workers must be >= 0, got {workers}")
+    if workers:
+        return workers
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity else os.cpu_count() or 1
 
 
 def parse_config(cls: type[C], argv: Sequence[str] | None = None) -> C:

@@ -34,6 +34,7 @@ __all__ = [
     "Stages",
     "atomic_folder",
     "check_manifest",
+    "load_stage",
     "seed_everything",
     "start_run",
     "write_manifest",
@@ -282,6 +283,37 @@ class Stages:
             write_manifest(tmp)
         self.timings[name] = seconds
         return _load(path, kind) if kind == "tensordict" else result
+
+
+def load_stage(output_dir: str | Path, name: str, *, kind: str = "json") -> Any:
+    """The result of stage ``name`` that a :class:`Stages` of ``output_dir`` finished, read
+    without taking that run's lock (many readers at once: the cells of a sweep sharing one
+    dataset and bounds).
+
+    Raises:
+        FileNotFoundError: the stage never finished there.
+        ValueError: its files were damaged since (naming the file at fault).
+
+    Examples:
+        >>> import tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> _ = Stages(folder, {}).run("answer", lambda: {"x": 42})
+        >>> load_stage(folder, "answer")
+        {'x': 42}
+        >>> load_stage(folder, "other")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: stage 'other' has not finished in .../stages/other
+    """
+    if kind not in Stages.KINDS:
+        raise ValueError(f"kind must be one of {Stages.KINDS}, got {kind!r}")
+    path = Path(output_dir) / "stages" / name
+    if not path.is_dir():
+        raise FileNotFoundError(f"stage {name!r} has not finished in {path}")
+    problem = check_manifest(path)
+    if problem is not None:
+        raise ValueError(f"stage {name!r} at {path} is damaged: {problem}")
+    return _load(path, kind)
 
 
 # The folders this process has locked, with how many Stages use each: the lock is the

@@ -1,7 +1,9 @@
 """Offline goal-conditioned training as the examples run it: learner, buffer, loop.
 
 The learner is chosen by name (:data:`LEARNERS`): ``"crr"`` (:class:`~torchrl_edas.CRRLoss`)
-and TorchRL's own losses, ``"bc"`` (``BCLoss``), ``"iql"``, ``"td3bc"``, ``"cql"``, on
+and TorchRL's own losses, ``"bc"`` (``BCLoss``, the log-likelihood of a TanhNormal policy),
+``"bc_mse"`` (``BCLoss``, regression of a deterministic policy's action), ``"iql"``,
+``"td3bc"``, ``"cql"``, on
 networks from :mod:`torchrl_edas.networks`. The buffer relabels goals in hindsight first and
 translates second, so relabelled goals move with the state they came from.
 """
@@ -37,6 +39,7 @@ from torchrl_edas.utils import floating_as, key_str, make_generator
 from torchrl_edas.validity import ValidityCheck
 
 __all__ = [
+    "DETERMINISTIC",
     "LEARNERS",
     "TrainConfig",
     "TrainResult",
@@ -49,7 +52,9 @@ __all__ = [
     "train_policy",
 ]
 
-LEARNERS = ("crr", "bc", "iql", "td3bc", "cql")
+LEARNERS = ("crr", "bc", "bc_mse", "iql", "td3bc", "cql")
+# Learners whose policy is a deterministic actor (the others: a TanhNormal, its mode at test).
+DETERMINISTIC = ("bc_mse", "td3bc")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +62,8 @@ class TrainConfig:
     """How an offline goal-conditioned policy is trained: the learner and its settings."""
 
     learner: str = "crr"
-    """One of crr, bc (behaviour cloning, TorchRL's BCLoss, no critic), iql, td3bc, cql."""
+    """One of crr, bc (behaviour cloning, TorchRL's BCLoss: log-likelihood, no critic), bc_mse
+    (BCLoss: squared error of a deterministic action), iql, td3bc, cql."""
     steps: int = 3000
     """Gradient steps."""
     batch_size: int = 256
@@ -115,7 +121,8 @@ def make_loss(
     Networks are built in a fixed order (actor, then critics) from torch's global generator:
     seed it first. The policy is the loss's actor: a TanhNormal
     :class:`~torchrl.modules.ProbabilisticActor` (deterministic at evaluation: its mode) for
-    every learner but TD3+BC, whose actor is deterministic.
+    every learner but those of :data:`DETERMINISTIC` (TD3+BC, regression BC), whose actor is
+    deterministic.
 
     Examples:
         >>> import torch
@@ -128,6 +135,7 @@ def make_loss(
         ...     print(learner, type(loss).__name__)
         crr CRRLoss
         bc BCLoss
+        bc_mse BCLoss
         iql IQLLoss
         td3bc TD3BCLoss
         cql CQLLoss
@@ -140,10 +148,12 @@ def make_loss(
     }
     learner = config.learner
     actor = goal_conditioned_actor(
-        data, action_key=action_key, deterministic=learner == "td3bc", **nets
+        data, action_key=action_key, deterministic=learner in DETERMINISTIC, **nets
     )
     extra = dict(config.loss_kwargs)
-    if learner == "bc":
+    if learner in ("bc", "bc_mse"):
+        if learner == "bc_mse":
+            extra = {"loss_function": "l2", **extra}
         with warnings.catch_warnings():
             # BCLoss has no target networks, which TorchRL's LossModule warns about.
             warnings.filterwarnings("ignore", "The name target_actor_network_params")

@@ -1,0 +1,53 @@
+"""Every task x variant x learner x seed, on Ray, aggregated the way the field trusts (rliable).
+
+    pip install -e ".[examples,sweep]"
+    python examples/sweep.py                          # the full grid, a local Ray instance
+    python examples/sweep.py --address 127.0.0.1:6379 # the cells on a running Ray cluster
+    python examples/sweep.py --engine serial          # one process, no Ray
+    python examples/sweep.py --help                   # every setting
+
+Tasks: the examples' Point Mass, noisy Point Mass and Reacher, each built as its example
+builds it (data, dynamics model, bounds: certified where the example certifies), once per
+task and seed; cells: every learner (crr, bc, bc_mse, iql, td3bc, cql) with and without
+EDAS (and the oracle where a task has one, ``--variants none edas oracle``), each trained and
+evaluated in its own folder of ``--output-dir``. A finished cell is never recomputed: an
+interrupted sweep resumes, a cell whose worker died is retried. Then rliable's aggregates
+(IQM, stratified-bootstrap 95% CIs, probability of improvement, performance profiles) go to
+``summary.md``, ``summary.json`` and figures in the output folder, and with
+``--results-page docs/results.md`` into that page's sweep block. Results: docs/results.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shlex
+import sys
+
+from torchrl_edas.experiments.aggregate import update_results_page, write_summary
+from torchrl_edas.experiments.config import parse_config
+from torchrl_edas.experiments.sweep import SweepConfig, run_sweep
+
+
+@dataclasses.dataclass
+class Config(SweepConfig):
+    """A sweep over the examples' tasks, every learner, with and without EDAS, on Ray."""
+
+    results_page: str | None = None
+    """A markdown page with a <!-- sweep:begin --> ... <!-- sweep:end --> block that the
+    summary tables replace (docs/results.md); None: the output folder only."""
+    reps: int = 2000
+    """Bootstrap resamples of every confidence interval."""
+
+
+def main(cfg: Config) -> dict:
+    sweep = run_sweep(cfg)
+    command = "python examples/sweep.py " + shlex.join(sys.argv[1:])
+    summary = write_summary(cfg.output_dir, reps=cfg.reps, command=command.strip())
+    print(summary["markdown"])
+    if cfg.results_page is not None:
+        update_results_page(cfg.results_page, summary["markdown"])
+    return {"sweep": sweep, "summary": summary}
+
+
+if __name__ == "__main__":
+    main(parse_config(Config))
