@@ -242,7 +242,8 @@ def _sweep_line(sweep: dict) -> str:
         )
     return (
         f"{sweep['cells']} cells ({len(grid['tasks'])} tasks x {len(grid['learners'])} learners "
-        f"x {len(grid['variants'])} variants x {len(grid['seeds'])} seeds); "
+        f"x {len(grid['variants'])} variants x {len(grid['seeds'])} seeds), "
+        f"{sweep['stage_seconds']:.0f} s of compute in all (one process, one after another); "
         f"{len(runs)} run{'s' if len(runs) > 1 else ''}: " + "; ".join(where) + "."
     )
 

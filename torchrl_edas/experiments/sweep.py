@@ -421,8 +421,10 @@ def run_sweep(cfg: SweepConfig) -> dict:
     """Runs every cell of ``cfg``'s grid that has no ``result.json`` yet; writes and returns
     ``sweep.json``.
 
-    ``sweep.json`` holds the grid and one record per call of a grid in that folder (a
-    resumed sweep adds one): its wall time, each cell's seconds (the sum over the cells and
+    ``sweep.json`` holds the grid, ``stage_seconds`` (the compute time of every stage its
+    cells and shared stages hold, whichever run computed them: what one process would take
+    for the grid) and one record per call of a grid in that folder (a resumed sweep adds
+    one): its wall time, each cell's seconds (the sum over the cells and
     shared stages it computed is what one process would have taken for them, measured while
     the others ran beside them), the cells it computed and the ones it found done, and its
     failures: ``{cell name: the error}``, also printed. A failure stops no other cell.
@@ -452,6 +454,7 @@ def run_sweep(cfg: SweepConfig) -> dict:
     summary = {
         "grid": {f: list(getattr(cfg, f)) for f in ("tasks", "variants", "learners", "seeds")},
         "cells": len(cells),
+        "stage_seconds": _stage_seconds(root, cells),
     }
     path = root / "sweep.json"
     earlier = json.loads(path.read_text()) if path.exists() else {}
@@ -465,6 +468,18 @@ def run_sweep(cfg: SweepConfig) -> dict:
         for name, error in failures.items():
             print(f"  {name}: {error.strip().splitlines()[-1]}", file=sys.stderr)
     return summary
+
+
+def _stage_seconds(root: Path, cells: list[Cell]) -> float:
+    """The compute time of every stage the grid's cells and shared folders hold, as each
+    stage recorded it when computed (in whichever run): what one process would take for the
+    whole grid."""
+    folders = {c.folder(root) for c in cells} | {c.shared(root) for c in cells}
+    return sum(
+        json.loads(p.read_text())
+        for folder in folders
+        for p in (folder / "stages").glob("*/seconds.json")
+    )
 
 
 def _serial(cfg: SweepConfig, todo: list[Cell]) -> tuple[dict, dict, dict]:
@@ -492,10 +507,16 @@ def ray_init(address: str | None = None, *, num_cpus: int | None = None) -> None
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     try:
         import ray
+        from ray._private import ray_constants
     except ImportError as err:
         raise ImportError(
             'engine="ray" needs Ray: pip install "torchrl_edas[sweep]" (or engine="serial")'
         ) from err
+    # Ray reads the second variable once, when it is imported, and torchrl imports Ray
+    # whenever it is installed: by now it holds what the environment said before torchrl was
+    # imported. What the variable says now is what Ray would have read had it come first.
+    flag = os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"].lower()
+    ray_constants.ENABLE_RAY_CLUSTER = flag in ("1", "true")  # Ray's own reading of it
     if ray.is_initialized():
         return
     if address is None:
