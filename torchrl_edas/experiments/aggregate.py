@@ -44,8 +44,9 @@ def _rliable():
 
 @contextlib.contextmanager
 def _numpy_seed(seed: int) -> Iterator[None]:
-    # rliable's performance profiles draw from numpy's global generator: seeded here, and
-    # given back as it was, so the same results give the same intervals.
+    # rliable's performance profiles and its paired bootstrap (probability of improvement)
+    # draw from numpy's global generator whatever random_state says: seeded here, and given
+    # back as it was, so the same results give the same intervals.
     state = np.random.get_state()  # noqa: NPY002
     np.random.seed(seed)  # noqa: NPY002
     try:
@@ -86,6 +87,11 @@ def aggregate(
         >>> agg["test"]["improvement"][0]["p"]
         1.0
     """
+    with _numpy_seed(seed):
+        return _aggregate(results, reps=reps, seed=seed, baseline=baseline)
+
+
+def _aggregate(results: Sequence[dict], *, reps: int, seed: int, baseline: str) -> dict:
     library, metrics = _rliable()
     rng = np.random.RandomState(seed)
     out: dict[str, Any] = {}
@@ -133,8 +139,7 @@ def aggregate(
             for arr in [_arrays(scores, tasks, learner).get(v)]
             if arr is not None
         }
-        with _numpy_seed(seed):
-            profile, profile_ci = library.create_performance_profile(everything, TAUS, reps=reps)
+        profile, profile_ci = library.create_performance_profile(everything, TAUS, reps=reps)
         profiles = {
             name: {"profile": profile[name].tolist(), "ci": profile_ci[name].tolist()}
             for name in everything

@@ -1,0 +1,346 @@
+"""Sweeps: the grid, cached cells that resume, failures reported, rliable's aggregates, and
+(slow) Ray: the same numbers as one process, retried workers, a killed driver, a cluster,
+and no listener beyond the loopback address."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import glob
+import ipaddress
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from torchrl_edas.experiments.aggregate import (
+    aggregate,
+    collect,
+    update_results_page,
+    write_summary,
+)
+from torchrl_edas.experiments.stages import Stages, load_stage
+from torchrl_edas.experiments.sweep import Cell, SweepConfig, grid, run_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+GRID = {"tasks": ("point_mass",), "seeds": (0,), "learners": ("crr", "bc_mse")}
+
+
+def quick(tmp: Path, **kwargs) -> SweepConfig:
+    """The sweep's --quick budgets on a small grid (seconds per cell)."""
+    cfg = SweepConfig(output_dir=str(tmp), progress=False, quick=True, **SweepConfig.QUICK)
+    return dataclasses.replace(cfg, **{**GRID, "engine": "serial", **kwargs})
+
+
+def returns(root: Path) -> dict[str, dict]:
+    return {
+        Cell(**r["cell"]).name: {s: r["returns"][s]["normalized_return"] for s in r["returns"]}
+        for r in collect(root)
+    }
+
+
+def test_the_grid_and_its_mistakes_are_named():
+    cells = grid(SweepConfig(variants=("none", "edas", "oracle"), seeds=(0, 1)))
+    # 3 tasks x 2 seeds x 6 learners x 3 variants, less noisy Point Mass's oracle (it has none)
+    assert len(cells) == 3 * 2 * 6 * 3 - 2 * 6
+    assert len({c.name for c in cells}) == len(cells)
+    for field, value in (("tasks", "cheetah"), ("variants", "flip"), ("learners", "ppo")):
+        with pytest.raises(ValueError, match=f"unknown {field} \\['{value}'\\]"):
+            grid(SweepConfig(**{field: (value,)}))
+    with pytest.raises(ValueError, match="engine must be 'ray' or 'serial', got 'dask'"):
+        grid(SweepConfig(engine="dask"))
+    with pytest.raises(ValueError, match=re.escape("address='127.0.0.1:6379' needs engine='ray'")):
+        grid(SweepConfig(engine="serial", address="127.0.0.1:6379"))
+
+
+def test_load_stage_reads_without_the_lock_and_names_damage(tmp_path):
+    stages = Stages(tmp_path, {})  # holds the folder's lock, as a running sweep would
+    stages.run("answer", lambda: {"x": 42})
+    assert load_stage(tmp_path, "answer") == {"x": 42}
+    (tmp_path / "stages" / "answer" / "result.json").write_text("{}")
+    with pytest.raises(ValueError, match=re.escape("result.json has 2 bytes")):
+        load_stage(tmp_path, "answer")
+    with pytest.raises(FileNotFoundError, match="stage 'missing' has not finished"):
+        load_stage(tmp_path, "missing")
+
+
+def cell_result(task, learner, variant, seed, test, train=None) -> dict:
+    train = test if train is None else train
+    splits = {"test": {"normalized_return": test}, "train": {"normalized_return": train}}
+    return {
+        "cell": {"task": task, "learner": learner, "variant": variant, "seed": seed},
+        "returns": splits,
+    }
+
+
+def test_aggregates_are_rliables_iqm_intervals_and_probability_of_improvement():
+    none = [0.1, 0.2, 0.3, 0.9]
+    results = [cell_result("a", "crr", "none", s, v) for s, v in enumerate(none)]
+    results += [cell_result("a", "crr", "edas", s, v + 0.05) for s, v in enumerate(none)]
+    results += [cell_result("b", "crr", "none", s, 0.5) for s in range(4)]
+    results += [cell_result("b", "crr", "edas", s, 0.5) for s in range(4)]
+    agg = aggregate(results, reps=200)["test"]
+    cells = {(r["task"], r["variant"]): r for r in agg["cells"]}
+    assert cells[("a", "none")]["iqm"] == pytest.approx(0.25)  # the middle two of four
+    assert cells[("a", "edas")]["iqm"] == pytest.approx(0.30)
+    for row in agg["cells"]:
+        assert row["ci"][0] <= row["iqm"] <= row["ci"][1]
+    assert cells[("a", "none")]["seeds"] == {"0": 0.1, "1": 0.2, "2": 0.3, "3": 0.9}
+    improvement = {r["task"]: r for r in agg["improvement"]}
+    # task a: of the 16 pairs (edas run, none run), edas is higher in 1 + 2 + 3 + 4
+    a = improvement["a"]
+    assert a["p"] == pytest.approx(10 / 16)
+    assert a["ci"][0] <= a["p"] <= a["ci"][1]
+    assert improvement["b"]["p"] == pytest.approx(0.5)  # ties count half
+    assert improvement["all"]["p"] == pytest.approx((10 / 16 + 0.5) / 2)
+    overall = {r["variant"]: r for r in agg["overall"]}
+    pooled = none + [0.5] * 4
+    assert overall["none"]["iqm"] == pytest.approx(stats.trim_mean(pooled, 0.25))
+    profile = agg["profiles"]["crr/none"]["profile"]
+    taus = np.array(agg["profiles"]["taus"])
+    expected = [(np.array(pooled) > t).mean() for t in taus]
+    assert profile == pytest.approx(expected)
+    again = aggregate(results, reps=200)["test"]
+    assert again == agg  # seeded: the same results give the same intervals
+
+
+def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path):
+    cfg = quick(tmp_path, variants=("none", "edas", "oracle"))
+    # A cell folder that holds another run's stages: that cell fails, the others finish.
+    cell = Cell("point_mass", 0, "bc_mse", "oracle")
+    broken = cell.folder(tmp_path)
+    Stages(broken, {"something": "else"}).run("x", lambda: 1)
+    first = run_sweep(cfg)
+    run = first["runs"][-1]
+    assert list(run["failures"]) == [cell.name]
+    assert "holds stages of a run with another config" in run["failures"][cell.name]
+    assert len(run["computed"]) == 5 and first["cells"] == 6
+    done = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*/seed-*/*/result.json")}
+    assert len(done) == 5
+
+    (broken / "config.json").unlink()
+    shutil.rmtree(broken / "stages")
+    second = run_sweep(cfg)
+    run = second["runs"][-1]
+    assert run["computed"] == [cell.name]
+    assert len(run["found_done"]) == 5 and not run["failures"]
+    assert {p: p.stat().st_mtime_ns for p in done} == done  # finished cells never recomputed
+    assert len(second["runs"]) == 2 and second["stage_seconds"] > 0
+
+    summary = write_summary(tmp_path, reps=100, command="pytest")
+    assert "| crr |" in summary["markdown"] and "| bc_mse |" in summary["markdown"]
+    assert "P(edas > none), test" in summary["markdown"]
+    for name in ("summary.json", "summary.md", "iqm.png", "iqm.json", "profiles.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    page = tmp_path / "results.md"
+    page.write_text("# Results\n<!-- sweep:begin -->\nold\n<!-- sweep:end -->\n")
+    update_results_page(page, summary["markdown"])
+    assert "old" not in page.read_text() and "| crr |" in page.read_text()
+
+
+# --- Ray (slow) ------------------------------------------------------------------------
+
+
+def _descendants(roots: set[int]) -> set[int]:
+    parent = {}
+    for stat in glob.glob("/proc/[0-9]*/stat"):
+        try:
+            fields = Path(stat).read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parent[int(stat.split("/")[2])] = int(fields[1])
+    found, grew = set(roots), True
+    while grew:
+        more = {pid for pid, pp in parent.items() if pp in found} - found
+        found |= more
+        grew = bool(more)
+    return found
+
+
+def _listening(pids: set[int]) -> list[str]:
+    """The local addresses of every TCP socket listening in ``pids``."""
+    inodes = set()
+    for pid in pids:
+        for fd in glob.glob(f"/proc/{pid}/fd/*"):
+            try:
+                link = os.readlink(fd)
+            except OSError:
+                continue
+            if link.startswith("socket:["):
+                inodes.add(link[8:-1])
+    out = []
+    for table, family in (("/proc/net/tcp", socket.AF_INET), ("/proc/net/tcp6", socket.AF_INET6)):
+        for line in Path(table).read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A" and fields[9] in inodes:  # 0A: LISTEN
+                raw = bytes.fromhex(fields[1].split(":")[0])
+                # the kernel prints each 32-bit word in host (little-endian) order
+                raw = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
+                out.append(socket.inet_ntop(family, raw))
+    return out
+
+
+def _loopback(address: str) -> bool:
+    ip = ipaddress.ip_address(address)
+    mapped = getattr(ip, "ipv4_mapped", None)
+    return ip.is_loopback or (mapped is not None and mapped.is_loopback)
+
+
+def _ray_pids(temp_dir: str) -> set[int]:
+    """Every process of the Ray instance whose files are in ``temp_dir``, and their children."""
+    roots = set()
+    for cmdline in glob.glob("/proc/[0-9]*/cmdline"):
+        try:
+            if temp_dir in Path(cmdline).read_bytes().decode(errors="ignore"):
+                roots.add(int(cmdline.split("/")[2]))
+        except OSError:
+            continue
+    return _descendants(roots)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> dict[str, dict]:
+    """The quick grid's numbers from one process, one cell after another."""
+    root = tmp_path_factory.mktemp("serial")
+    assert not run_sweep(quick(root, steps=200))["runs"][-1]["failures"]
+    return returns(root)
+
+
+@pytest.mark.slow
+def test_local_ray_gives_the_numbers_of_one_process_and_listens_on_loopback_only(
+    tmp_path, reference
+):
+    from torchrl_edas.experiments.sweep import ray_init
+
+    ray_init(num_cpus=2)  # what run_sweep starts; it finds it running and shuts it down
+    import ray
+
+    @ray.remote
+    def pid() -> int:
+        return os.getpid()
+
+    ray.get([pid.remote() for _ in range(2)])  # workers up, their servers listening
+    addresses = _listening(_descendants({os.getpid()}))
+    assert addresses and all(_loopback(a) for a in addresses), addresses
+    summary = run_sweep(quick(tmp_path, steps=200, engine="ray", workers=2))
+    assert not ray.is_initialized()
+    assert not summary["runs"][-1]["failures"] and summary["runs"][-1]["workers"] == 2
+    assert returns(tmp_path) == reference
+
+
+def _start(out: Path, *args: str) -> subprocess.Popen:
+    cmd = [sys.executable, str(ROOT / "examples" / "sweep.py"), "--quick", "--no-progress"]
+    cmd += ["--output-dir", str(out), "--tasks", "point_mass", "--seeds", "0"]
+    cmd += ["--learners", "crr", "bc_mse", "--steps", "200", "--workers", "2", "--reps", "50"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "MPLBACKEND": "Agg"}
+    return subprocess.Popen(
+        [*cmd, *args], cwd=ROOT, env=env, start_new_session=True,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+
+
+def _cell_workers(session: int) -> list[int]:
+    """Ray workers of ``session`` running a cell (Ray titles a busy worker by its task)."""
+    pids = []
+    for cmdline in glob.glob("/proc/[0-9]*/cmdline"):
+        pid = int(cmdline.split("/")[2])
+        try:
+            title = Path(cmdline).read_bytes().decode(errors="ignore")
+            if title.startswith("ray::_cell_after_shared") and os.getsid(pid) == session:
+                pids.append(pid)
+        except OSError:
+            continue
+    return pids
+
+
+@pytest.mark.slow
+def test_a_killed_worker_is_retried_and_a_killed_driver_resumes_to_the_same_numbers(
+    tmp_path, reference
+):
+    # A worker killed in the middle of a cell: Ray runs the cell again, the sweep finishes.
+    proc = _start(tmp_path / "worker")
+    deadline, killed = time.monotonic() + 240, None
+    while killed is None and time.monotonic() < deadline and proc.poll() is None:
+        busy = _cell_workers(proc.pid)
+        if busy:
+            os.kill(busy[0], signal.SIGKILL)
+            killed = busy[0]
+        time.sleep(0.05)
+    out, _ = proc.communicate(timeout=300)
+    assert killed is not None, out[-3000:]
+    assert proc.returncode == 0, out[-3000:]
+    run = json.loads((tmp_path / "worker" / "sweep.json").read_text())["runs"][-1]
+    assert not run["failures"] and len(run["computed"]) == len(reference)
+    assert returns(tmp_path / "worker") == reference
+
+    # The driver killed once a cell has finished: a second run computes only the rest.
+    root = tmp_path / "driver"
+    proc = _start(root)
+    deadline = time.monotonic() + 240
+    while not list(root.glob("*/seed-*/*/result.json")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=60)
+    time.sleep(2)
+    for pid in _descendants(_session(proc.pid)):  # Ray's agents, left without their driver
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    finished = {p: p.stat().st_mtime_ns for p in root.glob("*/seed-*/*/result.json")}
+    assert 1 <= len(finished) < len(reference)
+    second = _start(root)
+    out, _ = second.communicate(timeout=300)
+    assert second.returncode == 0, out[-3000:]
+    run = json.loads((root / "sweep.json").read_text())["runs"][-1]
+    assert len(run["found_done"]) == len(finished) and not run["failures"]
+    assert len(run["computed"]) == len(reference) - len(finished)
+    assert {p: p.stat().st_mtime_ns for p in finished} == finished
+    assert returns(root) == reference
+
+
+def _session(sid: int) -> set[int]:
+    pids = set()
+    for stat in glob.glob("/proc/[0-9]*/stat"):
+        pid = int(stat.split("/")[2])
+        try:
+            if os.getsid(pid) == sid:
+                pids.add(pid)
+        except OSError:
+            continue
+    return pids
+
+
+@pytest.mark.slow
+def test_a_sweep_runs_on_a_ray_cluster_it_is_given(tmp_path, reference):
+    """``--address``: a head node started on loopback, as a user would start a cluster's."""
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ray = str(Path(sys.executable).with_name("ray"))
+    start = [ray, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1"]
+    start += ["--num-cpus=2", "--include-dashboard=false", f"--temp-dir={temp_dir}"]
+    subprocess.run(start, env=env, check=True, capture_output=True, timeout=120)
+    try:
+        cfg = quick(tmp_path, steps=200, engine="ray", address=f"127.0.0.1:{port}")
+        summary = run_sweep(cfg)
+        assert not summary["runs"][-1]["failures"]
+        assert summary["runs"][-1]["address"] == f"127.0.0.1:{port}"
+        assert returns(tmp_path) == reference
+        addresses = _listening(_ray_pids(temp_dir))
+        assert addresses and all(_loopback(a) for a in addresses), addresses
+    finally:
+        for pid in _ray_pids(temp_dir):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
