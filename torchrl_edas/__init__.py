@@ -21,6 +21,7 @@ from torchrl_edas.networks import (
     goal_conditioned_qvalue,
     goal_conditioned_value,
     input_statistics,
+    standardize_inputs,
 )
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
@@ -45,6 +46,7 @@ __all__ = [
     "goal_conditioned_qvalue",
     "goal_conditioned_value",
     "input_statistics",
+    "standardize_inputs",
     "symmetry_report",
     "uniform_offsets",
 ]

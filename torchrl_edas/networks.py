@@ -25,6 +25,7 @@ __all__ = [
     "goal_conditioned_qvalue",
     "goal_conditioned_value",
     "input_statistics",
+    "standardize_inputs",
 ]
 
 
@@ -135,6 +136,82 @@ class Standardized(nn.Module):
                 f"{x.shape[-1]} input features, but the statistics have {self.loc.shape[0]}"
             )
         return self.net((x - self.loc) / self.scale)
+
+
+def standardize_inputs(
+    module: TensorDictModule,
+    data: TensorDictBase,
+    *,
+    goal_keys: Mapping[NestedKey, NestedKey | tuple[NestedKey, Sequence[int] | slice]]
+    | None = None,
+    raw_keys: Sequence[NestedKey] = ("action",),
+) -> TensorDictModule:
+    """``module`` (any TorchRL network on concatenated inputs: an MLP's actor, critic or
+    value) with its inputs standardized by ``data``'s statistics, goals like their state.
+
+    The project's own networks do this (:func:`goal_conditioned_actor`'s ``normalize``);
+    this gives the same to networks built elsewhere (TorchRL's ``sota-implementations``, a
+    user's own). Why EDAS needs it: translated states and goals leave the range the raw
+    inputs had, and a goal at ``(0, 0)`` in every transition has no spread of its own;
+    docs/how-to/standardize-inputs.md measures IQL with and without it. The returned module
+    reads and writes the same keys; its statistics are buffers (saved, moved and exported
+    with it). ``raw_keys`` among the inputs (the action, by default) are passed through.
+
+    Args:
+        module: a ``TensorDictModule`` whose inner module takes its ``in_keys`` as tensors,
+            in order, and concatenates them (TorchRL's ``MLP`` does).
+        data: the offline transitions (the statistics' source).
+
+    Keyword Args:
+        goal_keys: ``{goal_key: state_key}`` or ``{goal_key: (state_key, dims)}``
+            (:func:`input_statistics`).
+        raw_keys: inputs left as they are.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> td = TensorDict({"position": torch.tensor([[0.0], [1.0], [2.0]]),
+        ...                  "goal": torch.zeros(3, 1), "action": torch.ones(3, 1)}, [3])
+        >>> class Cat(torch.nn.Module):  # stands for TorchRL's MLP, which concatenates too
+        ...     def forward(self, *x):
+        ...         return torch.cat(x, -1)
+        >>> net = TensorDictModule(Cat(), in_keys=["position", "goal", "action"],
+        ...                        out_keys=["out"])
+        >>> net = standardize_inputs(net, td, goal_keys={"goal": "position"})
+        >>> net(td)["out"].tolist()
+        [[-1.0, -1.0, 1.0], [0.0, -1.0, 1.0], [1.0, -1.0, 1.0]]
+    """
+    if not isinstance(module, TensorDictModule) or not isinstance(module.module, nn.Module):
+        raise TypeError(f"module must be a TensorDictModule around an nn.Module, got {module!r}")
+    raw = {unravel_key(k) for k in raw_keys}
+    locs, scales = [], []
+    for key in module.in_keys:
+        if unravel_key(key) in raw:
+            width = data.get(key).shape[-1]
+            locs.append(torch.zeros(width))
+            scales.append(torch.ones(width))
+        else:
+            loc, scale = input_statistics(data, [key], goal_keys=goal_keys)
+            locs.append(loc)
+            scales.append(scale)
+    sizes = [len(x) for x in locs]
+    return TensorDictModule(
+        Standardized(_Split(module.module, sizes), torch.cat(locs), torch.cat(scales)),
+        in_keys=list(module.in_keys),
+        out_keys=list(module.out_keys),
+    )
+
+
+class _Split(nn.Module):
+    """Splits the standardized features back into the inputs ``net`` takes one by one."""
+
+    def __init__(self, net: nn.Module, sizes: list[int]) -> None:
+        super().__init__()
+        self.net, self.sizes = net, sizes
+
+    def forward(self, x: torch.Tensor):
+        return self.net(*x.split(self.sizes, -1))
 
 
 def _mlp(data, in_keys, out_features, num_cells, normalize, goal_keys, raw_keys=()):
