@@ -30,6 +30,8 @@ nav:
       - Save and load bounds: how-to/save-load-bounds.md
       - Certified bounds and per-sample validity: how-to/certify-and-validity.md
       - TorchRL dataset classes (Minari, D4RL): how-to/torchrl-datasets.md
+      - Standardized inputs for any TorchRL network: how-to/standardize-inputs.md
+      - Sweeps on Ray, aggregates with rliable: how-to/sweeps.md
   - Results: results.md
   - Reliability: reliability.md
   - Design notes: design-notes.md
@@ -54,6 +56,7 @@ nav:
           - Pipeline and ExampleRun: api/pipeline.md
           - Results: api/results.md
           - Plots: api/plots.md
+          - Sweeps and aggregates: api/sweep.md
 
 markdown_extensions:
   - admonition

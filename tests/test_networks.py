@@ -160,3 +160,30 @@ def test_deterministic_actor_and_value_network_standardize_their_inputs():
     action = policy(td)["action"]
     assert action.shape == (64, 2) and bool(action.abs().lt(1).all())
     assert value(td)["state_value"].shape == (64, 1)
+
+
+def test_standardize_inputs_wraps_a_torchrl_network_and_keeps_the_action_raw():
+    """A TorchRL ValueOperator on (position, velocity, goal, action): the same MLP, fed
+    ``(x - loc) / scale`` with the goal scaled like the position, the action as it is."""
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import MLP, ValueOperator
+
+    from torchrl_edas import standardize_inputs
+
+    data = batch(256).float()
+    keys = ["position", "velocity", "goal", "action"]
+    critic = ValueOperator(MLP(in_features=8, out_features=1, num_cells=[16]), in_keys=keys)
+    wrapped = standardize_inputs(critic, data, goal_keys={"goal": "position"})
+    assert wrapped.in_keys == critic.in_keys and wrapped.out_keys == critic.out_keys
+    pos = data["position"]
+    by_hand = critic.module(
+        (pos - pos.mean(0)) / pos.std(0),
+        (data["velocity"] - data["velocity"].mean(0)) / data["velocity"].std(0),
+        (data["goal"] - pos.mean(0)) / pos.std(0),
+        data["action"],
+    )
+    torch.testing.assert_close(wrapped(data.clone())["state_action_value"], by_hand)
+    state = wrapped.state_dict()  # the statistics are saved with the network
+    assert {"module.loc", "module.scale"} <= set(state)
+    with pytest.raises(TypeError, match="TensorDictModule around an nn.Module"):
+        standardize_inputs(critic.module, data)

@@ -60,6 +60,7 @@ __all__ = [
     "SweepConfig",
     "SweepTask",
     "grid",
+    "ray_init",
     "run_cell",
     "run_shared",
     "run_sweep",
