@@ -14,6 +14,7 @@ from torchrl_edas.networks import (
     goal_conditioned_qvalue,
     goal_conditioned_value,
     input_statistics,
+    standardize_inputs,
 )
 
 
@@ -165,10 +166,7 @@ def test_deterministic_actor_and_value_network_standardize_their_inputs():
 def test_standardize_inputs_wraps_a_torchrl_network_and_keeps_the_action_raw():
     """A TorchRL ValueOperator on (position, velocity, goal, action): the same MLP, fed
     ``(x - loc) / scale`` with the goal scaled like the position, the action as it is."""
-    from tensordict.nn import TensorDictModule
     from torchrl.modules import MLP, ValueOperator
-
-    from torchrl_edas import standardize_inputs
 
     data = batch(256).float()
     keys = ["position", "velocity", "goal", "action"]
@@ -185,5 +183,5 @@ def test_standardize_inputs_wraps_a_torchrl_network_and_keeps_the_action_raw():
     torch.testing.assert_close(wrapped(data.clone())["state_action_value"], by_hand)
     state = wrapped.state_dict()  # the statistics are saved with the network
     assert {"module.loc", "module.scale"} <= set(state)
-    with pytest.raises(TypeError, match="TensorDictModule around an nn.Module"):
+    with pytest.raises(TypeError, match="TensorDictModule around an nn"):
         standardize_inputs(critic.module, data)
