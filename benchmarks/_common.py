@@ -4,10 +4,12 @@ a finished run of the maze example."""
 from __future__ import annotations
 
 import importlib.util
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
@@ -83,6 +85,45 @@ def sample_seconds(rb: TensorDictReplayBuffer, calls: int) -> float:
     for _ in range(calls):
         rb.sample()
     return (time.perf_counter() - start) / calls
+
+
+def crr_step_seconds(loss, optimizer, updater, rb: TensorDictReplayBuffer, n: int) -> float:
+    """Mean seconds of a full CRR step (``rb.sample()``, the loss, backward, Adam, the target
+    update) over ``n`` steps."""
+    start = time.perf_counter()
+    for _ in range(n):
+        out = loss(rb.sample())
+        total = out["loss_actor"] + out["loss_qvalue"]
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        updater.step()
+    return (time.perf_counter() - start) / n
+
+
+def interleaved_medians(
+    rbs: dict[str, TensorDictReplayBuffer],
+    step: Callable[[int], float],
+    *,
+    repeats: int,
+    calls: int,
+    steps: int,
+    warmup: int = 10,
+) -> tuple[dict[str, float], float]:
+    """Median microseconds of each buffer's ``sample()`` and of ``step(steps)``, measured in
+    ``repeats`` interleaved rounds (so a change in the machine's load hits all alike), after
+    a warm-up."""
+    for rb in rbs.values():
+        sample_seconds(rb, warmup)
+    step(5)
+    sampled: dict[str, list[float]] = {name: [] for name in rbs}
+    stepped = []
+    for _ in range(repeats):
+        for name, rb in rbs.items():
+            sampled[name].append(sample_seconds(rb, calls))
+        stepped.append(step(steps))
+    medians = {name: statistics.median(t) * 1e6 for name, t in sampled.items()}
+    return medians, statistics.median(stepped) * 1e6
 
 
 def maze_run(path: str | Path) -> dict:

@@ -16,12 +16,15 @@ and the sampling differences as shares of the step.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
-from _common import buffer, module_at_revision, point_mass_like, sample_seconds
-from torchrl.data import TensorDictReplayBuffer
+from _common import (
+    buffer,
+    crr_step_seconds,
+    interleaved_medians,
+    module_at_revision,
+    point_mass_like,
+)
 from torchrl.envs.transforms import Transform
 from torchrl.objectives import SoftUpdate
 
@@ -74,28 +77,12 @@ def main() -> None:
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     updater = SoftUpdate(loss, tau=0.005)
 
-    def steps(rb: TensorDictReplayBuffer, n: int) -> float:
-        start = time.perf_counter()
-        for _ in range(n):
-            out = loss(rb.sample())
-            total = out["loss_actor"] + out["loss_qvalue"]
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            optimizer.step()
-            updater.step()
-        return (time.perf_counter() - start) / n
+    def steps(n: int) -> float:
+        return crr_step_seconds(loss, optimizer, updater, rbs["edas"], n)
 
-    for rb in rbs.values():
-        sample_seconds(rb, 20)
-    steps(rbs["edas"], 5)
-    sampled = {name: [] for name in rbs}
-    stepped = []
-    for _ in range(args.repeats):
-        for name, rb in rbs.items():
-            sampled[name].append(sample_seconds(rb, args.calls))
-        stepped.append(steps(rbs["edas"], args.steps))
-    med = {name: statistics.median(t) * 1e6 for name, t in sampled.items()}
-    step = statistics.median(stepped) * 1e6
+    med, step = interleaved_medians(
+        rbs, steps, repeats=args.repeats, calls=args.calls, steps=args.steps, warmup=20
+    )
     print(
         f"torch {torch.__version__}, {args.threads} thread(s), batch {args.batch}, "
         f"networks {tuple(args.num_cells)}, medians of {args.repeats} interleaved repeats"

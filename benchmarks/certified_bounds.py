@@ -29,17 +29,16 @@ from matplotlib.figure import Figure
 from torchrl_edas.experiments.pipeline import certify_learned, learn_bounds
 from torchrl_edas.experiments.plots import save_figure
 from torchrl_edas.experiments.stages import Stages
-from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset, reacher_dataset
+from torchrl_edas.experiments.sweep import STATE_KEYS, SWEEP_TASKS
+from torchrl_edas.experiments.tasks import PointMassTask
 
-KEYS = ["position", "velocity"]
-DATASETS = {"reacher": reacher_dataset, "point_mass": point_mass_dataset}
+TASKS = ("reacher", "point_mass")  # built as the sweep and the examples build them
 # The shoulder is an angle: translated past pi it is the state it is (ReacherTask.periodic).
-PERIODS = {"reacher": {"position": [2 * math.pi, None]}, "point_mass": None}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--tasks", nargs="+", choices=list(DATASETS), default=list(DATASETS))
+    parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--ensemble", type=int, default=4)
     parser.add_argument("--held-out", type=int, default=20, help="held-out trajectories")
@@ -54,20 +53,20 @@ def main() -> None:
     for task in args.tasks:
         for seed in args.seeds:
             start = time.perf_counter()
-            data = DATASETS[task](100, seed=seed, cache_dir=Path(args.cache) / "data")
-            held = DATASETS[task](args.held_out, seed=1000 + seed)
+            data = SWEEP_TASKS[task].dataset(100, seed=seed, cache_dir=Path(args.cache) / "data")
+            held = SWEEP_TASKS[task].dataset(args.held_out, seed=1000 + seed)
             stages = Stages(Path(args.cache) / f"{task}-{seed}", {"seed": seed})
             fit = learn_bounds(
-                stages, data, state_keys=KEYS, dynamics_steps=args.dynamics_steps,
+                stages, data, state_keys=STATE_KEYS, dynamics_steps=args.dynamics_steps,
                 bound_steps=args.bound_steps, ablation=None, seed=seed, progress=False,
             )  # fmt: skip
             cert = certify_learned(
                 stages, held, fit["bounds"], fit["model"], data, ensemble=args.ensemble,
-                dynamics_steps=args.dynamics_steps, periods=PERIODS[task], seed=seed,
+                dynamics_steps=args.dynamics_steps, periods=SWEEP_TASKS[task].periods, seed=seed,
                 progress=False,
             )  # fmt: skip
             learned, certified = fit["bounds"], cert["bounds"]
-            states = torch.cat([data[k] for k in KEYS], -1)
+            states = torch.cat([data[k] for k in STATE_KEYS], -1)
             span = (states.amax(0) - states.amin(0)).tolist()
             widths = [(h - lo) for lo, h in zip(*learned.flat(), strict=True)]
             kept = [(h - lo) for lo, h in zip(*certified.flat(), strict=True)]

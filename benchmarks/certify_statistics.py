@@ -19,18 +19,15 @@ trajectories, prints:
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import torch
 
 from torchrl_edas import TranslationBounds, ValidityCheck, uniform_offsets
-from torchrl_edas.experiments.stages import Stages
-from torchrl_edas.experiments.tasks import point_mass_dataset, reacher_dataset
+from torchrl_edas.experiments.stages import load_stage
+from torchrl_edas.experiments.sweep import STATE_KEYS, SWEEP_TASKS
 
-KEYS = ["position", "velocity"]
-DATASETS = {"reacher": reacher_dataset, "point_mass": point_mass_dataset}
-PERIODS = {"reacher": {"position": [2 * math.pi, None]}, "point_mass": None}
+TASKS = ("reacher", "point_mass")  # built as the sweep and the examples build them
 
 
 def main() -> None:
@@ -40,17 +37,18 @@ def main() -> None:
     parser.add_argument("--cache", default="runs/certified_bounds")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    for task, build in DATASETS.items():
+    for task in TASKS:
+        build = SWEEP_TASKS[task].dataset
         folder = Path(args.cache) / f"{task}-{args.seed}"
         if not (folder / "stages" / "ensemble").exists():
             raise SystemExit(f"{folder} has no ensemble stage: run benchmarks/certified_bounds.py")
-        stages = Stages(folder, {"seed": args.seed})
-        ensemble = stages.run("ensemble", None, kind="torch")
-        bounds = TranslationBounds(**stages.run("bounds", None)["bounds"])
+        ensemble = load_stage(folder, "ensemble", kind="torch")
+        bounds = TranslationBounds(**load_stage(folder, "bounds")["bounds"])
         held = build(args.held_out, seed=1000 + args.seed)
+        periods = SWEEP_TASKS[task].periods
         checks = {
-            "one": ValidityCheck(ensemble.models[:1], state_keys=KEYS, periods=PERIODS[task]),
-            "all": ValidityCheck(ensemble.models, state_keys=KEYS, periods=PERIODS[task]),
+            "one": ValidityCheck(ensemble.models[:1], state_keys=STATE_KEYS, periods=periods),
+            "all": ValidityCheck(ensemble.models, state_keys=STATE_KEYS, periods=periods),
         }
         for check in checks.values():
             check.calibrate(held)

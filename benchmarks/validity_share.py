@@ -16,11 +16,9 @@ step, with the share of the batch translated.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
-from _common import buffer, maze_run, sample_seconds
+from _common import buffer, crr_step_seconds, interleaved_medians, maze_run
 from torchrl.envs.transforms import Transform
 from torchrl.objectives import SoftUpdate
 
@@ -79,27 +77,11 @@ def main() -> None:
     full = rbs["edas+validity, 1 redraws"]
 
     def steps(n: int) -> float:
-        start = time.perf_counter()
-        for _ in range(n):
-            out = loss(full.sample())
-            total = out["loss_actor"] + out["loss_qvalue"]
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            optimizer.step()
-            updater.step()
-        return (time.perf_counter() - start) / n
+        return crr_step_seconds(loss, optimizer, updater, full, n)
 
-    for rb in rbs.values():
-        sample_seconds(rb, 10)
-    steps(5)
-    sampled = {name: [] for name in rbs}
-    stepped = []
-    for _ in range(args.repeats):
-        for name, rb in rbs.items():
-            sampled[name].append(sample_seconds(rb, args.calls))
-        stepped.append(steps(args.steps))
-    med = {name: statistics.median(t) * 1e6 for name, t in sampled.items()}
-    step = statistics.median(stepped) * 1e6
+    med, step = interleaved_medians(
+        rbs, steps, repeats=args.repeats, calls=args.calls, steps=args.steps
+    )
     print(
         f"{args.run}: {len(check.models)} models, torch {torch.__version__}, "
         f"{args.threads} thread(s), batch {args.batch}, networks {tuple(config['num_cells'])}, "

@@ -54,6 +54,7 @@ from torchrl_edas.experiments.tasks import (
 from torchrl_edas.experiments.training import LEARNERS, TrainConfig
 
 __all__ = [
+    "STATE_KEYS",
     "SWEEP_TASKS",
     "VARIANTS",
     "Cell",
