@@ -138,6 +138,9 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     assert {p: p.stat().st_mtime_ns for p in done} == done  # finished cells never recomputed
     assert len(second["runs"]) == 2 and second["stage_seconds"] > 0
 
+    with pytest.raises(ValueError, match=r"other settings \(fields \['steps'\] differ\)"):
+        run_sweep(dataclasses.replace(cfg, steps=cfg.steps + 1))
+
     summary = write_summary(tmp_path, reps=100, command="pytest")
     assert "| crr |" in summary["markdown"] and "| bc_mse |" in summary["markdown"]
     assert "P(edas > none), test" in summary["markdown"]

@@ -308,6 +308,33 @@ def _settings(cfg: SweepConfig, fields: tuple[str, ...]) -> dict:
     return {f: getattr(cfg, f) for f in fields}
 
 
+def _cell_config(cfg: SweepConfig, cell: Cell) -> dict:
+    """What a cell's numbers depend on, as its folder and its ``result.json`` record it."""
+    config = {**dataclasses.asdict(cell), **_settings(cfg, cfg.SHARED + cfg.TRAINING)}
+    return json.loads(json.dumps(config))  # tuples as the lists a file gives back
+
+
+def _check_done(cfg: SweepConfig, cells: list[Cell]) -> list[Cell]:
+    """The cells of ``cells`` that have a ``result.json`` of this config; raises naming the
+    fields if one was made with other settings (a sweep never mixes two configs)."""
+    done = []
+    for cell in cells:
+        path = cell.folder(cfg.output_dir) / RESULT
+        if not path.exists():
+            continue
+        # Results written before the config was recorded in them carry none to compare.
+        old = json.loads(path.read_text()).get("config")
+        new = _cell_config(cfg, cell)
+        if old is not None and old != new:
+            differ = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            raise ValueError(
+                f"{path} was computed with other settings (fields {differ} differ); choose "
+                "another --output-dir or delete that folder"
+            )
+        done.append(cell)
+    return done
+
+
 def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
     """The stages a task and seed share (dataset, dynamics, bounds, and their certificate
     where the task certifies), computed or loaded; returns the seconds spent computing them
@@ -361,7 +388,7 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
 
     Returns:
         ``{"cell", "returns": {split: {"success", "normalized_return"}}, "seconds",
-        "timings", "pid"}``.
+        "timings", "pid", "config"}``.
     """
     folder = cell.folder(cfg.output_dir)
     if (folder / RESULT).exists():
@@ -378,7 +405,7 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         "oracle": spec.oracle,
     }[cell.variant]
     ratio = 0.0 if cell.learner in _IMITATION else cfg.relabel_ratio
-    config = {**dataclasses.asdict(cell), **_settings(cfg, cfg.SHARED + cfg.TRAINING)}
+    config = _cell_config(cfg, cell)
     stages = Stages(folder, config, seed=cell.seed)
     task = spec.task()
     logger = get_logger(
@@ -412,6 +439,7 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         "seconds": time.perf_counter() - start,
         "timings": stages.timings,
         "pid": os.getpid(),
+        "config": config,
     }
     tmp = folder / f".{RESULT}.{os.getpid()}"
     tmp.write_text(json.dumps(result, indent=2))
@@ -421,7 +449,8 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
 
 def run_sweep(cfg: SweepConfig) -> dict:
     """Runs every cell of ``cfg``'s grid that has no ``result.json`` yet; writes and returns
-    ``sweep.json``.
+    ``sweep.json``. A ``result.json`` made with other settings (``--steps``, say) is refused,
+    naming the fields, before anything runs.
 
     ``sweep.json`` holds the grid, ``stage_seconds`` (the compute time of every stage its
     cells and shared stages hold, whichever run computed them: what one process would take
@@ -434,7 +463,7 @@ def run_sweep(cfg: SweepConfig) -> dict:
     cells = grid(cfg)
     root = Path(cfg.output_dir)
     root.mkdir(parents=True, exist_ok=True)
-    done = [c for c in cells if (c.folder(root) / RESULT).exists()]
+    done = _check_done(cfg, cells)
     todo = [c for c in cells if c not in done]
     start = time.perf_counter()
     run = _serial if cfg.engine == "serial" else _on_ray
