@@ -141,6 +141,11 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     with pytest.raises(ValueError, match=r"other settings \(fields \['steps'\] differ\)"):
         run_sweep(dataclasses.replace(cfg, steps=cfg.steps + 1))
 
+    narrower = {"tasks": ["point_mass"], "seeds": [0], "learners": ["crr"], "variants": ["none"]}
+    assert [Cell(**r["cell"]).name for r in collect(tmp_path, narrower)] == [
+        "point_mass/seed-0/crr-none"
+    ]  # a narrower grid's tables leave out what a wider sweep left in the folder
+
     summary = write_summary(tmp_path, reps=100, command="pytest")
     assert "| crr |" in summary["markdown"] and "| bc_mse |" in summary["markdown"]
     assert "P(edas > none), test" in summary["markdown"]

@@ -27,11 +27,20 @@ SPLITS = ("test", "train")
 TAUS = np.linspace(0.0, 1.0, 21)
 
 
-def collect(output_dir: str | Path) -> list[dict]:
+def collect(output_dir: str | Path, grid: dict | None = None) -> list[dict]:
     """Every finished cell's ``result.json`` in the sweep folder ``output_dir``, in path order
-    (``<task>/seed-<s>/<learner>-<variant>/result.json``)."""
-    cells = Path(output_dir).glob("*/seed-*/*/result.json")
-    return [json.loads(p.read_text()) for p in sorted(cells)]
+    (``<task>/seed-<s>/<learner>-<variant>/result.json``); with ``grid`` (``sweep.json``'s:
+    ``{"tasks", "seeds", "learners", "variants"}``) only the cells of that grid, so cells a
+    wider earlier sweep left in the folder do not enter its tables."""
+    out = []
+    for path in sorted(Path(output_dir).glob("*/seed-*/*/result.json")):
+        result = json.loads(path.read_text())
+        cell = result["cell"]
+        if grid is None or all(
+            cell[field] in grid[f"{field}s"] for field in ("task", "seed", "learner", "variant")
+        ):
+            out.append(result)
+    return out
 
 
 def _rliable():
@@ -254,8 +263,9 @@ def _sweep_line(sweep: dict) -> str:
 
 
 def write_summary(output_dir: str | Path, *, reps: int = 2000, command: str = "") -> dict:
-    """Aggregates the sweep in ``output_dir`` and writes ``summary.json``, ``summary.md`` and
-    the figures (``iqm.png``, ``profiles.png``, each next to a JSON of its numbers) there.
+    """Aggregates the sweep in ``output_dir`` (the cells of the grid its ``sweep.json`` names,
+    where there is one) and writes ``summary.json``, ``summary.md`` and the figures
+    (``iqm.png``, ``profiles.png``, each next to a JSON of its numbers) there.
 
     Returns:
         :func:`aggregate`'s dict, with ``"markdown"``.
@@ -263,12 +273,12 @@ def write_summary(output_dir: str | Path, *, reps: int = 2000, command: str = ""
     from torchrl_edas.experiments.plots import plot_iqm, plot_profiles
 
     output_dir = Path(output_dir)
-    results = collect(output_dir)
+    sweep_file = output_dir / "sweep.json"
+    sweep = json.loads(sweep_file.read_text()) if sweep_file.exists() else None
+    results = collect(output_dir, None if sweep is None else sweep["grid"])
     if not results:
         raise FileNotFoundError(f"no finished cell (result.json) below {output_dir}")
     agg = aggregate(results, reps=reps)
-    sweep_file = output_dir / "sweep.json"
-    sweep = json.loads(sweep_file.read_text()) if sweep_file.exists() else None
     markdown = summary_markdown(agg, sweep=sweep, command=command)
     (output_dir / "summary.json").write_text(json.dumps(agg, indent=1))
     (output_dir / "summary.md").write_text(markdown)
