@@ -225,25 +225,51 @@ def reference(tmp_path_factory) -> dict[str, dict]:
     return returns(root)
 
 
+# Run in a fresh process: Ray forks its services from the process that starts it, and a
+# pytest process grown by the slow suite can be refused that fork (ENOMEM) on a loaded machine.
+LOCAL_RAY = """
+import json, os, sys
+from torchrl_edas.experiments.sweep import SweepConfig, ray_init, run_sweep
+cfg = SweepConfig(**json.loads(sys.argv[1]))
+ray_init(num_cpus=2)  # what run_sweep starts; it finds it running and shuts it down
+import ray
+
+@ray.remote
+def pid():
+    return os.getpid()
+
+ray.get([pid.remote() for _ in range(2)])  # workers up, their servers listening
+print("ready", flush=True)
+sys.stdin.readline()  # the test reads the listening sockets meanwhile
+summary = run_sweep(cfg)
+print(json.dumps({"initialized": ray.is_initialized(), "run": summary["runs"][-1]}))
+"""
+
+
 @pytest.mark.slow
 def test_local_ray_gives_the_numbers_of_one_process_and_listens_on_loopback_only(
     tmp_path, reference
 ):
-    from torchrl_edas.experiments.sweep import ray_init
-
-    ray_init(num_cpus=2)  # what run_sweep starts; it finds it running and shuts it down
-    import ray
-
-    @ray.remote
-    def pid() -> int:
-        return os.getpid()
-
-    ray.get([pid.remote() for _ in range(2)])  # workers up, their servers listening
-    addresses = _listening(_descendants({os.getpid()}))
+    cfg = dataclasses.asdict(quick(tmp_path, steps=200, engine="ray", workers=2))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", LOCAL_RAY, json.dumps(cfg)], cwd=ROOT, env=env, text=True,
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        while proc.stdout.readline().strip() != "ready":
+            assert proc.poll() is None, "the Ray driver exited before it was ready"
+        addresses = _listening(_descendants({proc.pid}))
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
+        out, _ = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0
     assert addresses and all(_loopback(a) for a in addresses), addresses
-    summary = run_sweep(quick(tmp_path, steps=200, engine="ray", workers=2))
-    assert not ray.is_initialized()
-    assert not summary["runs"][-1]["failures"] and summary["runs"][-1]["workers"] == 2
+    done = json.loads(out.strip().splitlines()[-1])
+    assert not done["initialized"]  # run_sweep shut down the instance it found
+    assert not done["run"]["failures"] and done["run"]["workers"] == 2
     assert returns(tmp_path) == reference
 
 
