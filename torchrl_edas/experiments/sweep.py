@@ -466,7 +466,7 @@ def run_sweep(cfg: SweepConfig) -> dict:
     done = _check_done(cfg, cells)
     todo = [c for c in cells if c not in done]
     start = time.perf_counter()
-    run = _serial if cfg.engine == "serial" else _on_ray
+    run = _serial if cfg.engine == "serial" or not todo else _on_ray  # nothing to do: no Ray
     results, shared_seconds, failures = run(cfg, todo)
     wall = time.perf_counter() - start
     record = {
