@@ -273,11 +273,12 @@ def test_local_ray_gives_the_numbers_of_one_process_and_listens_on_loopback_only
     assert returns(tmp_path) == reference
 
 
-def _start(out: Path, *args: str) -> subprocess.Popen:
+def _start(out: Path, *args: str, extra_env: dict | None = None) -> subprocess.Popen:
     cmd = [sys.executable, str(ROOT / "examples" / "sweep.py"), "--quick", "--no-progress"]
     cmd += ["--output-dir", str(out), "--tasks", "point_mass", "--seeds", "0"]
     cmd += ["--learners", "crr", "bc_mse", "--steps", "200", "--workers", "2", "--reps", "50"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "MPLBACKEND": "Agg"}
+    env.update(extra_env or {})
     return subprocess.Popen(
         [*cmd, *args], cwd=ROOT, env=env, start_new_session=True,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -356,8 +357,11 @@ def _session(sid: int) -> set[int]:
 
 @pytest.mark.slow
 def test_a_sweep_runs_on_a_ray_cluster_it_is_given(tmp_path, reference):
-    """``--address``: a head node started on loopback, as a user would start a cluster's."""
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    """``--address``: a head node started on loopback, as a user would start a cluster's, and
+    the sweep's command line pointed at it (Ray's token authentication on both sides)."""
+    ray_env = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    ray_env["RAY_AUTH_MODE"] = "token"
+    env = {**os.environ, **ray_env}
     temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -367,10 +371,11 @@ def test_a_sweep_runs_on_a_ray_cluster_it_is_given(tmp_path, reference):
     start += ["--num-cpus=2", "--include-dashboard=false", f"--temp-dir={temp_dir}"]
     subprocess.run(start, env=env, check=True, capture_output=True, timeout=120)
     try:
-        cfg = quick(tmp_path, steps=200, engine="ray", address=f"127.0.0.1:{port}")
-        summary = run_sweep(cfg)
-        assert not summary["runs"][-1]["failures"]
-        assert summary["runs"][-1]["address"] == f"127.0.0.1:{port}"
+        proc = _start(tmp_path, "--address", f"127.0.0.1:{port}", extra_env=ray_env)
+        out, _ = proc.communicate(timeout=300)
+        assert proc.returncode == 0, out[-3000:]
+        run = json.loads((tmp_path / "sweep.json").read_text())["runs"][-1]
+        assert not run["failures"] and run["address"] == f"127.0.0.1:{port}"
         assert returns(tmp_path) == reference
         addresses = _listening(_ray_pids(temp_dir))
         assert addresses and all(_loopback(a) for a in addresses), addresses
