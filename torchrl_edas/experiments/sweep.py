@@ -278,7 +278,11 @@ class Cell:
 
     def shared(self, root: str | Path) -> Path:
         """Where the stages it shares with its task and seed live."""
-        return Path(root) / self.task / f"seed-{self.seed}" / "shared"
+        return _shared_folder(root, self.task, self.seed)
+
+
+def _shared_folder(root: str | Path, task: str, seed: int) -> Path:
+    return Path(root) / task / f"seed-{seed}" / "shared"
 
 
 def grid(cfg: SweepConfig) -> list[Cell]:
@@ -346,7 +350,7 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
     torch.set_num_threads(cfg.num_threads)
     seed_everything(seed)
     spec = SWEEP_TASKS[task]
-    folder = Cell(task, seed, "", "").shared(cfg.output_dir)
+    folder = _shared_folder(cfg.output_dir, task, seed)
     stages = Stages(folder, {"task": task, **_settings(cfg, cfg.SHARED)}, seed=seed)
     data = stages.run(
         "dataset", lambda: spec.dataset(cfg.num_trajectories, seed=seed), kind="tensordict"
