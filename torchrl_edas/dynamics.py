@@ -14,10 +14,22 @@ from torchrl.modules import MLP
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
-from torchrl_edas.data import flatten, split_indices, transitions, unflatten
+from torchrl_edas.data import (
+    CHUNK_ROWS,
+    RunningMoments,
+    chunks,
+    flatten,
+    split_indices,
+    transitions,
+    unflatten,
+)
 from torchrl_edas.utils import check_positive, key_str, make_generator
 
-__all__ = ["DynamicsModel"]
+__all__ = ["VAL_SAMPLES", "DynamicsModel"]
+
+VAL_SAMPLES = 1 << 16
+"""The validation error is measured on at most this many held-out transitions (a fixed random
+subset of them), so that its cost does not grow with the data."""
 
 
 class _ResidualMLP(nn.Module):
@@ -157,15 +169,19 @@ class DynamicsModel(TensorDictModule):
         self.next_keys = next_keys
 
     def _stats(self, data: TensorDictBase) -> dict[str, torch.Tensor]:
-        n = data.batch_size
-        states = flatten([data.get(k) for k in self.state_keys], n).double()
-        nexts = flatten([data.get(k) for k in self.next_keys], n).double()
-        action = data.get(self.action_key).reshape(*n, -1).double()
-        inputs, delta = torch.cat([states, action], -1), nexts - states
+        inputs, delta, states = RunningMoments(), RunningMoments(), RunningMoments()
+        for part in chunks(data):
+            n = part.batch_size
+            s = flatten([part.get(k) for k in self.state_keys], n).double()
+            nexts = flatten([part.get(k) for k in self.next_keys], n).double()
+            action = part.get(self.action_key).reshape(*n, -1).double()
+            inputs.update(torch.cat([s, action], -1))
+            delta.update(nexts - s)
+            states.update(s)
         return {
-            "in_loc": inputs.mean(0),
+            "in_loc": inputs.mean,
             "in_scale": _spread(inputs, inputs),
-            "out_loc": delta.mean(0),
+            "out_loc": delta.mean,
             # A constant delta (a wall, a clamped joint) keeps a scale tied to its state's.
             "out_scale": _spread(delta, states),
         }
@@ -189,7 +205,10 @@ class DynamicsModel(TensorDictModule):
         The error is the mean squared error of the predicted delta ``s' - s`` in units of
         the data's own spread of that delta (per dimension): 1.0 is what predicting the
         average delta scores, whatever the units of the state. Adam with a cosine-annealed
-        learning rate; a held-out fraction of the transitions gives the validation error.
+        learning rate; a held-out fraction of the transitions gives the validation error
+        (measured on at most :data:`VAL_SAMPLES` of them). Minibatches are gathered from
+        ``data`` step by step: a replay buffer on TorchRL's ``LazyMemmapStorage`` is fitted
+        without being loaded, and no copy of an in-memory dataset is made.
 
         Args:
             data: transitions, a TensorDict with batch ``[N]`` or a TorchRL replay buffer
@@ -227,13 +246,26 @@ class DynamicsModel(TensorDictModule):
             net.build(
                 [data.get(k).shape[1:] for k in self.state_keys], action.shape[1], self._stats(data)
             )
-        states = [data.get(k) for k in self.state_keys]
-        x = net.normalized_input(states, action).detach()
-        delta = flatten(
-            [data.get(o) - s for o, s in zip(self.next_keys, states, strict=True)], (n,)
-        )
-        y = ((delta.to(torch.float32) - net.out_loc) / net.out_scale).detach()
         train, val = split_indices(n, val_fraction, gen)
+        val = val[:VAL_SAMPLES]
+
+        def batch(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            # Gathered per batch, not precomputed for all N: a memory-mapped dataset stays
+            # on disk, one in memory is not copied.
+            part = data[idx]
+            states = [part.get(k) for k in self.state_keys]
+            x = net.normalized_input(states, part.get(self.action_key))
+            delta = flatten(
+                [part.get(o) - s for o, s in zip(self.next_keys, states, strict=True)], (len(idx),)
+            )
+            return x, (delta.to(torch.float32) - net.out_loc) / net.out_scale
+
+        def val_mse() -> float:
+            total = 0.0
+            for start in range(0, len(val), CHUNK_ROWS):
+                x, y = batch(val[start : start + CHUNK_ROWS])
+                total += (net.mlp(x) - y).pow(2).sum().item()
+            return total / (len(val) * net.out_loc.numel())
 
         optim = torch.optim.Adam(net.parameters(), lr=lr)
         schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=steps)
@@ -241,12 +273,12 @@ class DynamicsModel(TensorDictModule):
         running, count = 0.0, 0
         bar = tqdm(range(1, steps + 1), desc="dynamics", disable=not progress)
         for step in bar:
-            idx = train[torch.randint(len(train), (batch_size,), generator=gen)]
-            error = (net.mlp(x[idx]) - y[idx]).pow(2)
+            x, y = batch(train[torch.randint(len(train), (batch_size,), generator=gen)])
+            error = (net.mlp(x) - y).pow(2)
             loss = error.mean()
             optim.zero_grad(set_to_none=True)
             if net.log_var is not None:
-                log_var = net.log_var(x[idx])
+                log_var = net.log_var(x)
                 (loss + (error.detach() * (-log_var).exp() + log_var).mean()).backward()
             else:
                 loss.backward()
@@ -257,7 +289,7 @@ class DynamicsModel(TensorDictModule):
                 metrics = {"train_mse": running / count, "steps": step}
                 if len(val):
                     with torch.no_grad():
-                        metrics["val_mse"] = (net.mlp(x[val]) - y[val]).pow(2).mean().item()
+                        metrics["val_mse"] = val_mse()
                 running, count = 0.0, 0
                 bar.set_postfix({k: f"{v:.2e}" for k, v in metrics.items() if k != "steps"})
                 if logger is not None:
@@ -267,12 +299,11 @@ class DynamicsModel(TensorDictModule):
         return metrics
 
 
-def _spread(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+def _spread(values: RunningMoments, like: RunningMoments) -> torch.Tensor:
     """Per-dimension standard deviation, with a floor for constant dimensions.
 
     The floor is relative (``1e-6`` of the typical magnitude of ``like``), so that it scales
     with the data's units like everything else.
     """
-    std = values.std(0) if len(values) > 1 else torch.zeros_like(values[0])
-    floor = 1e-6 * like.abs().mean().clamp_min(torch.finfo(torch.float64).tiny)
-    return std.clamp_min(floor)
+    floor = 1e-6 * like.abs_mean.mean().clamp_min(torch.finfo(torch.float64).tiny)
+    return values.std.clamp_min(floor)

@@ -14,7 +14,7 @@ from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
 from torchrl_edas.bounds import TranslationBounds, uniform_offsets
-from torchrl_edas.data import flatten, transitions, unflatten
+from torchrl_edas.data import RunningMoments, chunks, flatten, transitions, unflatten
 from torchrl_edas.utils import check_positive, key_str, make_generator
 
 __all__ = ["BoundLearner", "symmetry_report"]
@@ -191,12 +191,15 @@ class BoundLearner(nn.Module):
         if n < 2:
             raise ValueError(f"need at least 2 transitions to measure the data's spread, got {n}")
         self.shapes = [data.get(k).shape[1:] for k in self.state_keys]
-        s = self._flat(data, self.state_keys).double()
-        delta = self._flat(data, self.next_keys).double() - s
+        states, deltas = RunningMoments(), RunningMoments()
+        for part in chunks(data):
+            s = self._flat(part, self.state_keys).double()
+            states.update(s)
+            deltas.update(self._flat(part, self.next_keys).double() - s)
         # Relative floors: a constant dimension gets a tiny scale in the data's own units.
-        typical = s.abs().mean().clamp_min(torch.finfo(torch.float64).tiny)
-        self.register_buffer("state_scale", s.std(0).clamp_min(1e-6 * typical).float())
-        self.register_buffer("delta_scale", delta.std(0).clamp_min(1e-6 * typical).float())
+        typical = states.abs_mean.mean().clamp_min(torch.finfo(torch.float64).tiny)
+        self.register_buffer("state_scale", states.std.clamp_min(1e-6 * typical).float())
+        self.register_buffer("delta_scale", deltas.std.clamp_min(1e-6 * typical).float())
         half = torch.full_like(self.state_scale, self.init_width / 2)
         self.low = nn.Parameter(-half)
         self.high = nn.Parameter(half.clone())
@@ -451,9 +454,15 @@ def symmetry_report(
     check_positive(min_fraction=min_fraction)
     data = transitions(data, bounds.keys)
     lines = []
+    highest, lowest = {}, {}
+    for part in chunks(data):
+        for key in bounds.keys:
+            values = part.get(key)
+            top, bottom = values.amax(0), values.amin(0)
+            highest[key] = top if key not in highest else torch.maximum(highest[key], top)
+            lowest[key] = bottom if key not in lowest else torch.minimum(lowest[key], bottom)
     for key in bounds.keys:
-        values = data.get(key)
-        span = (values.amax(0) - values.amin(0)).flatten().tolist()
+        span = (highest[key] - lowest[key]).flatten().tolist()
         low, high = (b.flatten().tolist() for b in bounds[key])
         if len(span) != len(low):
             raise ValueError(

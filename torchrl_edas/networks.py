@@ -17,6 +17,7 @@ from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 from torchrl_edas.augment import goal_source
+from torchrl_edas.data import CHUNK_ROWS, RunningMoments
 from torchrl_edas.utils import key_str
 
 __all__ = [
@@ -75,23 +76,30 @@ def input_statistics(
     locs, scales = [], []
     for key in in_keys:
         source = goals.get(unravel_key(key))
+        dims = None
         if source is None:
             value = data.get(key)
         else:
             state, dims = goal_source(source)
             value = data.get(state)
-            if dims is not None:
-                value = value[..., dims if isinstance(dims, slice) else list(dims)]
-            if value.shape[-1] != data.get(key).shape[-1]:
+            if dims is not None and not isinstance(dims, slice):
+                dims = list(dims)
+            width = value[:1, ..., dims].shape[-1] if dims is not None else value.shape[-1]
+            if width != data.get(key).shape[-1]:
                 raise ValueError(
                     f"goal_keys maps {key_str(key)!r} ({data.get(key).shape[-1]} features) to "
-                    f"{key_str(state)!r} with {value.shape[-1]} features"
+                    f"{key_str(state)!r} with {width} features"
                 )
         if not value.is_floating_point():
             raise TypeError(f"input {key_str(key)!r} has dtype {value.dtype}, not floating point")
-        flat = value.reshape(-1, value.shape[-1]).double()
-        locs.append(flat.mean(0))
-        std = flat.std(0) if flat.shape[0] > 1 else torch.zeros_like(flat[0])
+        moments = RunningMoments()
+        for start in range(0, len(value), CHUNK_ROWS):
+            # Chunks of rows, the goal's coordinates picked in each: never a copy of all N.
+            part = value[start : start + CHUNK_ROWS]
+            part = part if dims is None else part[..., dims]
+            moments.update(part.reshape(-1, part.shape[-1]))
+        locs.append(moments.mean)
+        std = moments.std
         scales.append(torch.where(std < min_std, torch.ones_like(std), std))
     return torch.cat(locs).float(), torch.cat(scales).float()
 

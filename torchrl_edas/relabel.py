@@ -9,6 +9,7 @@ from tensordict import NestedKey, TensorDictBase, unravel_key
 from torchrl.data.replay_buffers.her import HindsightStrategy
 from torchrl.envs.transforms import Transform
 
+from torchrl_edas.data import CHUNK_ROWS
 from torchrl_edas.utils import key_str
 
 __all__ = ["HindsightRelabel"]
@@ -137,8 +138,17 @@ class HindsightRelabel(Transform):
         if not isinstance(source, TensorDictBase) or source.batch_dims != 1 or not len(source):
             raise ValueError("source must be a non-empty TensorDict with batch [N]")
         achieved = self._source_entry(source, _next(self.achieved_key))
-        traj = self._source_entry(source, self.traj_key).reshape(len(source)).long()
-        step = self._source_entry(source, self.step_key).reshape(len(source)).long()
+        traj_entry = self._source_entry(source, self.traj_key)
+        step_entry = self._source_entry(source, self.step_key)
+        lengths = self._ordered_lengths(traj_entry, step_entry)
+        if lengths is not None:
+            # Stored in order (the way data is collected): the source itself is the index,
+            # read where it lives (a memory-mapped dataset stays on disk), nothing copied.
+            self._achieved, self._length = achieved, lengths
+            self._start = torch.cumsum(lengths, 0) - lengths
+            return
+        traj = traj_entry.reshape(len(source)).long()
+        step = step_entry.reshape(len(source)).long()
         if traj.min() < 0 or step.min() < 0:
             raise ValueError("trajectory ids and steps must be >= 0")
         # Sorting by (trajectory, step) lays each trajectory out as one block, so a future
@@ -156,6 +166,36 @@ class HindsightRelabel(Transform):
                 f"(found step {int(step[i])} where {int(expected[i])} was expected)"
             )
         self._achieved, self._start, self._length = achieved[order], start, length
+
+    @staticmethod
+    def _ordered_lengths(traj_entry: torch.Tensor, step_entry: torch.Tensor) -> torch.Tensor | None:
+        """Trajectory lengths (by id) when the rows are trajectories in increasing id, each
+        its steps ``0 .. L-1`` in order; ``None`` otherwise. Read in chunks."""
+        lengths = torch.zeros(0, dtype=torch.long)
+        last_traj = last_step = None
+        for start in range(0, len(traj_entry), CHUNK_ROWS):
+            rows = slice(start, start + CHUNK_ROWS)
+            traj = traj_entry[rows].reshape(-1).long()
+            step = step_entry[rows].reshape(-1).long()
+            if len(traj) != len(traj_entry[rows]) or len(step) != len(traj):
+                return None
+            if last_traj is not None:
+                traj, step = torch.cat([last_traj, traj]), torch.cat([last_step, step])
+            elif traj[0] < 0 or step[0] != 0:
+                return None
+            same = traj[1:] == traj[:-1]
+            following = torch.where(
+                same, step[1:] == step[:-1] + 1, (traj[1:] > traj[:-1]) & (step[1:] == 0)
+            )
+            if not following.all():
+                return None
+            new = traj if last_traj is None else traj[1:]
+            counts = torch.bincount(new)
+            if len(counts) > len(lengths):
+                lengths = torch.cat([lengths, lengths.new_zeros(len(counts) - len(lengths))])
+            lengths[: len(counts)] += counts
+            last_traj, last_step = traj[-1:], step[-1:]
+        return lengths
 
     def _goal_rows(self, traj: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
         n, gen = len(traj), self.generator

@@ -21,13 +21,15 @@ from pathlib import Path
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import Bounded, ReplayBuffer, TensorDictReplayBuffer, TensorStorage
+from torchrl.envs.transforms import DTypeCastTransform
 from torchrl.objectives import BCLoss, CQLLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
 from torchrl_edas.augment import EquivariantAugment
 from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.data import stored
 from torchrl_edas.networks import (
     goal_conditioned_actor,
     goal_conditioned_qvalue,
@@ -35,7 +37,7 @@ from torchrl_edas.networks import (
 )
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
-from torchrl_edas.utils import floating_as, key_str, make_generator
+from torchrl_edas.utils import key_str, make_generator
 from torchrl_edas.validity import ValidityCheck
 
 __all__ = [
@@ -178,9 +180,10 @@ def make_loss(
 
 
 def offline_buffer(
-    data: TensorDictBase,
+    data: TensorDictBase | ReplayBuffer,
     *,
     batch_size: int,
+    dtype: torch.dtype | None = None,
     bounds: TranslationBounds | None = None,
     goal_keys: Mapping[NestedKey, NestedKey] | None = None,
     reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
@@ -194,12 +197,20 @@ def offline_buffer(
 ) -> TensorDictReplayBuffer:
     """A replay buffer over ``data``: hindsight relabelling, then EDAS translation.
 
+    The buffer reads ``data`` where it lives (a :class:`~torchrl.data.TensorStorage` over
+    it, no copy): a dataset in memory is not duplicated, one on TorchRL's
+    ``LazyMemmapStorage`` is read batch by batch from disk.
+
     Args:
         data: transitions ``[N]``, the offline dataset (float64 is fine: the losses cast
-            batches to their networks' dtype).
+            batches to their networks' dtype), or a TorchRL replay buffer holding them (its
+            storage is read, its transforms are not applied).
 
     Keyword Args:
         batch_size: transitions per ``sample()``.
+        dtype: cast each sample's floating-point entries to it first (TorchRL's
+            ``DTypeCastTransform``), before relabelling and translation; ``None`` keeps the
+            data's own.
         bounds: translate every sample by an offset drawn from these bounds
             (:class:`EquivariantAugment`); ``None``: no augmentation.
         goal_keys: ``{goal_key: state_key}`` for the augmentation.
@@ -226,14 +237,15 @@ def offline_buffer(
         >>> rb.sample()["goal"].abs().max() > 0
         tensor(True)
     """
+    data = stored(data)
     if sampler_generator is None and generator is not None:
         sampler_generator = make_generator(seed=int(torch.randint(2**62, (), generator=generator)))
     rb = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(len(data)),
-        batch_size=batch_size,
-        generator=sampler_generator,
+        storage=TensorStorage(data), batch_size=batch_size, generator=sampler_generator
     )
-    rb.extend(data)
+    floating = {v.dtype for v in data.values(True, True) if v.is_floating_point()}
+    for source in sorted(floating - {dtype} if dtype is not None else (), key=str):
+        rb.append_transform(DTypeCastTransform(source, dtype))
     if relabel_ratio > 0:
         if reward_fn is None:
             raise ValueError("relabel_ratio > 0 needs the task's reward_fn")
@@ -414,7 +426,7 @@ class TrainResult:
 
 
 def train_policy(
-    data: TensorDictBase,
+    data: TensorDictBase | ReplayBuffer,
     config: TrainConfig | None = None,
     *,
     in_keys: Sequence[NestedKey],
@@ -444,11 +456,13 @@ def train_policy(
     batches (hindsight relabelling of ``goal_key`` from ``achieved_key`` when
     ``config.relabel_ratio > 0``, then translation by ``bounds`` when given, keeping only
     what ``validity`` accepts after ``redraws`` fresh draws when given), :func:`train_offline`
-    runs the loop. Every learner
-    but CRR gets the data cast to its networks' dtype (``CRRLoss`` casts each batch itself, so
-    relabelling and translation run in the data's own precision). Initialization draws from
-    torch's global generator: seed it first; sampling, relabelling and translation draw
-    from ``generator`` (a fresh one, seeded from the global generator, if not given).
+    runs the loop. ``data`` is a TensorDict ``[N]`` or a TorchRL replay buffer (its storage,
+    read in place: a ``LazyMemmapStorage`` trains without being loaded). Every learner but
+    CRR gets each batch cast to its networks' dtype before relabelling (``CRRLoss`` casts each
+    batch itself, so relabelling and translation run in the data's own precision).
+    Initialization draws from torch's global generator: seed it first; sampling, relabelling
+    and translation draw from ``generator`` (a fresh one, seeded from the global generator,
+    if not given).
 
     **Checkpoints.** With ``checkpoint`` (a path), every ``checkpoint_every`` steps and at
     the end the run is saved there (atomically, a dict of tensors, lists and strings that
@@ -469,6 +483,7 @@ def train_policy(
         ('ProbabilisticActor', 2, True)
     """
     config = TrainConfig() if config is None else config
+    data = stored(data)
     if checkpoint is not None and checkpoint_every is not None and checkpoint_every < 1:
         raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
     if loss is None:
@@ -477,14 +492,17 @@ def train_policy(
         policy = loss.actor_network
     else:
         raise TypeError(f"loss must be a TorchRL LossModule with an actor_network, got {loss!r}")
+    # Every learner but CRR gets its batches cast (CRRLoss casts each batch itself).
+    dtype = None
     if config.learner != "crr" or not isinstance(loss, CRRLoss):
-        data = floating_as(data, next(policy.parameters()).dtype)
+        dtype = next(policy.parameters()).dtype
     if generator is None:
         generator = make_generator(seed=int(torch.randint(2**62, ())))
     sampler = make_generator(seed=int(torch.randint(2**62, (), generator=generator)))
     buffer = offline_buffer(
         data,
         batch_size=config.batch_size,
+        dtype=dtype,
         bounds=bounds,
         goal_keys=goal_keys,
         reward_fn=reward_fn,
