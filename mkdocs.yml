@@ -32,6 +32,7 @@ nav:
       - TorchRL dataset classes (Minari, D4RL): how-to/torchrl-datasets.md
       - Standardized inputs for any TorchRL network: how-to/standardize-inputs.md
       - Sweeps on Ray, aggregates with rliable: how-to/sweeps.md
+      - Datasets larger than memory: how-to/larger-than-memory.md
   - Results: results.md
   - Reliability: reliability.md
   - Design notes: design-notes.md

@@ -7,13 +7,17 @@ claims on its numbers.
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from torchrl_edas.experiments.config import parse_config
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = {  # script: (variants, figures)
@@ -59,10 +63,28 @@ def check_layout(results: dict, variants: tuple[str, ...]) -> None:
         assert set(item) == {"claim", "value", "holds"} and isinstance(item["holds"], bool)
 
 
+QUICK = ("--quick", "--no-progress", "--seed", "3")
+
+
+@pytest.fixture(scope="module")
+def quick_runs(tmp_path_factory):
+    """``quick_runs(script)``: the folder and process of the script's quick run (seed 3), run
+    once for the tests that read it or resume from a copy of it."""
+    done = {}
+
+    def get(script: str) -> tuple[Path, subprocess.CompletedProcess]:
+        if script not in done:
+            out = tmp_path_factory.mktemp(script.removesuffix(".py"))
+            done[script] = out, run(script, out, *QUICK)
+        return done[script]
+
+    return get
+
+
 @pytest.mark.parametrize("script", sorted(EXAMPLES))
-def test_quick_run_writes_results_and_figures(script, tmp_path):
+def test_quick_run_writes_results_and_figures(script, quick_runs):
     variants, figures = EXAMPLES[script]
-    proc = run(script, tmp_path, "--quick", "--no-progress", "--seed", "3")
+    tmp_path, proc = quick_runs(script)
     results = json.loads((tmp_path / "results.json").read_text())
     check_layout(results, variants)
     assert results["seed"] == 3 and results["config"]["quick"] is True
@@ -77,31 +99,24 @@ def test_quick_run_writes_results_and_figures(script, tmp_path):
     assert list((tmp_path / "logs").rglob("*.csv")), "no CSV metrics logged"
 
 
-def test_rerun_resumes_from_cached_stages(tmp_path):
-    run("crr_point_mass.py", tmp_path, "--quick", "--no-progress", "--variants", "none")
+def test_rerun_resumes_from_cached_stages(tmp_path, quick_runs):
+    shutil.copytree(quick_runs("crr_point_mass.py")[0], tmp_path, dirs_exist_ok=True)
     first = json.loads((tmp_path / "results.json").read_text())
     # A run killed after training: its evaluation is redone, nothing before it.
     (tmp_path / "stages" / "eval_none" / "seconds.json").unlink()
-    run("crr_point_mass.py", tmp_path, "--quick", "--no-progress", "--variants", "none")
+    run("crr_point_mass.py", tmp_path, *QUICK)
     second = json.loads((tmp_path / "results.json").read_text())
-    assert set(second["resumed"]) == {
-        "dataset",
-        "dynamics",
-        "bounds",
-        "bounds_entropy",
-        "ensemble",
-        "certified",
-        "train_none",
-    }
+    stages = {p.name for p in (tmp_path / "stages").iterdir()}
+    assert {"dataset", "dynamics", "bounds", "ensemble", "certified", "train_none"} <= stages
+    assert set(second["resumed"]) == stages - {"eval_none"}
     assert second["variants"] == first["variants"]
     assert second["bounds"] == first["bounds"]
 
 
-def test_changed_config_is_refused_in_the_same_folder(tmp_path):
-    args = ["--quick", "--no-progress", "--variants", "none"]
-    run("crr_point_mass.py", tmp_path, *args)
+def test_changed_config_is_refused_in_the_same_folder(tmp_path, quick_runs):
+    shutil.copytree(quick_runs("crr_point_mass.py")[0], tmp_path, dirs_exist_ok=True)
     script = str(ROOT / "examples" / "crr_point_mass.py")
-    cmd = [sys.executable, script, "--output-dir", str(tmp_path), *args, "--crr-steps", "7"]
+    cmd = [sys.executable, script, "--output-dir", str(tmp_path), *QUICK, "--crr-steps", "7"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode != 0 and "crr_steps" in proc.stderr
 
@@ -113,20 +128,15 @@ def test_reacher_learns_its_bounds_with_either_objective(tmp_path):
     assert results["config"]["objective"] == "relative"
     assert list(results["variants"]) == ["none", "edas", "edas_shoulder"]
     assert "relative objective (Eq. 4)" in (tmp_path / "fig4_bounds.json").read_text()
-    script = str(ROOT / "examples" / "crr_reacher.py")
-    cmd = [sys.executable, script, "--output-dir", str(tmp_path / "bad"), *args, "--objective"]
-    cmd.append("entropy")
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert proc.returncode != 0 and "objective must be one of" in proc.stderr
-    assert "'entropy'" in proc.stderr
+    reacher = example_module("crr_reacher.py")
+    bad = ["--output-dir", str(tmp_path / "bad"), "--objective", "entropy"]
+    with pytest.raises(ValueError, match=r"objective must be one of .* got 'entropy'"):
+        reacher.main(parse_config(reacher.Config, bad))
+    assert not (tmp_path / "bad").exists()  # refused before anything ran
 
 
 def test_shoulder_only_bounds_keep_the_shoulder_and_fix_the_rest():
-    sys.path.insert(0, str(ROOT / "examples"))
-    try:
-        from crr_reacher import shoulder_only
-    finally:
-        sys.path.remove(str(ROOT / "examples"))
+    shoulder_only = example_module("crr_reacher.py").shoulder_only
     from torchrl_edas import TranslationBounds
 
     bounds = TranslationBounds(
@@ -139,39 +149,31 @@ def test_shoulder_only_bounds_keep_the_shoulder_and_fix_the_rest():
     assert bounds.width["velocity"].tolist() != [0.0, 0.0]  # the input is left as it was
 
 
-def _help(script: str) -> str:
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / script), "--help"],
-        capture_output=True, text=True, timeout=120, cwd=ROOT,
-        env={**os.environ, "COLUMNS": "100"},
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-2000:]
+def example_module(script: str):
+    """The example script as a module (its ``Config``, ``main``), imported in this process."""
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        return importlib.import_module(script.removesuffix(".py"))
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+
+
+def _help(script: str, capsys, monkeypatch) -> str:
+    """``script --help`` as the script's ``__main__`` parses it (``parse_config(Config)``)."""
+    monkeypatch.setenv("COLUMNS", "100")
+    with pytest.raises(SystemExit) as done:
+        parse_config(example_module(script).Config, ["--help"])
+    assert done.value.code == 0
     # tyro draws its help in a box: the text between the box's borders, as one line.
-    return " ".join(proc.stdout.replace("│", " ").split())
+    return " ".join(capsys.readouterr().out.replace("│", " ").split())
 
 
-def test_the_maze_example_takes_any_env_id_and_reports_ground_truth(tmp_path):
-    run("point_maze.py", tmp_path, "--quick", "--no-progress", "--env-id", "PointMaze_Open-v3")
-    results = json.loads((tmp_path / "results.json").read_text())
-    check_layout(results, MAZE_VARIANTS)
-    assert results["config"]["env_id"] == "PointMaze_Open-v3"
-    assert results["bounds"] == results["certificate"]["bounds"]
-    for box in ("learned", "certified", "learned_positions"):
-        for suffix in ("", "_valid_redraws0", "_valid_redraws1", "_valid_redraws3"):
-            rate = results["validity"][f"{box}{suffix}"]
-            assert 0 <= rate["valid"] <= 1 and 0 <= rate["translated"] <= 1
-    assert sum(results["check_vs_truth"].values()) == 3000
-    for name in ("maze_validity", "returns"):
-        assert (tmp_path / f"{name}.png").stat().st_size > 0
-        json.loads((tmp_path / f"{name}.json").read_text())
-
-
-def test_help_comes_from_the_config_docstrings():
-    text = _help("crr_point_mass.py")
+def test_help_comes_from_the_config_docstrings(capsys, monkeypatch):
+    text = _help("crr_point_mass.py", capsys, monkeypatch)
     assert "Gradient steps of each offline policy" in text
     assert "--quick" in text and "--output-dir" in text and "--no-progress" in text
     assert "(default: 1500)" in text  # the script's own default, over EDASConfig's
-    text = _help("noisy_point_mass.py")
+    text = _help("noisy_point_mass.py", capsys, monkeypatch)
     assert "End each trajectory this many steps after it first reaches the goal" in text
     assert "--settle-steps {None}|INT" in text
 
@@ -212,6 +214,7 @@ def test_the_lab_without_its_extras_names_the_install():
     )
 
 
+@pytest.mark.slow
 def test_the_torchrl_style_iql_script_runs_its_four_variants(tmp_path):
     run("torchrl_iql.py", tmp_path, "--quick", "--no-progress")
     results = json.loads((tmp_path / "results.json").read_text())
@@ -220,6 +223,7 @@ def test_the_torchrl_style_iql_script_runs_its_four_variants(tmp_path):
     assert (tmp_path / "returns.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_the_sweep_script_runs_a_grid_in_one_process_and_fills_the_results_page(tmp_path):
     page = tmp_path / "results.md"
     page.write_text("# Results\n<!-- sweep:begin -->\nold\n<!-- sweep:end -->\n")

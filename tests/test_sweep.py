@@ -55,6 +55,12 @@ def test_the_grid_and_its_mistakes_are_named():
     # 3 tasks x 2 seeds x 6 learners x 3 variants, less noisy Point Mass's oracle (it has none)
     assert len(cells) == 3 * 2 * 6 * 3 - 2 * 6
     assert len({c.name for c in cells}) == len(cells)
+    # The uncertified bounds only where a task certifies (noisy Point Mass translates by them)
+    learned = grid(SweepConfig(variants=("edas_learned",), learners=("crr",), seeds=(0,)))
+    assert [c.name for c in learned] == [
+        "point_mass/seed-0/crr-edas_learned",
+        "reacher/seed-0/crr-edas_learned",
+    ]
     for field, value in (("tasks", "cheetah"), ("variants", "flip"), ("learners", "ppo")):
         with pytest.raises(ValueError, match=f"unknown {field} \\['{value}'\\]"):
             grid(SweepConfig(**{field: (value,)}))
@@ -116,7 +122,7 @@ def test_aggregates_are_rliables_iqm_intervals_and_probability_of_improvement():
 
 
 def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path):
-    cfg = quick(tmp_path, variants=("none", "edas", "oracle"))
+    cfg = quick(tmp_path, variants=("none", "edas", "edas_learned", "oracle"))
     # A cell folder that holds another run's stages: that cell fails, the others finish.
     cell = Cell("point_mass", 0, "bc_mse", "oracle")
     broken = cell.folder(tmp_path)
@@ -125,16 +131,18 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     run = first["runs"][-1]
     assert list(run["failures"]) == [cell.name]
     assert "holds stages of a run with another config" in run["failures"][cell.name]
-    assert len(run["computed"]) == 5 and first["cells"] == 6
+    assert len(run["computed"]) == 7 and first["cells"] == 8
     done = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*/seed-*/*/result.json")}
-    assert len(done) == 5
+    assert len(done) == 7
+    shared = Cell("point_mass", 0, "crr", "edas").shared(tmp_path)
+    assert load_stage(shared, "learned_bounds") == load_stage(shared, "bounds")["bounds"]
 
     (broken / "config.json").unlink()
     shutil.rmtree(broken / "stages")
     second = run_sweep(cfg)
     run = second["runs"][-1]
     assert run["computed"] == [cell.name]
-    assert len(run["found_done"]) == 5 and not run["failures"]
+    assert len(run["found_done"]) == 7 and not run["failures"]
     assert {p: p.stat().st_mtime_ns for p in done} == done  # finished cells never recomputed
     assert len(second["runs"]) == 2 and second["stage_seconds"] > 0
 

@@ -124,12 +124,14 @@ def transitions(data: TensorDictBase | ReplayBuffer, keys: Sequence[NestedKey]) 
                 f"data[{key_str(key)!r}] must be floating point, got {out.get(key).dtype}"
             )
     found: dict[NestedKey, list[int]] = {}  # key -> [count, first row]
-    for start, part in zip(range(0, len(out), CHUNK_ROWS), chunks(out), strict=True):
+    start = 0
+    for part in chunks(out):
         for key in keys:
             bad = ~torch.isfinite(part.get(key))
             if bad.any():
                 row = start + int(torch.nonzero(bad.reshape(len(part), -1).any(-1))[0])
                 found.setdefault(key, [0, row])[0] += int(bad.sum())
+        start += len(part)
     if found:
         key, (count, row) = next(iter(found.items()))
         raise ValueError(
@@ -139,8 +141,9 @@ def transitions(data: TensorDictBase | ReplayBuffer, keys: Sequence[NestedKey]) 
     return out
 
 
-def chunks(data: TensorDictBase, rows: int = CHUNK_ROWS) -> Iterator[TensorDictBase]:
-    """``data`` (batch ``[N, ...]``) as consecutive slices of at most ``rows`` transitions.
+def chunks(data: TensorDictBase, rows: int | None = None) -> Iterator[TensorDictBase]:
+    """``data`` (batch ``[N, ...]``) as consecutive slices of at most ``rows`` transitions
+    (default :data:`CHUNK_ROWS`).
 
     Slices are views: a memory-mapped dataset is read one slice at a time.
 
@@ -150,6 +153,7 @@ def chunks(data: TensorDictBase, rows: int = CHUNK_ROWS) -> Iterator[TensorDictB
         >>> [part["x"].tolist() for part in chunks(td, rows=2)]
         [[0.0, 1.0], [2.0, 3.0], [4.0]]
     """
+    rows = CHUNK_ROWS if rows is None else rows
     for start in range(0, data.batch_size[0], rows):
         yield data[start : start + rows]
 

@@ -15,7 +15,6 @@ from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
 from torchrl_edas.data import (
-    CHUNK_ROWS,
     RunningMoments,
     chunks,
     flatten,
@@ -261,9 +260,10 @@ class DynamicsModel(TensorDictModule):
             return x, (delta.to(torch.float32) - net.out_loc) / net.out_scale
 
         def val_mse() -> float:
-            total = 0.0
-            for start in range(0, len(val), CHUNK_ROWS):
-                x, y = batch(val[start : start + CHUNK_ROWS])
+            # Small chunks: a network's activations over 65,536 rows would take ~100 MB.
+            total, rows = 0.0, 4096
+            for start in range(0, len(val), rows):
+                x, y = batch(val[start : start + rows])
                 total += (net.mlp(x) - y).pow(2).sum().item()
             return total / (len(val) * net.out_loc.numel())
 

@@ -11,13 +11,13 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import torch
-from tensordict import NestedKey, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 from torchrl_edas.augment import goal_source
-from torchrl_edas.data import CHUNK_ROWS, RunningMoments
+from torchrl_edas.data import RunningMoments, chunks
 from torchrl_edas.utils import key_str
 
 __all__ = [
@@ -93,10 +93,9 @@ def input_statistics(
         if not value.is_floating_point():
             raise TypeError(f"input {key_str(key)!r} has dtype {value.dtype}, not floating point")
         moments = RunningMoments()
-        for start in range(0, len(value), CHUNK_ROWS):
-            # Chunks of rows, the goal's coordinates picked in each: never a copy of all N.
-            part = value[start : start + CHUNK_ROWS]
-            part = part if dims is None else part[..., dims]
+        for part in chunks(TensorDict({"v": value}, value.shape[:1])):
+            # The goal's coordinates are picked chunk by chunk: never a copy of all N.
+            part = part["v"] if dims is None else part["v"][..., dims]
             moments.update(part.reshape(-1, part.shape[-1]))
         locs.append(moments.mean)
         std = moments.std

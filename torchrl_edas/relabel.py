@@ -5,11 +5,11 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from tensordict import NestedKey, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from torchrl.data.replay_buffers.her import HindsightStrategy
 from torchrl.envs.transforms import Transform
 
-from torchrl_edas.data import CHUNK_ROWS
+from torchrl_edas.data import chunks
 from torchrl_edas.utils import key_str
 
 __all__ = ["HindsightRelabel"]
@@ -173,11 +173,10 @@ class HindsightRelabel(Transform):
         its steps ``0 .. L-1`` in order; ``None`` otherwise. Read in chunks."""
         lengths = torch.zeros(0, dtype=torch.long)
         last_traj = last_step = None
-        for start in range(0, len(traj_entry), CHUNK_ROWS):
-            rows = slice(start, start + CHUNK_ROWS)
-            traj = traj_entry[rows].reshape(-1).long()
-            step = step_entry[rows].reshape(-1).long()
-            if len(traj) != len(traj_entry[rows]) or len(step) != len(traj):
+        entries = TensorDict({"traj": traj_entry, "step": step_entry}, traj_entry.shape[:1])
+        for part in chunks(entries):
+            traj, step = part["traj"].reshape(-1).long(), part["step"].reshape(-1).long()
+            if len(traj) != len(part) or len(step) != len(part):
                 return None
             if last_traj is not None:
                 traj, step = torch.cat([last_traj, traj]), torch.cat([last_step, step])

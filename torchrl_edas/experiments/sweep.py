@@ -70,7 +70,7 @@ __all__ = [
 STATE_KEYS = ["position", "velocity"]
 GOAL_KEYS = {"goal": "position"}
 OBS_KEYS = ["position", "velocity", "goal"]  # state and goal, as the examples' networks read
-VARIANTS = ("none", "edas", "oracle")
+VARIANTS = ("none", "edas", "edas_learned", "oracle")
 # Learners whose policy imitates the data's actions toward the data's goals: relabelled goals
 # would ask them to imitate moving at the goal itself (the examples' bc_relabel_ratio).
 _IMITATION = ("bc", "bc_mse")
@@ -162,8 +162,10 @@ class SweepConfig(ExperimentConfig):
     tasks: tuple[str, ...] = ("point_mass", "noisy_point_mass", "reacher")
     """Tasks, among point_mass, noisy_point_mass, reacher."""
     variants: tuple[str, ...] = ("none", "edas")
-    """Variants: none (no augmentation), edas (the task's EDAS bounds), oracle (the known
-    symmetry; tasks without one skip it)."""
+    """Variants: none (no augmentation), edas (the task's EDAS bounds: certified where the
+    task certifies), edas_learned (the bounds as learned, uncertified; only for tasks that
+    certify, the others' edas is that already), oracle (the known symmetry; tasks without
+    one skip it)."""
     learners: tuple[str, ...] = LEARNERS
     """Learners (TrainConfig's): crr, bc, bc_mse, iql, td3bc, cql."""
     seeds: tuple[int, ...] = (0, 1, 2)
@@ -286,7 +288,8 @@ def _shared_folder(root: str | Path, task: str, seed: int) -> Path:
 
 
 def grid(cfg: SweepConfig) -> list[Cell]:
-    """Every cell of ``cfg``'s grid, task by task (an oracle only where the task has one).
+    """Every cell of ``cfg``'s grid, task by task (an oracle only where the task has one,
+    ``edas_learned`` only where the task certifies its bounds).
 
     Examples:
         >>> cells = grid(SweepConfig(tasks=("point_mass", "noisy_point_mass"),
@@ -305,6 +308,7 @@ def grid(cfg: SweepConfig) -> list[Cell]:
         for learner in cfg.learners
         for variant in cfg.variants
         if variant != "oracle" or SWEEP_TASKS[task].oracle is not None
+        if variant != "edas_learned" or SWEEP_TASKS[task].certify
     ]
 
 
@@ -369,6 +373,7 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
         progress=False,
     )
     bounds = fit["bounds"]
+    stages.run("learned_bounds", bounds.to_dict)
     if spec.certify:
         bounds = certify_learned(
             stages,
@@ -403,11 +408,10 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
     spec = SWEEP_TASKS[cell.task]
     shared = cell.shared(cfg.output_dir)
     data = load_stage(shared, "dataset", kind="tensordict")
-    bounds = {
-        "none": None,
-        "edas": TranslationBounds(**load_stage(shared, "edas_bounds")),
-        "oracle": spec.oracle,
-    }[cell.variant]
+    stage = {"edas": "edas_bounds", "edas_learned": "learned_bounds"}.get(cell.variant)
+    bounds = spec.oracle if cell.variant == "oracle" else None
+    if stage is not None:
+        bounds = TranslationBounds(**load_stage(shared, stage))
     ratio = 0.0 if cell.learner in _IMITATION else cfg.relabel_ratio
     config = _cell_config(cfg, cell)
     stages = Stages(folder, config, seed=cell.seed)
