@@ -223,3 +223,19 @@ def test_the_compiled_update_trains_the_same_networks():
     compiled = _run(dataclasses.replace(config, compile=True))
     for (name, a), b in zip(eager.loss.state_dict().items(), compiled.loss.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_the_buffer_gets_every_augmentation_setting_it_is_given():
+    """redraws and the translated share reach EquivariantAugment (redraws was once dropped
+    on the way: the maze example's checked variants trained with one redraw, not six)."""
+    from torchrl_edas import EquivariantAugment
+    from torchrl_edas.experiments.training import offline_buffer
+
+    bounds = TranslationBounds({"position": ([-1.0, -1.0], [1.0, 1.0])})
+    rb = offline_buffer(batch(), batch_size=4000, bounds=bounds,
+                        goal_keys={"goal": "position"}, redraws=4, augment_p=0.25,
+                        generator=torch.Generator().manual_seed(0))  # fmt: skip
+    (augment,) = [t for t in rb.transform if isinstance(t, EquivariantAugment)]
+    assert augment.redraws == 4 and augment.p == 0.25
+    moved = (rb.sample()["edas", "offset", "position"] != 0).any(-1).float().mean().item()
+    assert moved == pytest.approx(0.25, abs=0.03)

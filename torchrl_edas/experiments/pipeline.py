@@ -223,6 +223,8 @@ class Variant:
     """Keep only the translations this check accepts (EquivariantAugment's validity)."""
     redraws: int = 1
     """Fresh offsets a rejected translation gets before it stays untranslated."""
+    augment_p: float = 1.0
+    """The share of samples translated (EquivariantAugment's ``p``)."""
     learner: str = "crr"
     """The learner (:data:`~torchrl_edas.experiments.training.LEARNERS`)."""
     relabel_ratio: float | None = None
@@ -303,6 +305,7 @@ def train_variants(
                 bounds=variant.bounds,
                 validity=variant.validity,
                 redraws=variant.redraws,
+                augment_p=variant.augment_p,
                 goal_keys=goal_keys,
                 reward_fn=reward_fn,
                 achieved_key=achieved_key,

@@ -202,6 +202,9 @@ class SweepConfig(ExperimentConfig):
     bc and bc_mse imitate the data's own goals (0)."""
     eval_episodes: int = 50
     """Evaluation episodes per split."""
+    augment_p: float = 1.0
+    """The share of each batch that EDAS cells translate (EquivariantAugment's p; the rest
+    passes as stored, as training on original + augmented data does)."""
 
     QUICK: ClassVar[dict[str, Any]] = {
         "num_trajectories": 4,
@@ -319,6 +322,9 @@ def _settings(cfg: SweepConfig, fields: tuple[str, ...]) -> dict:
 def _cell_config(cfg: SweepConfig, cell: Cell) -> dict:
     """What a cell's numbers depend on, as its folder and its ``result.json`` record it."""
     config = {**dataclasses.asdict(cell), **_settings(cfg, cfg.SHARED + cfg.TRAINING)}
+    if cfg.augment_p != 1.0:
+        # Recorded only when set: cells computed before the field existed stay comparable.
+        config["augment_p"] = cfg.augment_p
     return json.loads(json.dumps(config))  # tuples as the lists a file gives back
 
 
@@ -422,7 +428,11 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
     returns = train_variants(
         stages,
         data,
-        {cell.variant: Variant(bounds=bounds, learner=cell.learner, relabel_ratio=ratio)},
+        {
+            cell.variant: Variant(
+                bounds=bounds, learner=cell.learner, relabel_ratio=ratio, augment_p=cfg.augment_p
+            )
+        },
         split_evaluators(
             task,
             episodes=cfg.eval_episodes,

@@ -194,6 +194,7 @@ def offline_buffer(
     sampler_generator: torch.Generator | None = None,
     validity: ValidityCheck | None = None,
     redraws: int = 1,
+    augment_p: float = 1.0,
 ) -> TensorDictReplayBuffer:
     """A replay buffer over ``data``: hindsight relabelling, then EDAS translation.
 
@@ -222,6 +223,8 @@ def offline_buffer(
             ``generator``).
         validity: keep only the translations this :class:`~torchrl_edas.ValidityCheck`
             accepts (see :class:`EquivariantAugment`), after ``redraws`` fresh draws.
+        augment_p: the share of samples translated (``EquivariantAugment``'s ``p``); the
+            others pass through as stored, as in training on original + augmented data.
 
     Examples:
         >>> import torch
@@ -261,7 +264,14 @@ def offline_buffer(
         )
     if bounds is not None:
         rb.append_transform(
-            EquivariantAugment(bounds, goal_keys=goal_keys, generator=generator, validity=validity)
+            EquivariantAugment(
+                bounds,
+                goal_keys=goal_keys,
+                p=augment_p,
+                generator=generator,
+                validity=validity,
+                redraws=redraws,
+            )
         )
     elif validity is not None:
         raise ValueError("validity judges translations: it needs bounds to draw them from")
@@ -435,6 +445,7 @@ def train_policy(
     reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
     validity: ValidityCheck | None = None,
     redraws: int = 1,
+    augment_p: float = 1.0,
     achieved_key: NestedKey = "position",
     goal_key: NestedKey = "goal",
     generator: torch.Generator | None = None,
@@ -455,7 +466,8 @@ def train_policy(
     ``LossModule`` with an ``actor_network``, is trained instead), :func:`offline_buffer` the
     batches (hindsight relabelling of ``goal_key`` from ``achieved_key`` when
     ``config.relabel_ratio > 0``, then translation by ``bounds`` when given, keeping only
-    what ``validity`` accepts after ``redraws`` fresh draws when given), :func:`train_offline`
+    what ``validity`` accepts after ``redraws`` fresh draws when given; a share ``augment_p``
+    of the samples), :func:`train_offline`
     runs the loop. ``data`` is a TensorDict ``[N]`` or a TorchRL replay buffer (its storage,
     read in place: a ``LazyMemmapStorage`` trains without being loaded). Every learner but
     CRR gets each batch cast to its networks' dtype before relabelling (``CRRLoss`` casts each
@@ -513,6 +525,7 @@ def train_policy(
         sampler_generator=sampler,
         validity=validity,
         redraws=redraws,
+        augment_p=augment_p,
     )
     optimizer = adam(loss, config.lr)
     updater = soft_update(loss, config.tau)  # before the targets load: it copies into them
