@@ -33,8 +33,10 @@ class Config(SweepConfig):
     """A sweep over the examples' tasks, every learner, with and without EDAS, on Ray."""
 
     results_page: str | None = None
-    """A markdown page with a <!-- sweep:begin --> ... <!-- sweep:end --> block that the
+    """A markdown page with a <!-- BLOCK:begin --> ... <!-- BLOCK:end --> block that the
     summary tables replace (docs/results.md); None: the output folder only."""
+    results_block: str = "sweep"
+    """The BLOCK of results_page to replace."""
     reps: int = 2000
     """Bootstrap resamples of every confidence interval."""
 
@@ -45,7 +47,7 @@ def main(cfg: Config) -> dict:
     summary = write_summary(cfg.output_dir, reps=cfg.reps, command=command.strip())
     print(summary["markdown"])
     if cfg.results_page is not None:
-        update_results_page(cfg.results_page, summary["markdown"])
+        update_results_page(cfg.results_page, summary["markdown"], block=cfg.results_block)
     return {"sweep": sweep, "summary": summary}
 
 

@@ -290,9 +290,9 @@ def write_summary(output_dir: str | Path, *, reps: int = 2000, command: str = ""
 BEGIN, END = "<!-- sweep:begin -->", "<!-- sweep:end -->"
 
 
-def update_results_page(path: str | Path, markdown: str) -> None:
-    """Replaces what lies between ``<!-- sweep:begin -->`` and ``<!-- sweep:end -->`` in
-    ``path`` (docs/results.md) with ``markdown``.
+def update_results_page(path: str | Path, markdown: str, *, block: str = "sweep") -> None:
+    """Replaces what lies between ``<!-- <block>:begin -->`` and ``<!-- <block>:end -->``
+    in ``path`` (docs/results.md) with ``markdown``: one page can hold several sweeps' tables.
 
     Examples:
         >>> import tempfile
@@ -304,7 +304,8 @@ def update_results_page(path: str | Path, markdown: str) -> None:
     """
     path = Path(path)
     text = path.read_text()
-    pattern = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END), re.S)
+    begin, end = f"<!-- {block}:begin -->", f"<!-- {block}:end -->"
+    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
     if not pattern.search(text):
-        raise ValueError(f"{path} has no {BEGIN} ... {END} block to replace")
-    path.write_text(pattern.sub(lambda _: f"{BEGIN}\n{markdown}\n{END}", text, count=1))
+        raise ValueError(f"{path} has no {begin} ... {end} block to replace")
+    path.write_text(pattern.sub(lambda _: f"{begin}\n{markdown}\n{end}", text, count=1))

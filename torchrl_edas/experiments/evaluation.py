@@ -20,7 +20,7 @@ from torchrl_edas.experiments.tasks.env import GoalEnv
 from torchrl_edas.experiments.tasks.scripted import scripted_policy
 from torchrl_edas.utils import make_generator
 
-__all__ = ["Evaluator", "evaluate", "evaluate_splits", "split_evaluators"]
+__all__ = ["Evaluator", "evaluate", "evaluate_splits", "split_evaluators", "summarize_episodes"]
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
@@ -140,17 +140,31 @@ class Evaluator:
             ``episodes`` holding per-episode ``success``, ``return``, ``reference_return``,
             ``normalized_return`` and ``final_distance`` (batch ``[B]``).
         """
-        run = self._run(policy)
-        normalized = (run["return"] / self.reference_return).clamp(max=1.0)
-        episodes = TensorDict(
-            {**run, "reference_return": self.reference_return, "normalized_return": normalized},
-            batch_size=[len(normalized)],
-        )
-        return {
-            "success_rate": run["success"].double().mean().item(),
-            "normalized_return": normalized.mean().item(),
-            "episodes": episodes,
-        }
+        return summarize_episodes(self._run(policy), self.reference_return)
+
+
+def summarize_episodes(run: Mapping[str, torch.Tensor], reference_return: torch.Tensor) -> dict:
+    """An evaluator's result from its episodes (``run``: per-episode ``return``, ``success``,
+    ``final_distance``) and the scripted controller's returns on the same episodes.
+
+    The normalized return is ``return / reference_return``, capped at 1.
+
+    Examples:
+        >>> run = {"return": torch.tensor([1.0, 3.0]), "success": torch.tensor([True, False])}
+        >>> out = summarize_episodes(run, torch.tensor([2.0, 2.0]))
+        >>> out["success_rate"], out["normalized_return"]
+        (0.5, 0.75)
+    """
+    normalized = (run["return"] / reference_return).clamp(max=1.0)
+    episodes = TensorDict(
+        {**run, "reference_return": reference_return, "normalized_return": normalized},
+        batch_size=[len(normalized)],
+    )
+    return {
+        "success_rate": run["success"].double().mean().item(),
+        "normalized_return": normalized.mean().item(),
+        "episodes": episodes,
+    }
 
 
 def evaluate(policy: Policy, task: GoalTask, goals: torch.Tensor, **kwargs) -> dict:

@@ -1048,17 +1048,10 @@ class MazeEvaluator:
             ``episodes`` holding per-episode ``success``, ``return``, ``reference_return``,
             ``normalized_return`` and ``final_distance`` (batch ``[B]``).
         """
-        run = self._run(policy)
-        normalized = (run["return"] / self.reference_return).clamp(max=1.0)
-        episodes = TensorDict(
-            {**run, "reference_return": self.reference_return, "normalized_return": normalized},
-            batch_size=[len(normalized)],
-        )
-        return {
-            "success_rate": run["success"].double().mean().item(),
-            "normalized_return": normalized.mean().item(),
-            "episodes": episodes,
-        }
+        # Imported here: evaluation imports the tasks package, which imports this module.
+        from torchrl_edas.experiments.evaluation import summarize_episodes
+
+        return summarize_episodes(self._run(policy), self.reference_return)
 
     def close(self) -> None:
         """Closes the sub-envs."""
