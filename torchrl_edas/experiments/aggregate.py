@@ -211,7 +211,9 @@ def summary_markdown(agg: dict, *, sweep: dict | None = None, command: str = "")
     }
     variants = sorted({v for _, _, v in index}, key=lambda v: (v != "none", v))
     others = [v for v in variants if v != "none"]
-    tasks = [*sorted({t for t, _, _ in index if t != "all"}), "all"]
+    tasks = sorted({t for t, _, _ in index if t != "all"})
+    # Over one task the strata table would repeat that task's.
+    tasks += ["all"] if len(tasks) > 1 else []
     for task in tasks:
         title = "All tasks (tasks as strata)" if task == "all" else f"`{task}`"
         head = [f"test {v}" for v in variants] + [f"P({v} > none), test" for v in others]
@@ -242,8 +244,14 @@ def summary_markdown(agg: dict, *, sweep: dict | None = None, command: str = "")
     return "\n".join(lines)
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def _sweep_line(sweep: dict) -> str:
-    grid, runs = sweep["grid"], sweep["runs"]
+    grid = sweep["grid"]
+    # A run that found every cell done (one that only rebuilt the tables) adds nothing.
+    runs = [r for r in sweep["runs"] if r["computed"] or r["failures"]] or sweep["runs"][-1:]
     where = []
     for run in runs:
         engine = f"Ray at {run['address']}" if run["address"] else (
@@ -254,11 +262,13 @@ def _sweep_line(sweep: dict) -> str:
             f"({run['single_process_seconds']:.0f} s of cell and shared-stage time: what one "
             f"process would take), {len(run['failures'])} failed"
         )
+    sizes = " x ".join(
+        _count(len(grid[f"{k}s"]), k) for k in ("task", "learner", "variant", "seed")
+    )
     return (
-        f"{sweep['cells']} cells ({len(grid['tasks'])} tasks x {len(grid['learners'])} learners "
-        f"x {len(grid['variants'])} variants x {len(grid['seeds'])} seeds), "
+        f"{sweep['cells']} cells ({sizes}), "
         f"{sweep['stage_seconds']:.0f} s of compute in all (one process, one after another); "
-        f"{len(runs)} run{'s' if len(runs) > 1 else ''}: " + "; ".join(where) + "."
+        f"{_count(len(runs), 'run')}: " + "; ".join(where) + "."
     )
 
 
