@@ -87,3 +87,17 @@ def test_augment_share_prints_the_share_of_a_full_step():
     share = re.search(r"EDAS - identity: (-?\d+\.\d) us = (-?\d+\.\d+)% of a full step", out)
     assert share, out
     assert re.search(r"edas - edas@HEAD: -?\d+\.\d us = -?\d+\.\d+% of a full step", out), out
+
+
+@pytest.mark.slow
+def test_large_data_measures_every_storage_against_the_datas_size(tmp_path):
+    out = tmp_path / "large.json"
+    script("benchmarks/large_data.py", "--sizes", "2500", "--steps", "3", "--output", str(out))
+    runs = json.loads(out.read_text())["runs"]
+    assert [r["storage"] for r in runs] == ["memory", "memmap", "sweep"]
+    for run in runs:
+        assert run["data_bytes"] > 2500 * 100  # Point Mass's layout: 143 bytes a transition
+        peaks = [phase["peak_kib"] for phase in run["phases"].values()]
+        assert min(peaks) >= run["baseline_kib"] * 0.9 and run["vmhwm_kib"] >= max(peaks)
+    assert set(runs[0]["phases"]) == {"data", "dynamics", "bounds", "train"}
+    assert set(runs[2]["phases"]) == {"cell"}
