@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import subprocess
 import sys
@@ -98,19 +99,30 @@ def test_a_resumed_run_names_the_stages_it_loads(tmp_path, capsys):
     assert f"stage 'dynamics': loaded from {path}" in capsys.readouterr().out
 
 
+def _open_stages(folder: str, answer) -> None:
+    try:
+        Stages(folder, {})
+        answer.send("")
+    except Exception as error:  # the refusal, sent back whole
+        answer.send(f"{type(error).__name__}: {error}")
+
+
+def _in_another_process(folder: Path) -> str:
+    """What ``Stages(folder)`` gives in a second process (forked: it starts at once)."""
+    context = multiprocessing.get_context("fork")
+    mine, theirs = context.Pipe()
+    child = context.Process(target=_open_stages, args=(str(folder), theirs))
+    child.start()
+    child.join(60)
+    return mine.recv()
+
+
 def test_a_second_process_is_refused_the_folder(tmp_path):
     stages = Stages(tmp_path, {})
-    code = f"from torchrl_edas.experiments.stages import Stages; Stages({str(tmp_path)!r}, {{}})"
-    proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT
-    )
-    assert proc.returncode != 0
-    assert f"{tmp_path} is in use by another run (process {os.getpid()})" in proc.stderr
+    refused = _in_another_process(tmp_path)
+    assert f"{tmp_path} is in use by another run (process {os.getpid()})" in refused
     del stages
-    proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT
-    )
-    assert proc.returncode == 0, proc.stderr
+    assert _in_another_process(tmp_path) == ""
 
 
 def test_what_a_killed_stage_was_writing_is_cleared(tmp_path):

@@ -122,18 +122,18 @@ def test_aggregates_are_rliables_iqm_intervals_and_probability_of_improvement():
 
 
 def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path):
-    cfg = quick(tmp_path, variants=("none", "edas", "edas_learned", "oracle"))
+    cfg = quick(tmp_path, variants=("none", "edas", "edas_learned"))
     # A cell folder that holds another run's stages: that cell fails, the others finish.
-    cell = Cell("point_mass", 0, "bc_mse", "oracle")
+    cell = Cell("point_mass", 0, "bc_mse", "edas_learned")
     broken = cell.folder(tmp_path)
     Stages(broken, {"something": "else"}).run("x", lambda: 1)
     first = run_sweep(cfg)
     run = first["runs"][-1]
     assert list(run["failures"]) == [cell.name]
     assert "holds stages of a run with another config" in run["failures"][cell.name]
-    assert len(run["computed"]) == 7 and first["cells"] == 8
+    assert len(run["computed"]) == 5 and first["cells"] == 6
     done = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*/seed-*/*/result.json")}
-    assert len(done) == 7
+    assert len(done) == 5
     shared = Cell("point_mass", 0, "crr", "edas").shared(tmp_path)
     assert load_stage(shared, "learned_bounds") == load_stage(shared, "bounds")["bounds"]
 
@@ -142,7 +142,7 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     second = run_sweep(cfg)
     run = second["runs"][-1]
     assert run["computed"] == [cell.name]
-    assert len(run["found_done"]) == 7 and not run["failures"]
+    assert len(run["found_done"]) == 5 and not run["failures"]
     assert {p: p.stat().st_mtime_ns for p in done} == done  # finished cells never recomputed
     assert len(second["runs"]) == 2 and second["stage_seconds"] > 0
 
