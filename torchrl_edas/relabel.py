@@ -49,7 +49,10 @@ class HindsightRelabel(Transform):
 
     Args:
         source: the offline dataset (a TensorDict with batch ``[N]``); only its
-            ``("next", achieved_key)``, ``traj_key`` and ``step_key`` entries are kept.
+            ``("next", achieved_key)``, ``traj_key`` and ``step_key`` entries are kept. A
+            source stored in order (each trajectory's steps ``0 .. L-1``, trajectories by
+            increasing id) is read in place, its achieved states not copied: a memory-mapped
+            one stays on disk, and later changes to it are seen.
 
     Keyword Args:
         reward_fn: ``reward_fn(achieved, goal) -> reward [..., 1]``, e.g. ``task.reward``.
