@@ -164,6 +164,10 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     update_results_page(page, summary["markdown"])
     assert "old" not in page.read_text() and "| crr |" in page.read_text()
 
+    # Another grid over the same folder keeps the earlier runs' records, each with its grid.
+    third = run_sweep(dataclasses.replace(cfg, learners=("crr",)))
+    assert [r["grid"]["learners"] for r in third["runs"]] == [["crr", "bc_mse"]] * 2 + [["crr"]]
+
 
 # --- Ray (slow) ------------------------------------------------------------------------
 

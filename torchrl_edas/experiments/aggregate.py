@@ -257,8 +257,12 @@ def _sweep_line(sweep: dict) -> str:
         engine = f"Ray at {run['address']}" if run["address"] else (
             f"local Ray, {run['workers']} workers" if run["engine"] == "ray" else "one process"
         )  # fmt: skip
+        own = run.get("grid") or grid
+        differ = [f"{k} {', '.join(map(str, own[k]))}" for k in grid if own.get(k) != grid[k]]
+        which = f" (of a grid with {'; '.join(differ)})" if differ else ""
         where.append(
-            f"{len(run['computed'])} computed in {run['wall_seconds']:.0f} s wall on {engine} "
+            f"{len(run['computed'])} computed{which} in {run['wall_seconds']:.0f} s wall on "
+            f"{engine} "
             f"({run['single_process_seconds']:.0f} s of cell and shared-stage time: what one "
             f"process would take), {len(run['failures'])} failed"
         )

@@ -505,9 +505,12 @@ def run_sweep(cfg: SweepConfig) -> dict:
         "cells": len(cells),
         "stage_seconds": _stage_seconds(root, cells),
     }
+    record["grid"] = summary["grid"]
     path = root / "sweep.json"
     earlier = json.loads(path.read_text()) if path.exists() else {}
-    runs = earlier.get("runs", []) if earlier.get("grid") == summary["grid"] else []
+    # Every run is kept, each with the grid it ran: a wider grid's run adds to the record of
+    # the narrower one's (its wall time and compute stay quoted), it does not replace it.
+    runs = [{"grid": earlier.get("grid"), **r} for r in earlier.get("runs", [])]
     summary["runs"] = [*runs, record]
     tmp = path.with_name(f".{path.name}.{os.getpid()}")
     tmp.write_text(json.dumps(summary, indent=2))
