@@ -141,9 +141,11 @@ def transitions(data: TensorDictBase | ReplayBuffer, keys: Sequence[NestedKey]) 
     return out
 
 
-def chunks(data: TensorDictBase, rows: int | None = None) -> Iterator[TensorDictBase]:
-    """``data`` (batch ``[N, ...]``) as consecutive slices of at most ``rows`` transitions
-    (default :data:`CHUNK_ROWS`).
+def chunks(
+    data: TensorDictBase | torch.Tensor, rows: int | None = None
+) -> Iterator[TensorDictBase | torch.Tensor]:
+    """``data`` (a TensorDict with batch ``[N, ...]``, or a tensor ``[N, ...]``) as
+    consecutive slices of at most ``rows`` transitions (default :data:`CHUNK_ROWS`).
 
     Slices are views: a memory-mapped dataset is read one slice at a time.
 
@@ -152,9 +154,11 @@ def chunks(data: TensorDictBase, rows: int | None = None) -> Iterator[TensorDict
         >>> td = TensorDict({"x": torch.arange(5.0)}, [5])
         >>> [part["x"].tolist() for part in chunks(td, rows=2)]
         [[0.0, 1.0], [2.0, 3.0], [4.0]]
+        >>> [part.tolist() for part in chunks(torch.arange(3), rows=2)]
+        [[0, 1], [2]]
     """
     rows = CHUNK_ROWS if rows is None else rows
-    for start in range(0, data.batch_size[0], rows):
+    for start in range(0, len(data), rows):
         yield data[start : start + rows]
 
 

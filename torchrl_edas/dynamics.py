@@ -261,9 +261,9 @@ class DynamicsModel(TensorDictModule):
 
         def val_mse() -> float:
             # Small chunks: a network's activations over 65,536 rows would take ~100 MB.
-            total, rows = 0.0, 4096
-            for start in range(0, len(val), rows):
-                x, y = batch(val[start : start + rows])
+            total = 0.0
+            for idx in chunks(val, rows=4096):
+                x, y = batch(idx)
                 total += (net.mlp(x) - y).pow(2).sum().item()
             return total / (len(val) * net.out_loc.numel())
 

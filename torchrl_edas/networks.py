@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import torch
-from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDictBase, unravel_key
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
@@ -93,9 +93,9 @@ def input_statistics(
         if not value.is_floating_point():
             raise TypeError(f"input {key_str(key)!r} has dtype {value.dtype}, not floating point")
         moments = RunningMoments()
-        for part in chunks(TensorDict({"v": value}, value.shape[:1])):
+        for part in chunks(value):
             # The goal's coordinates are picked chunk by chunk: never a copy of all N.
-            part = part["v"] if dims is None else part["v"][..., dims]
+            part = part if dims is None else part[..., dims]
             moments.update(part.reshape(-1, part.shape[-1]))
         locs.append(moments.mean)
         std = moments.std

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDictBase, unravel_key
 from torchrl.data.replay_buffers.her import HindsightStrategy
 from torchrl.envs.transforms import Transform
 
@@ -176,10 +176,9 @@ class HindsightRelabel(Transform):
         its steps ``0 .. L-1`` in order; ``None`` otherwise. Read in chunks."""
         lengths = torch.zeros(0, dtype=torch.long)
         last_traj = last_step = None
-        entries = TensorDict({"traj": traj_entry, "step": step_entry}, traj_entry.shape[:1])
-        for part in chunks(entries):
-            traj, step = part["traj"].reshape(-1).long(), part["step"].reshape(-1).long()
-            if len(traj) != len(part) or len(step) != len(part):
+        for traj_part, step_part in zip(chunks(traj_entry), chunks(step_entry), strict=True):
+            traj, step = traj_part.reshape(-1).long(), step_part.reshape(-1).long()
+            if len(traj) != len(traj_part) or len(step) != len(traj_part):
                 return None
             if last_traj is not None:
                 traj, step = torch.cat([last_traj, traj]), torch.cat([last_step, step])
