@@ -6,7 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -87,11 +86,19 @@ def test_bad_settings_are_named():
         MazeTask("PointMaze_Open-v3", start_region="test")
 
 
+def test_the_env_leaves_no_maze_file_behind(tasks):
+    """gymnasium-robotics writes each env's maze to a temp file it never deletes; we do."""
+    env = tasks["PointMaze_UMaze-v3"].make_env()
+    leftover = Path(env.unwrapped.tmp_xml_file_path)
+    assert leftover.name.endswith(".xml") and not leftover.exists()
+    env.close()
+
+
 @pytest.mark.parametrize("env_id", ["PointMaze_Medium-v3", OGBENCH])
 def test_cells_and_positions_convert_as_the_env_converts(tasks, env_id):
     """Cell centres and the cell of a position agree with the env's own conversions."""
     task = tasks[env_id]
-    env = gym.make(task.make_id).unwrapped
+    env = task.make_env().unwrapped
     if task.backend == "gymnasium":
         to_xy, to_cell = env.maze.cell_rowcol_to_xy, env.maze.cell_xy_to_rowcol
     else:
@@ -135,7 +142,7 @@ def test_train_and_test_cells_are_the_near_and_far_thirds(tasks, env_id):
 
 def test_reward_is_the_envs_sparse_reward(tasks):
     task = tasks["PointMaze_Medium-v3"]
-    env = gym.make(task.make_id).unwrapped
+    env = task.make_env().unwrapped
     generator = make_generator(seed=0)
     achieved = task.sample_positions(500, generator=generator)
     goal = achieved + torch.randn(500, 2, generator=generator, dtype=torch.float64) * 0.4
@@ -164,7 +171,7 @@ def test_physics_steps_bit_for_bit_as_the_env(tasks, env_id):
     """The dataset's stepping equals the env's step, walls, clipping and velocity cap included
     (the constants copied from the envs' code are theirs)."""
     task = tasks[env_id]
-    env = gym.make(task.make_id).unwrapped
+    env = task.make_env().unwrapped
     if task.backend == "gymnasium":
         observation = env.reset(seed=0)[0]["observation"]
     else:

@@ -68,6 +68,19 @@ def _import(module: str, package: str, env_id: str):
         ) from error
 
 
+def _make(make_id: str, **kwargs) -> gym.Env:
+    """``gym.make``, without the maze file gymnasium-robotics leaves in the temp folder.
+
+    Its ``Maze.make_maze`` writes the maze's MJCF to a fresh ``ant_maze<time>.xml`` next to
+    ``tempfile``'s files for every env and never removes it; the model is loaded by then.
+    """
+    env = gym.make(make_id, **kwargs)
+    leftover = getattr(env.unwrapped, "tmp_xml_file_path", None)
+    if leftover is not None:
+        Path(leftover).unlink(missing_ok=True)
+    return env
+
+
 def _resolve(env_id: str) -> tuple[str, str]:
     """``(backend, id to gym.make)`` of a Point Maze env id, or a ValueError naming it."""
     if not isinstance(env_id, str):
@@ -202,7 +215,7 @@ class MazeTask:
             raise ValueError(f"start_region must be 'all' or 'train', got {start_region!r}")
         if not 0 < align < 0.5:
             raise ValueError(f"align must be in (0, 0.5) cells, got {align}")
-        env = gym.make(self.make_id)
+        env = _make(self.make_id)
         unwrapped = env.unwrapped
         self.max_episode_steps = int(env.spec.max_episode_steps)
         if self.backend == "gymnasium":
@@ -503,7 +516,7 @@ class MazeTask:
 
     def make_env(self, **kwargs) -> gym.Env:
         """``gym.make`` of the env (``kwargs`` go to it)."""
-        return gym.make(self.make_id, **kwargs)
+        return _make(self.make_id, **kwargs)
 
 
 def _check_last(value: torch.Tensor, size: int, name: str) -> None:
