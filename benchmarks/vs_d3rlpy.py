@@ -7,13 +7,16 @@ mean advantage, exp weights, max weight 20), Adam at 3e-4, one torch thread. Tim
 interleaved repeat after repeat, medians compared:
 
 - ``update``: one gradient step on a fixed batch (d3rlpy's ``algo.update(batch)``; ours:
-  ``CRRLoss`` forward and backward, Adam with its multi-tensor kernels as the lab's loop
-  uses it, ``SoftUpdate``; and with torch's CPU default, the per-tensor loop);
+  ``CRRLoss`` forward and backward, Adam and the target update as the lab's loop runs them:
+  ``adam`` and ``soft_update`` of ``torchrl_edas.experiments.training``; ``ours fast``
+  with what ``TrainConfig(fast=True)`` changes, the critics in a loop and Adam's fused
+  kernel; ``ours, TorchRL SoftUpdate`` with TorchRL's own target updater);
 - ``full``: sample a batch, then the update (d3rlpy's ``ReplayBuffer.sample_transition_batch``;
   ours: a TorchRL ``TensorDictReplayBuffer`` with ``EquivariantAugment``).
 
 ``--compiled`` adds both learners compiled: d3rlpy's ``compile_graph=True`` and ours with
-``torch.compile`` of the loss's forward (the optimizer and the target update stay eager).
+``torch.compile`` of the loss's forward, as ``TrainConfig(compile=True)`` (the optimizer
+and the target update stay eager).
 
     pip install d3rlpy==2.8.1   # or: pip install -e ".[benchmarks]"
     python benchmarks/vs_d3rlpy.py [--num-cells 128 128] [--repeats 10] [--steps 20] [--compiled]
@@ -41,6 +44,7 @@ from torchrl_edas import (
     goal_conditioned_actor,
     goal_conditioned_qvalue,
 )
+from torchrl_edas.experiments.training import adam, soft_update
 
 N, LENGTH, BATCH = 30_000, 300, 256
 KEYS = ["position", "velocity", "goal"]
@@ -50,7 +54,12 @@ class Ours:
     """CRRLoss on TorchRL actors/critics, a TorchRL buffer with EquivariantAugment."""
 
     def __init__(
-        self, data: TensorDict, cells: tuple[int, ...], compiled: bool, foreach: bool = True
+        self,
+        data: TensorDict,
+        cells: tuple[int, ...],
+        compiled: bool,
+        fast: bool = False,
+        torchrl_soft_update: bool = False,
     ) -> None:
         nets = {"in_keys": KEYS, "num_cells": cells, "goal_keys": {"goal": "position"}}
         actor = goal_conditioned_actor(data, **nets)
@@ -60,11 +69,15 @@ class Ours:
                 if isinstance(module, nn.Tanh):
                     parent = net.get_submodule(name.rsplit(".", 1)[0])
                     setattr(parent, name.rsplit(".", 1)[1], nn.ReLU())
-        self.loss = CRRLoss(actor, qvalue)
+        # What TrainConfig(fast=...) sets: the critics in a loop, Adam's fused kernel.
+        self.loss = CRRLoss(actor, qvalue, deactivate_vmap=fast)
         self.loss.make_value_estimator(gamma=0.99)
         self.forward = torch.compile(self.loss) if compiled else self.loss
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=3e-4, foreach=foreach)
-        self.updater = SoftUpdate(self.loss, tau=0.005)
+        self.optimizer = adam(self.loss, 3e-4, fused=fast)
+        if torchrl_soft_update:
+            self.updater = SoftUpdate(self.loss, tau=0.005)
+        else:
+            self.updater = soft_update(self.loss, 0.005)
         self.rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), batch_size=BATCH)
         self.rb.extend(data)
         bounds = TranslationBounds(
@@ -142,12 +155,14 @@ def main() -> None:
     learners = {
         "d3rlpy": D3rlpy(data, cells, False),
         "ours": Ours(data, cells, False),
-        "ours, per-tensor Adam": Ours(data, cells, False, foreach=False),
+        "ours, TorchRL SoftUpdate": Ours(data, cells, False, torchrl_soft_update=True),
+        "ours fast": Ours(data, cells, False, fast=True),
     }
     if args.compiled:
         learners |= {
             "d3rlpy compiled": D3rlpy(data, cells, True),
             "ours compiled": Ours(data, cells, True),
+            "ours fast compiled": Ours(data, cells, True, fast=True),
         }
     warm = {}
     for name, learner in learners.items():
@@ -169,21 +184,17 @@ def main() -> None:
     )
     for name in learners:
         print(
-            f"{name:>16}: update {med[name, 'update']:7.2f} ms, full step "
+            f"{name:>26}: update {med[name, 'update']:7.2f} ms, full step "
             f"{med[name, 'full']:7.2f} ms (warm-up {warm[name]:.1f} s)"
         )
-    for mode in ("", " compiled"):
-        if f"ours{mode}" in learners:
-            d, o = f"d3rlpy{mode}", f"ours{mode}"
+    for name in learners:
+        if name.startswith("ours"):
+            peer = "d3rlpy compiled" if "compiled" in name else "d3rlpy"
             print(
-                f"ours/d3rlpy{mode} rate: update {med[d, 'update'] / med[o, 'update']:.2f}x, "
-                f"full step {med[d, 'full'] / med[o, 'full']:.2f}x"
+                f"{name} / {peer} rate: update {med[peer, 'update'] / med[name, 'update']:.2f}x"
+                f", full step {med[peer, 'full'] / med[name, 'full']:.2f}x; full step / d3rlpy "
+                f"eager {med['d3rlpy', 'full'] / med[name, 'full']:.2f}x"
             )
-    if args.compiled:
-        print(
-            "ours compiled / d3rlpy eager rate: full step "
-            f"{med['d3rlpy', 'full'] / med['ours compiled', 'full']:.2f}x"
-        )
 
 
 if __name__ == "__main__":

@@ -99,6 +99,19 @@ def test_a_resumed_run_names_the_stages_it_loads(tmp_path, capsys):
     assert f"stage 'dynamics': loaded from {path}" in capsys.readouterr().out
 
 
+def test_a_setting_added_since_an_earlier_run_is_compared_as_its_default(tmp_path):
+    # The code now records "fast"; the earlier runs, made before it existed, ran without it.
+    for name in ("a", "b", "c"):
+        Stages(tmp_path / name, {"steps": 3}).run("x", lambda: 1)
+    with pytest.raises(ValueError, match=r"fields \['fast'\] differ"):
+        Stages(tmp_path / "a", {"steps": 3, "fast": False})  # no default given: it differs
+    with pytest.raises(ValueError, match=r"fields \['fast'\] differ"):
+        Stages(tmp_path / "b", {"steps": 3, "fast": True}, defaults={"fast": False})
+    stages = Stages(tmp_path / "c", {"steps": 3, "fast": False}, defaults={"fast": False})
+    assert stages.run("x", lambda: 2) == 1
+    assert json.loads((tmp_path / "c" / "config.json").read_text())["fast"] is False
+
+
 def _open_stages(folder: str, answer) -> None:
     try:
         Stages(folder, {})

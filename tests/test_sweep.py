@@ -164,8 +164,17 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     update_results_page(page, summary["markdown"])
     assert "old" not in page.read_text() and "| crr |" in page.read_text()
 
-    # Another grid over the same folder keeps the earlier runs' records, each with its grid.
+    # A cell finished before a setting existed (its config lacks it) counts as done at the
+    # setting's default. Another grid over the same folder keeps the earlier runs' records.
+    for path in [*tmp_path.glob("point_mass/seed-0/crr-*/result.json")]:
+        result = json.loads(path.read_text())
+        del result["config"]["fast"], result["config"]["augment_p"]
+        path.write_text(json.dumps(result))
+        folder_config = json.loads((path.parent / "config.json").read_text())
+        del folder_config["fast"]
+        (path.parent / "config.json").write_text(json.dumps(folder_config))
     third = run_sweep(dataclasses.replace(cfg, learners=("crr",)))
+    assert third["runs"][-1]["computed"] == [] and len(third["runs"][-1]["found_done"]) == 3
     assert [r["grid"]["learners"] for r in third["runs"]] == [["crr", "bc_mse"]] * 2 + [["crr"]]
 
 

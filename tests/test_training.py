@@ -214,6 +214,36 @@ def test_loss_settings_and_ready_losses_reach_the_loop():
         _run(config, loss=torch.nn.Linear(2, 2))
 
 
+@pytest.mark.parametrize("learner", ["crr", "iql"])
+def test_fast_settings_train_the_same_networks_rounded_otherwise(learner):
+    """fast: CRR's critics in a loop, Adam's fused kernel; the same algorithm, so the same
+    networks up to float32 rounding after a few steps."""
+    config = TrainConfig(learner=learner, steps=4, batch_size=16, num_cells=(8,))
+    default, fast = _run(config), _run(dataclasses.replace(config, fast=True))
+    assert fast.optimizer.defaults["fused"] and not default.optimizer.defaults["fused"]
+    if learner == "crr":
+        assert fast.loss.deactivate_vmap and not default.loss.deactivate_vmap
+    for (name, a), b in zip(default.loss.state_dict().items(), fast.loss.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_the_target_update_is_torchrls_soft_update_bit_for_bit(monkeypatch):
+    """ForeachSoftUpdate lerps the parameter TensorDicts where SoftUpdate lerps their .data
+    copies: every parameter and target ends the same after a run."""
+    from torchrl.objectives import SoftUpdate
+
+    from torchrl_edas.experiments import training
+
+    config = TrainConfig(steps=6, batch_size=16, num_cells=(8,))
+    ours = _run(config)
+    monkeypatch.setattr(training, "soft_update", lambda loss, tau: SoftUpdate(loss, tau=tau))
+    theirs = _run(config)
+    state = ours.loss.state_dict()
+    assert sum(k.startswith("target_") for k in state) >= 6
+    for (name, a), b in zip(state.items(), theirs.loss.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
 @pytest.mark.slow
 def test_the_compiled_update_trains_the_same_networks():
     """torch.compile of the loss's forward: close to the eager update, not bit for bit (the

@@ -77,6 +77,10 @@ class EDASConfig(ExperimentConfig):
     """Discount."""
     lr: float = 3e-4
     """Adam learning rate of policy and critics."""
+    fast: bool = False
+    """Train with the fastest settings measured on a CPU (TrainConfig.fast: CRR's critics in
+    a loop, Adam's fused kernel); numbers then differ from docs/results.md's like another
+    seed's."""
     relabel_ratio: float = 0.5
     """Share of sampled transitions whose goal is relabelled in hindsight (CRR variants)."""
     eval_episodes: int = 100
@@ -115,6 +119,7 @@ class EDASConfig(ExperimentConfig):
             gamma=self.gamma,
             lr=self.lr,
             relabel_ratio=self.relabel_ratio,
+            fast=self.fast,
         )
 
     def variant_workers(self) -> int:

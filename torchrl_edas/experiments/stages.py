@@ -19,7 +19,7 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -146,6 +146,47 @@ def seed_everything(seed: int) -> torch.Generator:
     return make_generator(seed=seed)
 
 
+def field_defaults(config: Any) -> dict[str, Any]:
+    """The default of each field of the dataclass ``config`` that has one, as JSON gives it
+    back (tuples as lists).
+
+    Examples:
+        >>> import dataclasses
+        >>> @dataclasses.dataclass
+        ... class Config:
+        ...     steps: int
+        ...     cells: tuple = (8, 8)
+        >>> field_defaults(Config)
+        {'cells': [8, 8]}
+    """
+    fields = dataclasses.fields(config)
+    defaults = {f.name: f.default for f in fields if f.default is not dataclasses.MISSING}
+    return json.loads(json.dumps(defaults))
+
+
+def config_differences(
+    old: Mapping[str, Any], new: Mapping[str, Any], defaults: Mapping[str, Any] | None = None
+) -> list[str]:
+    """The fields in which ``new`` differs from ``old``, a config recorded earlier; a field
+    ``old`` lacks is compared as its entry in ``defaults`` (a setting added since).
+
+    Examples:
+        >>> config_differences({"steps": 3}, {"steps": 3, "fast": False}, {"fast": False})
+        []
+        >>> config_differences({"steps": 3}, {"steps": 3, "fast": True}, {"fast": False})
+        ['fast']
+        >>> config_differences({"steps": 3}, {"steps": 3, "fast": False})
+        ['fast']
+    """
+    defaults = defaults or {}
+    missing = object()
+
+    def value(config: Mapping[str, Any], key: str) -> Any:
+        return config.get(key, defaults.get(key, missing))
+
+    return sorted(k for k in set(old) | set(new) if value(old, k) != value(new, k))
+
+
 class Stages:
     """Runs named stages once: each result is saved in ``output_dir/stages/<name>``.
 
@@ -173,6 +214,11 @@ class Stages:
     Keyword Args:
         seed: the run's seed.
         ignore: config entries that may change between runs (output folder, logger...).
+        defaults: what a field recorded by a later version of the code is taken to be in a
+            config written before it existed (its default, which must reproduce what the
+            code did before: :func:`field_defaults`), so that adding a setting does not
+            refuse the folders of earlier runs; a field missing from an old config and from
+            ``defaults`` differs.
 
     Examples:
         >>> import tempfile
@@ -193,6 +239,7 @@ class Stages:
         *,
         seed: int = 0,
         ignore: Sequence[str] = (),
+        defaults: Mapping[str, Any] | None = None,
     ) -> None:
         self.output_dir = Path(output_dir)
         self.root = self.output_dir / "stages"
@@ -210,8 +257,7 @@ class Stages:
         path = self.output_dir / "config.json"
         if path.exists() and any(self.root.iterdir()):
             old = json.loads(path.read_text())
-            differ = sorted(k for k in set(old) | set(kept) if old.get(k) != kept.get(k))
-            if differ:
+            if differ := config_differences(old, kept, defaults):
                 raise ValueError(
                     f"{self.output_dir} holds stages of a run with another config (fields "
                     f"{differ} differ); choose another --output-dir or delete that folder"
@@ -400,6 +446,7 @@ def start_run(cfg: Any, name: str) -> tuple[Stages, Logger | None]:
         dataclasses.asdict(cfg),
         seed=cfg.seed,
         ignore=("output_dir", "logger", "progress", "num_threads", "workers"),
+        defaults=field_defaults(cfg),
     )
     logdir = str(Path(cfg.output_dir) / "logs")
     return stages, get_logger(cfg.logger, logger_name=logdir, experiment_name=name)

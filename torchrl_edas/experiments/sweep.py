@@ -42,7 +42,13 @@ from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.experiments.config import ExperimentConfig, resolve_workers
 from torchrl_edas.experiments.evaluation import split_evaluators
 from torchrl_edas.experiments.pipeline import Variant, certify_learned, learn_bounds, train_variants
-from torchrl_edas.experiments.stages import Stages, load_stage, seed_everything
+from torchrl_edas.experiments.stages import (
+    Stages,
+    config_differences,
+    field_defaults,
+    load_stage,
+    seed_everything,
+)
 from torchrl_edas.experiments.tasks import (
     GoalTask,
     PointMassTask,
@@ -205,6 +211,9 @@ class SweepConfig(ExperimentConfig):
     augment_p: float = 1.0
     """The share of each batch that EDAS cells translate (EquivariantAugment's p; the rest
     passes as stored, as training on original + augmented data does)."""
+    fast: bool = False
+    """Train with TrainConfig.fast (CRR's critics in a loop, Adam's fused kernel): faster
+    on a CPU, numbers that differ from the default's like another seed's."""
 
     QUICK: ClassVar[dict[str, Any]] = {
         "num_trajectories": 4,
@@ -232,6 +241,8 @@ class SweepConfig(ExperimentConfig):
         "num_cells",
         "relabel_ratio",
         "eval_episodes",
+        "augment_p",
+        "fast",
     )
 
     def check(self) -> None:
@@ -322,9 +333,6 @@ def _settings(cfg: SweepConfig, fields: tuple[str, ...]) -> dict:
 def _cell_config(cfg: SweepConfig, cell: Cell) -> dict:
     """What a cell's numbers depend on, as its folder and its ``result.json`` record it."""
     config = {**dataclasses.asdict(cell), **_settings(cfg, cfg.SHARED + cfg.TRAINING)}
-    if cfg.augment_p != 1.0:
-        # Recorded only when set: cells computed before the field existed stay comparable.
-        config["augment_p"] = cfg.augment_p
     return json.loads(json.dumps(config))  # tuples as the lists a file gives back
 
 
@@ -339,8 +347,7 @@ def _check_done(cfg: SweepConfig, cells: list[Cell]) -> list[Cell]:
         # Results written before the config was recorded in them carry none to compare.
         old = json.loads(path.read_text()).get("config")
         new = _cell_config(cfg, cell)
-        if old is not None and old != new:
-            differ = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        if old is not None and (differ := config_differences(old, new, field_defaults(cfg))):
             raise ValueError(
                 f"{path} was computed with other settings (fields {differ} differ); choose "
                 "another --output-dir or delete that folder"
@@ -361,7 +368,12 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
     seed_everything(seed)
     spec = SWEEP_TASKS[task]
     folder = _shared_folder(cfg.output_dir, task, seed)
-    stages = Stages(folder, {"task": task, **_settings(cfg, cfg.SHARED)}, seed=seed)
+    stages = Stages(
+        folder,
+        {"task": task, **_settings(cfg, cfg.SHARED)},
+        seed=seed,
+        defaults=field_defaults(cfg),
+    )
     data = stages.run(
         "dataset", lambda: spec.dataset(cfg.num_trajectories, seed=seed), kind="tensordict"
     )
@@ -420,7 +432,7 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         bounds = TranslationBounds(**load_stage(shared, stage))
     ratio = 0.0 if cell.learner in _IMITATION else cfg.relabel_ratio
     config = _cell_config(cfg, cell)
-    stages = Stages(folder, config, seed=cell.seed)
+    stages = Stages(folder, config, seed=cell.seed, defaults=field_defaults(cfg))
     task = spec.task()
     logger = get_logger(
         cfg.logger, logger_name=str(folder / "logs"), experiment_name=cell.name.replace("/", "_")
@@ -441,7 +453,10 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
             test_starts=spec.test_starts,
         ),
         training=TrainConfig(
-            steps=cfg.steps, batch_size=cfg.batch_size, num_cells=tuple(cfg.num_cells)
+            steps=cfg.steps,
+            batch_size=cfg.batch_size,
+            num_cells=tuple(cfg.num_cells),
+            fast=cfg.fast,
         ),
         in_keys=OBS_KEYS,
         goal_keys=GOAL_KEYS,

@@ -43,6 +43,7 @@ from torchrl_edas.validity import ValidityCheck
 __all__ = [
     "DETERMINISTIC",
     "LEARNERS",
+    "ForeachSoftUpdate",
     "TrainConfig",
     "TrainResult",
     "adam",
@@ -94,10 +95,18 @@ class TrainConfig:
     """TD3+BC's weight of the critic term against behaviour cloning."""
     cql_min_q_weight: float = 1.0
     """CQL's weight of the conservative term."""
+    fast: bool = False
+    """The fastest settings measured on a CPU: CRR's critics evaluated in a loop instead of
+    under ``vmap`` (``CRRLoss(deactivate_vmap=True)``) and Adam's fused kernel, for every
+    learner. The same algorithm, rounded differently: seeded runs differ from the default's
+    at float32 rounding and then drift apart like two seeds, so the documented results,
+    made with the default, reproduce bit for bit only without it (benchmarks/vs_d3rlpy.py,
+    docs/design-notes.md "Fast settings")."""
     compile: bool = False
     """``torch.compile`` the loss's forward (its backward through AOT autograd); the
     optimizer and the target update stay eager. Costs a warm-up of tens of seconds on a CPU
-    (benchmarks/vs_d3rlpy.py)."""
+    and then saves about 7.7 ms a CRR step with ``fast`` (benchmarks/vs_d3rlpy.py): worth it
+    for runs of more than a few thousand steps."""
     loss_kwargs: dict = dataclasses.field(default_factory=dict)
     """Further keyword arguments of the learner's loss, passed as they are (e.g. CRRLoss's
     ``n_action_samples``, ``advantage_type``, ``weight_type``, ``max_weight``,
@@ -163,7 +172,8 @@ def make_loss(
     qvalue = goal_conditioned_qvalue(data, action_key=action_key, **nets)
     spec = Bounded(-1.0, 1.0, data.get(action_key).shape[-1:])
     if learner == "crr":
-        loss = CRRLoss(actor, qvalue, **{"beta": config.beta, **extra})
+        hp = {"beta": config.beta, **({"deactivate_vmap": True} if config.fast else {}), **extra}
+        loss = CRRLoss(actor, qvalue, **hp)
     elif learner == "iql":
         value = goal_conditioned_value(data, **nets)
         hp = {"temperature": config.iql_temperature, "expectile": config.expectile, **extra}
@@ -278,23 +288,56 @@ def offline_buffer(
     return rb
 
 
-def adam(loss: LossModule, lr: float) -> torch.optim.Adam:
-    """Adam over ``loss``'s parameters with its multi-tensor (``foreach``) kernels.
+def adam(loss: LossModule, lr: float, *, fused: bool = False) -> torch.optim.Adam:
+    """Adam over ``loss``'s parameters with its multi-tensor (``foreach``) kernels, or with
+    its ``fused`` kernel.
 
     torch picks the per-tensor loop on a CPU by default; the multi-tensor one computes the
     same numbers, one kernel per operation for all parameters instead of one per parameter
-    (docs/design-notes.md, "CRRLoss against d3rlpy's CRR").
+    (docs/design-notes.md, "CRRLoss against d3rlpy's CRR"). The fused one does every
+    operation in one kernel, faster again, but rounds differently (``TrainConfig.fast``).
     """
-    return torch.optim.Adam(loss.parameters(), lr=lr, foreach=True)
+    kernel = {"fused": True} if fused else {"foreach": True}
+    return torch.optim.Adam(loss.parameters(), lr=lr, **kernel)
+
+
+class ForeachSoftUpdate(SoftUpdate):
+    """TorchRL's :class:`~torchrl.objectives.SoftUpdate`, without its per-step copies.
+
+    ``SoftUpdate`` lerps ``target.data`` towards ``source.data``: two ``.data`` views of each
+    parameter TensorDict, rebuilt at every step, cost about 0.6 ms of a 14 ms CRR update
+    (128 x 128 networks, one thread; docs/design-notes.md, "Fast settings, target
+    updates"). This lerps the parameter TensorDicts themselves under ``no_grad``: the same
+    multi-tensor kernel on the same tensors, so the same numbers, bit for bit.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.modules import MLP, ValueOperator
+        >>> from torchrl.objectives import DQNLoss
+        >>> loss = DQNLoss(ValueOperator(MLP(in_features=3, out_features=2, num_cells=[4]),
+        ...                              in_keys=["observation"]), action_space="one-hot")
+        >>> updater = ForeachSoftUpdate(loss, tau=0.5)
+        >>> with torch.no_grad():
+        ...     _ = loss.value_network_params.apply(lambda p: p.add_(1.0))
+        >>> updater.step()
+        >>> target, online = loss.target_value_network_params, loss.value_network_params
+        >>> torch.allclose(target["module", "0", "bias"], online["module", "0", "bias"] - 0.5)
+        True
+    """
+
+    def _step(self, p_source, p_target) -> None:
+        with torch.no_grad():
+            p_target.lerp_(p_source, 1 - self.eps)
 
 
 def soft_update(loss: LossModule, tau: float) -> SoftUpdate | None:
-    """A ``SoftUpdate`` of ``loss``'s targets at rate ``tau``, or None if it has none."""
+    """A :class:`ForeachSoftUpdate` of ``loss``'s targets at rate ``tau``, or None if it has
+    none."""
     # TorchRL's own test for target networks (SoftUpdate raises without them).
     has_targets = any(
         name.startswith("target_") and name.endswith("_params") for name, _ in loss.named_children()
     )
-    return SoftUpdate(loss, tau=tau) if has_targets else None
+    return ForeachSoftUpdate(loss, tau=tau) if has_targets else None
 
 
 def train_offline(
@@ -527,7 +570,7 @@ def train_policy(
         redraws=redraws,
         augment_p=augment_p,
     )
-    optimizer = adam(loss, config.lr)
+    optimizer = adam(loss, config.lr, fused=config.fast)
     updater = soft_update(loss, config.tau)  # before the targets load: it copies into them
     generators = {"transforms": generator, "sampler": sampler}
     start = 0
