@@ -1,13 +1,15 @@
 """How wide the support grid of the validity check may be: physically valid share against the
 share translated, per ``support_width``, on finished runs of ``examples/point_maze.py``.
 
-For each run (``--runs``) and width (``--widths``, in standard deviations of the positions),
-the run's ensemble is recalibrated with that grid and 20 batches of 256 are translated by the
-box its ``edas_valid`` filters (3 redraws, as the example), each translated transition replayed
-in the simulator (``translation_validity``). Writes ``benchmarks/results/maze_support_width.json``.
+For each run (``--runs``), width (``--widths``, in standard deviations of the positions) and
+setting of ``support_next`` (``--support-next``: whether the translated next state must lie in
+the grid too), the run's ensemble is recalibrated with that grid and 20 batches of 256 are
+translated by the box its ``edas_valid`` filters (``--redraws``), each translated transition
+replayed in the simulator (``translation_validity``). Writes
+``benchmarks/results/maze_support_width.json`` (``--name`` changes the file's name).
 
     python benchmarks/maze_support_width.py --runs runs/maze/umaze-0 runs/maze/medium-0
-        [--widths 0.25 0.1 0.05] [--batches 20] [--redraws 3]
+        [--widths 0.25 0.1 0.05] [--support-next on off] [--batches 20] [--redraws 3]
 """
 
 from __future__ import annotations
@@ -33,17 +35,19 @@ def main() -> None:
     parser.add_argument("--widths", type=float, nargs="+", default=[0.25, 0.1, 0.05])
     parser.add_argument("--batches", type=int, default=20)
     parser.add_argument("--redraws", type=int, default=3)
+    parser.add_argument("--support-next", nargs="+", choices=["on", "off"], default=["off"])
     parser.add_argument("--out", default="benchmarks/results")
+    parser.add_argument("--name", default="maze_support_width")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = []
     for path in args.runs:
         run = maze_run(path)
         task, data = run["task"], run["data"]
-        for width in args.widths:
+        for width, support_next in [(w, n) for w in args.widths for n in args.support_next]:
             check = ValidityCheck(
                 run["models"], state_keys=["observation"], support_width=width,
-                support_dims=list(range(task.position_dim)),
+                support_dims=list(range(task.position_dim)), support_next=support_next == "on",
             ).calibrate(run["held_out"], support=data)  # fmt: skip
             augment = EquivariantAugment(
                 run["wide"], goal_keys=GOALS, validity=check, redraws=args.redraws,
@@ -60,15 +64,16 @@ def main() -> None:
             row = {
                 "run": path,
                 "support_width": width,
+                "support_next": support_next,
                 "valid": torch.cat(valid).double().mean().item(),
                 "translated": torch.cat(moved).double().mean().item(),
             }
             rows.append(row)
-            print(f"{path:<24} width {width:<5} {row['valid']:.1%} physically valid, "
+            print(f"{path:<24} width {width:<5} next {support_next:<3} {row['valid']:.1%} valid, "
                   f"{row['translated']:.1%} of the batch translated")  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "maze_support_width.json").write_text(
+    (out / f"{args.name}.json").write_text(
         json.dumps({"settings": vars(args), "rows": rows}, indent=2)
     )
 

@@ -176,6 +176,26 @@ def test_support_keeps_translated_states_where_the_data_have_been(wall_check):
         )
 
 
+def test_support_next_also_keeps_the_translated_next_state_in_the_support(wall_check):
+    """With support_next, a translation is kept only if s' + u lies in the support as well:
+    exactly the plain check's verdict and the next state's grid test, nothing else."""
+    data = walled(4000, 10)
+    corridor = data[data["position"][:, 1].abs() > 0.5]
+    models = list(wall_check.models)
+    kw = {"state_keys": ["position"], "support_dims": [1], "support_width": 0.1}
+    held_out = walled(2000, 1)
+    plain = ValidityCheck(models, **kw).calibrate(held_out, support=corridor)
+    both = ValidityCheck(models, support_next=True, **kw).calibrate(held_out, support=corridor)
+    moves = corridor[:1000]
+    # Each state moved to the corridor's inner edge (|y| = 0.52): steps towards the block end
+    # outside the support while the state itself is in it.
+    offsets = torch.zeros(1000, 2, dtype=torch.float64)
+    offsets[:, 1] = moves["position"][:, 1].sign() * 0.52 - moves["position"][:, 1]
+    next_in = plain._occupied(moves["next", "position"] + offsets)
+    assert torch.equal(both(moves, offsets), plain(moves, offsets) & next_in)
+    assert (plain(moves, offsets) & ~next_in).any()  # the case it exists for
+
+
 def test_check_construction_errors_name_what_is_wrong():
     blind = TensorDictModule(lambda p: p, in_keys=["position"], out_keys=[("next", "other")])
     with pytest.raises(ValueError, match=r"model 0 does not predict \['next.position'\]"):

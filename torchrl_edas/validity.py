@@ -130,9 +130,9 @@ class ValidityCheck(nn.Module):
       ``max_disagreement``: where they disagree, the data never told them what happens;
     - and, with ``support_dims``, the translated state lies where the data have been: in a
       cell, of a grid over those dimensions (``support_width`` standard deviations of each
-      wide), that holds a state of the support data. Models that agree can still both be
-      wrong where no data ever was: inside a maze's walls, which free corridors surround,
-      they interpolate free motion.
+      wide), that holds a state of the support data (with ``support_next``, the translated
+      next state too). Models that agree can still both be wrong where no data ever was:
+      inside a maze's walls, which free corridors surround, they interpolate free motion.
 
     :meth:`calibrate` sets both thresholds to the ``quantile`` of the same statistics on
     untranslated transitions: a translation is kept when it looks like the data itself to
@@ -156,6 +156,8 @@ class ValidityCheck(nn.Module):
         support_dims: flat indices of the state features whose occupied region a translated
             state must stay in (e.g. ``[0, 1]``, a maze's position); ``None``: no such test.
         support_width: the grid's cell size, in standard deviations of each support feature.
+        support_next: test the translated next state ``s' + u`` against the support too.
+            Default ``False`` (docs/design-notes.md, "The next state in the support").
 
     Examples:
         >>> import torch
@@ -184,6 +186,7 @@ class ValidityCheck(nn.Module):
         periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
         support_dims: Sequence[int] | None = None,
         support_width: float = 0.25,
+        support_next: bool = False,
     ) -> None:
         super().__init__()
         models = list(models)
@@ -217,6 +220,7 @@ class ValidityCheck(nn.Module):
         if not support_width > 0:
             raise ValueError(f"support_width must be > 0, got {support_width}")
         self.support_dims, self.support_width = support_dims, float(support_width)
+        self.support_next = bool(support_next)
         self.models = nn.ModuleList(models)
         self.quantile = float(quantile)
         self.register_buffer("delta_scale", torch.empty(0))
@@ -331,8 +335,10 @@ class ValidityCheck(nn.Module):
         valid = (error <= self.max_error) & (disagreement <= self.max_disagreement)
         if self.support_dims is not None:
             n = data.batch_size
-            moved = flatten([data.get(k) for k in self.state_keys], n) + offsets
-            valid &= self._occupied(moved)
+            valid &= self._occupied(flatten([data.get(k) for k in self.state_keys], n) + offsets)
+            if self.support_next:
+                moved_next = flatten([data.get(k) for k in self.next_keys], n) + offsets
+                valid &= self._occupied(moved_next)
         return valid
 
     def _cell_ids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -79,8 +79,8 @@ class EDASConfig(ExperimentConfig):
     """Adam learning rate of policy and critics."""
     fast: bool = False
     """Train with the fastest settings measured on a CPU (TrainConfig.fast: CRR's critics in
-    a loop, Adam's fused kernel); numbers then differ from docs/results.md's like another
-    seed's."""
+    a loop, Adam's fused kernel), which round differently: networks equal to float32
+    rounding, not bit for bit."""
     relabel_ratio: float = 0.5
     """Share of sampled transitions whose goal is relabelled in hindsight (CRR variants)."""
     eval_episodes: int = 100

@@ -201,6 +201,8 @@ class SweepConfig(ExperimentConfig):
     example trains 3,000 steps at 256 x 256)."""
     batch_size: int = 256
     """Transitions per gradient step."""
+    lr: float = 3e-4
+    """Adam's learning rate, of every network."""
     num_cells: tuple[int, ...] = (128, 128)
     """Hidden layers of every policy and critic (every task and learner alike)."""
     relabel_ratio: float = 0.5
@@ -213,7 +215,7 @@ class SweepConfig(ExperimentConfig):
     passes as stored, as training on original + augmented data does)."""
     fast: bool = False
     """Train with TrainConfig.fast (CRR's critics in a loop, Adam's fused kernel): faster
-    on a CPU, numbers that differ from the default's like another seed's."""
+    on a CPU, rounded differently (networks equal to float32 rounding, not bit for bit)."""
 
     QUICK: ClassVar[dict[str, Any]] = {
         "num_trajectories": 4,
@@ -243,6 +245,7 @@ class SweepConfig(ExperimentConfig):
         "eval_episodes",
         "augment_p",
         "fast",
+        "lr",
     )
 
     def check(self) -> None:
@@ -455,6 +458,7 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         training=TrainConfig(
             steps=cfg.steps,
             batch_size=cfg.batch_size,
+            lr=cfg.lr,
             num_cells=tuple(cfg.num_cells),
             fast=cfg.fast,
         ),

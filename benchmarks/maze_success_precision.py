@@ -1,0 +1,93 @@
+"""Test-goal success of finished Point Maze runs, re-measured on more episodes, paired.
+
+``examples/point_maze.py`` evaluates each policy on 50 episodes per split, where a success
+rate has a standard error of about 0.07: too coarse to tell whether ``edas_valid`` is below
+``none`` by 0.02 to 0.10. This reloads the trained policies of each run (``--runs``, their
+``train_<variant>`` stages), evaluates every variant on the same ``--episodes`` test goals and
+starts (drawn with seed ``--seed-offset`` + the run's seed, so none of the example's own
+episodes), and reports each variant's success with its standard error and the paired
+difference to its baseline (``none`` for CRR, ``iql_none`` for IQL) with a 95% interval
+(normal approximation over episodes). Writes ``--out/maze_success_precision.json``.
+
+    python benchmarks/maze_success_precision.py --runs runs/maze/umaze-0 runs/maze/medium-0
+        [--episodes 200] [--seed-offset 100] [--out benchmarks/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from torchrl_edas.experiments.stages import load_stage
+from torchrl_edas.experiments.tasks import MazeTask, maze_split_evaluators
+from torchrl_edas.experiments.training import load_policy
+
+
+def baseline_of(variant: str) -> str | None:
+    """The variant a variant is compared with: the same learner without augmentation."""
+    base = "iql_none" if variant.startswith("iql_") else "none"
+    return None if variant == base else base
+
+
+def paired(success: torch.Tensor, base: torch.Tensor) -> dict:
+    diff = success.double() - base.double()
+    mean, se = diff.mean().item(), diff.std().item() / math.sqrt(len(diff))
+    return {"diff": mean, "se": se, "ci": [mean - 1.96 * se, mean + 1.96 * se]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", nargs="+", required=True)
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--seed-offset", type=int, default=100)
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    rows = []
+    for path in args.runs:
+        config = json.loads((Path(path) / "config.json").read_text())
+        task = MazeTask(config["env_id"])
+        evaluator = maze_split_evaluators(
+            task,
+            episodes=args.episodes,
+            steps=config["eval_steps"],
+            seed=config["seed"] + args.seed_offset,
+        )["test"]
+        trained = Path(path) / "stages"
+        variants = [v for v in config["variants"] if (trained / f"train_{v}").is_dir()]
+        success = {}
+        for variant in variants:
+            policy = load_policy(load_stage(path, f"train_{variant}", kind="checkpoint"))
+            success[variant] = evaluator(policy)["episodes"]["success"]
+        evaluator.close()
+        for variant in variants:
+            s = success[variant].double()
+            row = {
+                "run": path,
+                "variant": variant,
+                "episodes": len(s),
+                "success": s.mean().item(),
+                "se": s.std().item() / math.sqrt(len(s)),
+            }
+            base = baseline_of(variant)
+            if base in success:
+                row["vs"] = {"baseline": base, **paired(success[variant], success[base])}
+            rows.append(row)
+            vs = row.get("vs")
+            against = "" if vs is None else (
+                f"  {vs['diff']:+.3f} vs {base} (95% [{vs['ci'][0]:+.3f}, {vs['ci'][1]:+.3f}])"
+            )  # fmt: skip
+            print(f"{path:<22} {variant:<15} {row['success']:.3f} +- {row['se']:.3f}{against}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "maze_success_precision.json").write_text(
+        json.dumps({"settings": vars(args), "rows": rows}, indent=2)
+    )
+
+
+if __name__ == "__main__":
+    main()
