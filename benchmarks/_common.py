@@ -134,6 +134,7 @@ def maze_run(path: str | Path) -> dict:
     import json
 
     from torchrl_edas import TranslationBounds
+    from torchrl_edas.experiments.pipeline import support_box
     from torchrl_edas.experiments.stages import Stages
     from torchrl_edas.experiments.tasks import MazeTask, maze_dataset
 
@@ -142,9 +143,6 @@ def maze_run(path: str | Path) -> dict:
     task = MazeTask(config["env_id"])
     learned = TranslationBounds(**stages.run("bounds", None)["bounds"])
     certified = TranslationBounds(**stages.run("certified", None)["bounds"])
-    low, high = (b.clone() for b in certified.flat())
-    dims = task.position_dim
-    low[:dims], high[:dims] = learned.flat()[0][:dims], learned.flat()[1][:dims]
     return {
         "config": config,
         "task": task,
@@ -153,5 +151,5 @@ def maze_run(path: str | Path) -> dict:
         "models": list(stages.run("ensemble", None, kind="torch").models),
         "learned": learned,
         "certified": certified,
-        "wide": TranslationBounds.from_flat(low, high, keys=learned.keys, shapes=learned.shapes),
+        "wide": support_box(learned, certified, range(task.position_dim)),
     }

@@ -7,7 +7,9 @@ rate has a standard error of about 0.07: too coarse to tell whether ``edas_valid
 starts (drawn with seed ``--seed-offset`` + the run's seed, so none of the example's own
 episodes), and reports each variant's success with its standard error and the paired
 difference to its baseline (``none`` for CRR, ``iql_none`` for IQL) with a 95% interval
-(normal approximation over episodes). Writes ``--out/maze_success_precision.json``.
+(normal approximation over episodes); and, per variant, the success by the length of the
+shortest path from the start's cell to the goal's, in cells (``MazeTask.shortest_path``).
+Writes ``--out/maze_success_precision.json``.
 
     python benchmarks/maze_success_precision.py --runs runs/maze/umaze-0 runs/maze/medium-0
         [--episodes 200] [--seed-offset 100] [--out benchmarks/results]
@@ -48,8 +50,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = []
-    for path in args.runs:
-        config = json.loads((Path(path) / "config.json").read_text())
+    for run_dir in args.runs:
+        config = json.loads((Path(run_dir) / "config.json").read_text())
         task = MazeTask(config["env_id"])
         evaluator = maze_split_evaluators(
             task,
@@ -57,21 +59,28 @@ def main() -> None:
             steps=config["eval_steps"],
             seed=config["seed"] + args.seed_offset,
         )["test"]
-        trained = Path(path) / "stages"
+        trained = Path(run_dir) / "stages"
         variants = [v for v in config["variants"] if (trained / f"train_{v}").is_dir()]
+        cells = zip(task.xy_to_cell(evaluator.starts[:, :2]), task.xy_to_cell(evaluator.goals))
+        path = torch.tensor([len(task.shortest_path(tuple(a.tolist()), tuple(b.tolist()))) - 1
+                             for a, b in cells])  # fmt: skip
         success = {}
         for variant in variants:
-            policy = load_policy(load_stage(path, f"train_{variant}", kind="checkpoint"))
+            policy = load_policy(load_stage(run_dir, f"train_{variant}", kind="checkpoint"))
             success[variant] = evaluator(policy)["episodes"]["success"]
         evaluator.close()
         for variant in variants:
             s = success[variant].double()
             row = {
-                "run": path,
+                "run": run_dir,
                 "variant": variant,
                 "episodes": len(s),
                 "success": s.mean().item(),
                 "se": s.std().item() / math.sqrt(len(s)),
+                "by_path_cells": {
+                    int(n): [s[path == n].mean().item(), int((path == n).sum())]
+                    for n in path.unique()
+                },
             }
             base = baseline_of(variant)
             if base in success:
@@ -81,7 +90,9 @@ def main() -> None:
             against = "" if vs is None else (
                 f"  {vs['diff']:+.3f} vs {base} (95% [{vs['ci'][0]:+.3f}, {vs['ci'][1]:+.3f}])"
             )  # fmt: skip
-            print(f"{path:<22} {variant:<15} {row['success']:.3f} +- {row['se']:.3f}{against}")
+            print(f"{run_dir:<22} {variant:<15} {row['success']:.3f} +- {row['se']:.3f}{against}")
+            by = ", ".join(f"{n}: {m:.2f} (n={c})" for n, (m, c) in row["by_path_cells"].items())
+            print(f"{'':<22} by path length in cells: {by}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "maze_success_precision.json").write_text(

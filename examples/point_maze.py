@@ -25,10 +25,10 @@ from typing import Any, ClassVar
 
 import torch
 
-from torchrl_edas import EquivariantAugment, TranslationBounds, symmetry_report
+from torchrl_edas import EquivariantAugment, symmetry_report
 from torchrl_edas.experiments.config import CertifiedConfig, parse_config
 from torchrl_edas.experiments.example import ExampleRun
-from torchrl_edas.experiments.pipeline import Variant
+from torchrl_edas.experiments.pipeline import Variant, support_box
 from torchrl_edas.experiments.plots import plot_maze, plot_returns
 from torchrl_edas.experiments.results import claim
 from torchrl_edas.experiments.tasks import (
@@ -110,7 +110,7 @@ def main(cfg: Config) -> dict:
     # Ground truth: which translated transitions does the simulator itself make?
     # The box the validity check filters: Eq. 2's positions, the certified velocities (no
     # velocity offset is valid anywhere, so none is left to a per-sample check).
-    wide = positions_from(edas["bounds"], checked["bounds"], task)
+    wide = support_box(edas["bounds"], checked["bounds"], range(task.position_dim))
     print("filtered box:", wide)
     boxes = {"learned": edas["bounds"], "certified": checked["bounds"], "learned_positions": wide}
     validity = run.stages.run(
@@ -160,19 +160,6 @@ def main(cfg: Config) -> dict:
         check_vs_truth=validity["samples"]["check_vs_truth"],
         claims=maze_claims(returns, validity["rates"], cfg.redraws),
     )
-
-
-def positions_from(learned, certified, task: MazeTask):
-    """The learned box's positions with the certified box's velocities: a box as wide as
-    Eq. 2 makes it where the walls matter, and nothing where no translation is valid."""
-    low, high = certified.flat()
-    wide_low, wide_high = learned.flat()
-    low, high = low.clone(), high.clone()
-    low[: task.position_dim], high[: task.position_dim] = (
-        wide_low[: task.position_dim],
-        wide_high[: task.position_dim],
-    )
-    return TranslationBounds.from_flat(low, high, keys=learned.keys, shapes=learned.shapes)
 
 
 def ground_truth(task: MazeTask, data, boxes, check, cfg: Config) -> dict:

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from scipy import stats
 
 from torchrl_edas.experiments.aggregate import (
@@ -61,6 +62,12 @@ def test_the_grid_and_its_mistakes_are_named():
         "point_mass/seed-0/crr-edas_learned",
         "reacher/seed-0/crr-edas_learned",
     ]
+    # The checked wider box only where the task has a support to check against (the mazes)
+    tasks = ("point_mass", "maze_umaze")
+    checked = grid(
+        SweepConfig(tasks=tasks, variants=("edas_valid",), learners=("crr",), seeds=(0,))
+    )
+    assert [c.name for c in checked] == ["maze_umaze/seed-0/crr-edas_valid"]
     for field, value in (("tasks", "cheetah"), ("variants", "flip"), ("learners", "ppo")):
         with pytest.raises(ValueError, match=f"unknown {field} \\['{value}'\\]"):
             grid(SweepConfig(**{field: (value,)}))
@@ -176,6 +183,27 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     third = run_sweep(dataclasses.replace(cfg, learners=("crr",)))
     assert third["runs"][-1]["computed"] == [] and len(third["runs"][-1]["found_done"]) == 3
     assert [r["grid"]["learners"] for r in third["runs"]] == [["crr", "bc_mse"]] * 2 + [["crr"]]
+
+
+def test_a_maze_sweep_translates_its_wide_box_through_the_validity_check(tmp_path):
+    from torchrl_edas import TranslationBounds
+    from torchrl_edas.experiments.pipeline import support_box
+
+    cfg = quick(tmp_path, tasks=("maze_umaze",), learners=("iql",),
+                variants=("none", "edas", "edas_valid"))  # fmt: skip
+    run = run_sweep(cfg)["runs"][-1]
+    assert len(run["computed"]) == 3 and not run["failures"]
+    shared = Cell("maze_umaze", 0, "iql", "none").shared(tmp_path)
+    learned, certified, valid = (
+        TranslationBounds(**load_stage(shared, name))
+        for name in ("learned_bounds", "edas_bounds", "valid_bounds")
+    )
+    expected = support_box(learned, certified, [0, 1])
+    assert all(torch.equal(a, b) for a, b in zip(valid.flat(), expected.flat(), strict=True))
+    assert not torch.equal(valid.flat()[1], certified.flat()[1])  # wider on the positions
+    for cell in ("iql-none", "iql-edas", "iql-edas_valid"):
+        result = json.loads((tmp_path / "maze_umaze" / "seed-0" / cell / "result.json").read_text())
+        assert set(result["returns"]) == {"train", "test"}
 
 
 # --- Ray (slow) ------------------------------------------------------------------------

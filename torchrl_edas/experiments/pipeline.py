@@ -31,7 +31,14 @@ from torchrl_edas.learner import BoundLearner
 from torchrl_edas.utils import make_generator
 from torchrl_edas.validity import ValidityCheck
 
-__all__ = ["Variant", "certify_learned", "learn_bounds", "train_variants"]
+__all__ = [
+    "Variant",
+    "calibrated_check",
+    "certify_learned",
+    "learn_bounds",
+    "support_box",
+    "train_variants",
+]
 
 
 def learn_bounds(
@@ -189,13 +196,15 @@ def certify_learned(
         return ValidityCheck(models, state_keys=state_keys)
 
     models = list(stages.run(f"{prefix}ensemble", fit_ensemble, kind="torch").models)
-    check = ValidityCheck(
+    check = calibrated_check(
         models,
+        held_out,
+        data,
         state_keys=state_keys,
         periods=periods,
         support_dims=support_dims,
         support_width=support_width,
-    ).calibrate(held_out, support=data)
+    )
 
     def certify() -> dict:
         return certify_bounds(bounds, held_out, check, seed=seed).to_dict()
@@ -206,6 +215,66 @@ def certify_learned(
         "certificate": certificate,
         "bounds": TranslationBounds(**certificate["bounds"]),
     }
+
+
+def calibrated_check(
+    models: Sequence[DynamicsModel],
+    held_out: TensorDictBase,
+    data: TensorDictBase,
+    *,
+    state_keys: Sequence[NestedKey],
+    periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
+    support_dims: Sequence[int] | None = None,
+    support_width: float = 0.25,
+) -> ValidityCheck:
+    """The :class:`~torchrl_edas.ValidityCheck` of an ensemble, calibrated on ``held_out``,
+    its support (with ``support_dims``) the states of ``data``: what :func:`certify_learned`
+    returns, rebuilt from the ensemble's models alone (a sweep's cells read them from the
+    shared stages).
+
+    Examples:
+        >>> from torchrl_edas.experiments.tasks import point_mass_dataset
+        >>> data = point_mass_dataset(2, steps=30)
+        >>> model = DynamicsModel(state_keys=["position", "velocity"], num_cells=(8,))
+        >>> _ = model.fit(data, steps=3, progress=False)
+        >>> check = calibrated_check([model], point_mass_dataset(1, steps=30, seed=1), data,
+        ...                          state_keys=["position", "velocity"], support_dims=[0, 1])
+        >>> check.support_dims, bool(check.max_error > 0)
+        ([0, 1], True)
+    """
+    return ValidityCheck(
+        list(models),
+        state_keys=state_keys,
+        periods=periods,
+        support_dims=support_dims,
+        support_width=support_width,
+    ).calibrate(held_out, support=data)
+
+
+def support_box(
+    learned: TranslationBounds, certified: TranslationBounds, dims: Sequence[int]
+) -> TranslationBounds:
+    """The box a per-sample check filters: ``learned``'s bounds (Eq. 2, as wide as it makes
+    them) on the flat dimensions ``dims`` where the check's support test judges each
+    translation (a maze's positions), ``certified``'s on the others (whose translations no
+    per-sample test can judge: a maze's velocities, cut globally).
+
+    Examples:
+        >>> learned = TranslationBounds({"x": ([-2.0, -0.5], [2.0, 0.5])})
+        >>> certified = TranslationBounds({"x": ([-1.0, 0.0], [1.0, 0.0])})
+        >>> support_box(learned, certified, [0]).flat()
+        (tensor([-2.,  0.]), tensor([2., 0.]))
+    """
+    if learned.keys != certified.keys or learned.shapes != certified.shapes:
+        raise ValueError(
+            f"learned and certified bounds must have the same keys and shapes, got "
+            f"{learned.keys} {learned.shapes} and {certified.keys} {certified.shapes}"
+        )
+    low, high = (b.clone() for b in certified.flat())
+    wide_low, wide_high = learned.flat()
+    dims = list(dims)
+    low[dims], high[dims] = wide_low[dims], wide_high[dims]
+    return TranslationBounds.from_flat(low, high, keys=learned.keys, shapes=learned.shapes)
 
 
 @dataclasses.dataclass(frozen=True)

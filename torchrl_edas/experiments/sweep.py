@@ -29,7 +29,7 @@ import os
 import sys
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -41,7 +41,14 @@ from tqdm.auto import tqdm
 from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.experiments.config import ExperimentConfig, resolve_workers
 from torchrl_edas.experiments.evaluation import split_evaluators
-from torchrl_edas.experiments.pipeline import Variant, certify_learned, learn_bounds, train_variants
+from torchrl_edas.experiments.pipeline import (
+    Variant,
+    calibrated_check,
+    certify_learned,
+    learn_bounds,
+    support_box,
+    train_variants,
+)
 from torchrl_edas.experiments.stages import (
     Stages,
     config_differences,
@@ -51,8 +58,11 @@ from torchrl_edas.experiments.stages import (
 )
 from torchrl_edas.experiments.tasks import (
     GoalTask,
+    MazeTask,
     PointMassTask,
     ReacherTask,
+    maze_dataset,
+    maze_split_evaluators,
     noisy_point_mass_dataset,
     point_mass_dataset,
     reacher_dataset,
@@ -76,7 +86,9 @@ __all__ = [
 STATE_KEYS = ["position", "velocity"]
 GOAL_KEYS = {"goal": "position"}
 OBS_KEYS = ["position", "velocity", "goal"]  # state and goal, as the examples' networks read
-VARIANTS = ("none", "edas", "edas_learned", "oracle")
+VARIANTS = ("none", "edas", "edas_learned", "edas_valid", "oracle")
+# A maze's observation is [x, y, vx, vy]; its goals are positions.
+_MAZE_GOALS = {"desired_goal": ("observation", [0, 1]), "achieved_goal": ("observation", [0, 1])}
 # Learners whose policy imitates the data's actions toward the data's goals: relabelled goals
 # would ask them to imitate moving at the goal itself (the examples' bc_relabel_ratio).
 _IMITATION = ("bc", "bc_mse")
@@ -98,8 +110,8 @@ class SweepTask:
     dataset: Callable[..., TensorDictBase]
     """``dataset(num_trajectories, seed=...)``: the offline data (and the held-out data that
     certifies the bounds, seed ``1000 + seed``)."""
-    eval_steps: int
-    """Steps per evaluation episode (the example's)."""
+    eval_steps: int | None
+    """Steps per evaluation episode (the example's; None: the env's episode length)."""
     objective: str = "equivariance"
     """The bound objective (BoundLearner's)."""
     scale_key: str | None = None
@@ -117,6 +129,29 @@ class SweepTask:
     """split_evaluators' test starts."""
     distance_bins: tuple[float, ...] = ()
     """evaluate_splits' distance bins."""
+    state_keys: tuple[str, ...] = tuple(STATE_KEYS)
+    """The translated state entries (the bounds' keys)."""
+    obs_keys: tuple[str, ...] = tuple(OBS_KEYS)
+    """What the networks read: the state and the goal."""
+    goal_keys: Mapping[str, Any] = dataclasses.field(default_factory=lambda: dict(GOAL_KEYS))
+    """``{goal_key: state_key}`` (or ``(state_key, dims)``): goals translated with their state."""
+    achieved_key: str = "position"
+    """The entry hindsight relabelling reads the reached goal from."""
+    goal_key: str = "goal"
+    """The goal entry relabelling rewrites."""
+    evaluators: Callable[..., dict] | None = None
+    """``evaluators(task, episodes=, steps=, seed=)``: ``{split: evaluator}`` of the task
+    (a maze's :func:`maze_split_evaluators`); None: ``split_evaluators`` with
+    ``test_starts``."""
+    support_dims: tuple[int, ...] | None = None
+    """Flat state features whose visited region the validity check holds translations in
+    (a maze's positions); tasks with them also run the variant ``edas_valid``: the box of
+    Eq. 2's bounds on these dimensions and the certified ones elsewhere, each translation
+    judged by the check (the maze example's)."""
+    support_width: float = 0.15
+    """The check's support grid, in standard deviations (the maze example's)."""
+    redraws: int = 6
+    """Fresh offsets for a translation the check rejects (the maze example's)."""
 
 
 def _box(position: list[tuple[float, float]]) -> TranslationBounds:
@@ -124,6 +159,22 @@ def _box(position: list[tuple[float, float]]) -> TranslationBounds:
     low, high = zip(*position)
     zero = [0.0] * len(position)
     return TranslationBounds({"position": (list(low), list(high)), "velocity": (zero, zero)})
+
+
+def _maze(env_id: str) -> SweepTask:
+    """A Point Maze as ``examples/point_maze.py`` builds it (needs gymnasium-robotics)."""
+    return SweepTask(
+        task=lambda: MazeTask(env_id),
+        dataset=lambda n, seed: maze_dataset(env_id, n, seed=seed),
+        eval_steps=None,
+        state_keys=("observation",),
+        obs_keys=("observation", "desired_goal"),
+        goal_keys=_MAZE_GOALS,
+        achieved_key="achieved_goal",
+        goal_key="desired_goal",
+        evaluators=maze_split_evaluators,
+        support_dims=(0, 1),
+    )
 
 
 SWEEP_TASKS: dict[str, SweepTask] = {
@@ -154,9 +205,13 @@ SWEEP_TASKS: dict[str, SweepTask] = {
         oracle=_box([(-math.pi, math.pi), (0.0, 0.0)]),
         distance_bins=(1.5, 3.0),
     ),
+    "maze_open": _maze("PointMaze_Open-v3"),
+    "maze_umaze": _maze("PointMaze_UMaze-v3"),
+    "maze_medium": _maze("PointMaze_Medium-v3"),
 }
 """The examples' tasks as the sweep builds them (``crr_point_mass.py``,
-``noisy_point_mass.py``, ``crr_reacher.py``)."""
+``noisy_point_mass.py``, ``crr_reacher.py``, ``point_maze.py`` on three Gymnasium-Robotics
+mazes)."""
 
 
 @dataclasses.dataclass
@@ -166,11 +221,13 @@ class SweepConfig(ExperimentConfig):
     output_dir: str = "runs/sweep"
     """Folder of the cells, the shared stages and the aggregates (a re-run resumes)."""
     tasks: tuple[str, ...] = ("point_mass", "noisy_point_mass", "reacher")
-    """Tasks, among point_mass, noisy_point_mass, reacher."""
+    """Tasks, among point_mass, noisy_point_mass, reacher and the mazes maze_open, maze_umaze,
+    maze_medium (gymnasium-robotics)."""
     variants: tuple[str, ...] = ("none", "edas")
     """Variants: none (no augmentation), edas (the task's EDAS bounds: certified where the
     task certifies), edas_learned (the bounds as learned, uncertified; only for tasks that
-    certify, the others' edas is that already), oracle (the known symmetry; tasks without
+    certify, the others' edas is that already), edas_valid (a wider box, each translation
+    judged by the validity check: the mazes only), oracle (the known symmetry; tasks without
     one skip it)."""
     learners: tuple[str, ...] = LEARNERS
     """Learners (TrainConfig's): crr, bc, bc_mse, iql, td3bc, cql."""
@@ -326,6 +383,7 @@ def grid(cfg: SweepConfig) -> list[Cell]:
         for variant in cfg.variants
         if variant != "oracle" or SWEEP_TASKS[task].oracle is not None
         if variant != "edas_learned" or SWEEP_TASKS[task].certify
+        if variant != "edas_valid" or SWEEP_TASKS[task].support_dims is not None
     ]
 
 
@@ -383,7 +441,7 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
     fit = learn_bounds(
         stages,
         data,
-        state_keys=STATE_KEYS,
+        state_keys=list(spec.state_keys),
         dynamics_steps=cfg.dynamics_steps,
         bound_steps=cfg.bound_steps,
         objective=spec.objective,
@@ -393,7 +451,7 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
         seed=seed,
         progress=False,
     )
-    bounds = fit["bounds"]
+    learned = bounds = fit["bounds"]
     stages.run("learned_bounds", bounds.to_dict)
     if spec.certify:
         bounds = certify_learned(
@@ -405,10 +463,14 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
             ensemble=cfg.ensemble,
             dynamics_steps=cfg.dynamics_steps,
             periods=spec.periods,
+            support_dims=spec.support_dims,
+            support_width=spec.support_width,
             seed=seed,
             progress=False,
         )["bounds"]
     stages.run("edas_bounds", bounds.to_dict)
+    if spec.support_dims is not None:
+        stages.run("valid_bounds", support_box(learned, bounds, spec.support_dims).to_dict)
     return sum(t for name, t in stages.timings.items() if name not in stages.resumed)
 
 
@@ -429,14 +491,38 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
     spec = SWEEP_TASKS[cell.task]
     shared = cell.shared(cfg.output_dir)
     data = load_stage(shared, "dataset", kind="tensordict")
-    stage = {"edas": "edas_bounds", "edas_learned": "learned_bounds"}.get(cell.variant)
+    stage = {"edas": "edas_bounds", "edas_learned": "learned_bounds", "edas_valid": "valid_bounds"}
     bounds = spec.oracle if cell.variant == "oracle" else None
-    if stage is not None:
-        bounds = TranslationBounds(**load_stage(shared, stage))
+    if cell.variant in stage:
+        bounds = TranslationBounds(**load_stage(shared, stage[cell.variant]))
+    check = None
+    if cell.variant == "edas_valid":
+        # The shared ensemble, calibrated as the shared stages calibrated it to certify.
+        check = calibrated_check(
+            load_stage(shared, "ensemble", kind="torch").models,
+            spec.dataset(cfg.held_out, seed=1000 + cell.seed),
+            data,
+            state_keys=list(spec.state_keys),
+            periods=spec.periods,
+            support_dims=spec.support_dims,
+            support_width=spec.support_width,
+        )
     ratio = 0.0 if cell.learner in _IMITATION else cfg.relabel_ratio
     config = _cell_config(cfg, cell)
     stages = Stages(folder, config, seed=cell.seed, defaults=field_defaults(cfg))
     task = spec.task()
+    if spec.evaluators is None:
+        evaluators = split_evaluators(
+            task,
+            episodes=cfg.eval_episodes,
+            steps=spec.eval_steps,
+            seed=cell.seed,
+            test_starts=spec.test_starts,
+        )
+    else:
+        evaluators = spec.evaluators(
+            task, episodes=cfg.eval_episodes, steps=spec.eval_steps, seed=cell.seed
+        )
     logger = get_logger(
         cfg.logger, logger_name=str(folder / "logs"), experiment_name=cell.name.replace("/", "_")
     ) if cfg.logger else None  # fmt: skip
@@ -445,16 +531,15 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         data,
         {
             cell.variant: Variant(
-                bounds=bounds, learner=cell.learner, relabel_ratio=ratio, augment_p=cfg.augment_p
+                bounds=bounds,
+                learner=cell.learner,
+                relabel_ratio=ratio,
+                augment_p=cfg.augment_p,
+                validity=check,
+                redraws=spec.redraws if check is not None else 1,
             )
         },
-        split_evaluators(
-            task,
-            episodes=cfg.eval_episodes,
-            steps=spec.eval_steps,
-            seed=cell.seed,
-            test_starts=spec.test_starts,
-        ),
+        evaluators,
         training=TrainConfig(
             steps=cfg.steps,
             batch_size=cfg.batch_size,
@@ -462,14 +547,19 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
             num_cells=tuple(cfg.num_cells),
             fast=cfg.fast,
         ),
-        in_keys=OBS_KEYS,
-        goal_keys=GOAL_KEYS,
+        in_keys=list(spec.obs_keys),
+        goal_keys=dict(spec.goal_keys),
         reward_fn=task.reward,
+        achieved_key=spec.achieved_key,
+        goal_key=spec.goal_key,
         seed=cell.seed,
         logger=logger,
         distance_bins=spec.distance_bins,
         progress=False,
     )[cell.variant]
+    for evaluator in evaluators.values():
+        if hasattr(evaluator, "close"):  # a maze's vector of envs
+            evaluator.close()
     result = {
         "cell": dataclasses.asdict(cell),
         "returns": returns,
