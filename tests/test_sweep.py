@@ -185,6 +185,7 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     assert [r["grid"]["learners"] for r in third["runs"]] == [["crr", "bc_mse"]] * 2 + [["crr"]]
 
 
+@pytest.mark.slow
 def test_a_maze_sweep_translates_its_wide_box_through_the_validity_check(tmp_path):
     from torchrl_edas import TranslationBounds
     from torchrl_edas.experiments.pipeline import support_box
