@@ -2,14 +2,17 @@
 share translated, per ``support_width``, on finished runs of ``examples/point_maze.py``.
 
 For each run (``--runs``), width (``--widths``, in standard deviations of the positions) and
-setting of ``support_next`` (``--support-next``: whether the translated next state must lie in
-the grid too), the run's ensemble is recalibrated with that grid and 20 batches of 256 are
-translated by the box its ``edas_valid`` filters (``--redraws``), each translated transition
-replayed in the simulator (``translation_validity``). Writes
-``benchmarks/results/maze_support_width.json`` (``--name`` changes the file's name).
+setting of ``support_next`` and ``support_goals`` (``--support-next``, ``--support-goals``:
+whether the translated next state, and the translated goal, must lie in the grid too), the
+run's ensemble is recalibrated with that grid and 20 batches of 256 are translated by the box
+its ``edas_valid`` filters (``--redraws``), each translated transition replayed in the
+simulator (``translation_validity``); also the share of translated goals that lie in a free
+cell. Writes ``benchmarks/results/maze_support_width.json`` (``--name`` changes the file's
+name).
 
     python benchmarks/maze_support_width.py --runs runs/maze/umaze-0 runs/maze/medium-0
-        [--widths 0.25 0.1 0.05] [--support-next on off] [--batches 20] [--redraws 3]
+        [--widths 0.25 0.1 0.05] [--support-next on off] [--support-goals on off]
+        [--batches 20] [--redraws 3]
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=20)
     parser.add_argument("--redraws", type=int, default=3)
     parser.add_argument("--support-next", nargs="+", choices=["on", "off"], default=["off"])
+    parser.add_argument("--support-goals", nargs="+", choices=["on", "off"], default=["off"])
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--name", default="maze_support_width")
     args = parser.parse_args()
@@ -44,33 +48,42 @@ def main() -> None:
     for path in args.runs:
         run = maze_run(path)
         task, data = run["task"], run["data"]
-        for width, support_next in [(w, n) for w in args.widths for n in args.support_next]:
+        positions = list(range(task.position_dim))
+        settings = [(w, n, g) for w in args.widths for n in args.support_next
+                    for g in args.support_goals]  # fmt: skip
+        for width, support_next, support_goals in settings:
             check = ValidityCheck(
                 run["models"], state_keys=["observation"], support_width=width,
-                support_dims=list(range(task.position_dim)), support_next=support_next == "on",
+                support_dims=positions, support_next=support_next == "on",
+                support_goals={"desired_goal": positions} if support_goals == "on" else None,
             ).calibrate(run["held_out"], support=data)  # fmt: skip
             augment = EquivariantAugment(
                 run["wide"], goal_keys=GOALS, validity=check, redraws=args.redraws,
                 generator=make_generator(seed=0),
             )  # fmt: skip
             rb = offline_buffer(data, batch_size=256, generator=make_generator(seed=0))
-            valid, moved = [], []
+            valid, moved, goals = [], [], []
             for _ in range(args.batches):
                 raw = rb.sample()
-                offset = augment(raw.clone())["edas", "offset", "observation"]
+                batch = augment(raw.clone())
+                offset = batch["edas", "offset", "observation"]
                 translated = (offset != 0).any(-1)
                 valid.append(translation_validity(task, raw[translated], offset[translated]))
                 moved.append(translated)
+                goals.append(task.in_free_cell(batch["desired_goal"][translated].double()))
             row = {
                 "run": path,
                 "support_width": width,
                 "support_next": support_next,
+                "support_goals": support_goals,
                 "valid": torch.cat(valid).double().mean().item(),
                 "translated": torch.cat(moved).double().mean().item(),
+                "goals_free": torch.cat(goals).double().mean().item(),
             }
             rows.append(row)
-            print(f"{path:<24} width {width:<5} next {support_next:<3} {row['valid']:.1%} valid, "
-                  f"{row['translated']:.1%} of the batch translated")  # fmt: skip
+            print(f"{path:<24} width {width:<5} next {support_next:<3} goals {support_goals:<3} "
+                  f"{row['valid']:.1%} valid, {row['translated']:.1%} of the batch translated, "
+                  f"{row['goals_free']:.1%} of their goals in a free cell")  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{args.name}.json").write_text(

@@ -66,6 +66,10 @@ class Config(CertifiedConfig):
     """Cell size of the check's grid of visited positions, in standard deviations of the data's
     positions (docs/results.md, "Point Maze": 0.25 let 1% to 3% of invalid translations through
     on Medium)."""
+    goal_support: bool = False
+    """The check also keeps each translated goal in the grid of visited positions (a state
+    translated into a corridor can carry its goal into a wall; docs/results.md, "Point
+    Maze")."""
     validity_batches: int = 20
     """Batches of 256 whose translated transitions the simulator checks (ground truth)."""
     crr_steps: int = 1500
@@ -97,9 +101,11 @@ def main(cfg: Config) -> dict:
     # The ensemble that certifies the box per dimension and judges each translation.
     # Translated positions must stay where the data's positions have been: no model that
     # never saw the inside of a wall can say what happens there.
+    positions = list(range(task.position_dim))
     checked = run.certify(
         data, edas, lambda: maze_dataset(cfg.env_id, cfg.held_out, seed=1000 + cfg.seed, task=task),
-        support_dims=list(range(task.position_dim)), support_width=cfg.support_width,
+        support_dims=positions, support_width=cfg.support_width,
+        support_goals={"desired_goal": positions} if cfg.goal_support else None,
     )  # fmt: skip
     bounds = checked["use"]
     print(f"{cfg.bounds} bounds used:", bounds)

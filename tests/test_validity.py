@@ -196,6 +196,37 @@ def test_support_next_also_keeps_the_translated_next_state_in_the_support(wall_c
     assert (plain(moves, offsets) & ~next_in).any()  # the case it exists for
 
 
+def test_support_goals_keep_the_translated_goal_in_the_support_too(wall_check):
+    """A state translated along a corridor can carry its goal into the block between them:
+    with support_goals the check rejects exactly those, and reads the goal entry."""
+    data = walled(4000, 10)
+    corridor = data[data["position"][:, 1].abs() > 0.5]
+    models = list(wall_check.models)
+    kw = {"state_keys": ["position"], "support_dims": [1]}
+    held_out = walled(2000, 1)
+    plain = ValidityCheck(models, **kw).calibrate(held_out, support=corridor)
+    goals = ValidityCheck(models, support_goals={"goal": [0, 1]}, **kw)
+    goals.calibrate(held_out, support=corridor)
+    assert "goal" in goals.in_keys and "goal" not in plain.in_keys
+    moves = corridor[:400].clone()
+    # Each goal in the middle of the block (|y| = 0.2), the state where it is.
+    middle = moves["position"][:, 1].sign() * 0.2
+    moves["goal"] = torch.stack([moves["position"][:, 0], middle], -1)
+    offsets = torch.zeros(400, 2, dtype=torch.float64)
+    assert not plain._occupied(moves["goal"].clone()).any()
+    assert plain(moves, offsets).any()
+    assert not goals(moves, offsets).any()
+    moves["goal"] = moves["position"].clone()
+    assert torch.equal(goals(moves, offsets), plain(moves, offsets))
+    with pytest.raises(ValueError, match="support_goals needs support_dims"):
+        ValidityCheck(models, state_keys=["position"], support_goals={"goal": [0, 1]})
+    with pytest.raises(ValueError, match=r"support_goals\['goal'\] = \[0\] must cover"):
+        ValidityCheck(models, support_goals={"goal": [0]}, **kw)
+    moves["goal"] = torch.zeros(400, 3, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"goal 'goal' has 3 features, support_goals gives it 2"):
+        goals(moves, offsets)
+
+
 def test_check_construction_errors_name_what_is_wrong():
     blind = TensorDictModule(lambda p: p, in_keys=["position"], out_keys=[("next", "other")])
     with pytest.raises(ValueError, match=r"model 0 does not predict \['next.position'\]"):

@@ -131,8 +131,9 @@ class ValidityCheck(nn.Module):
     - and, with ``support_dims``, the translated state lies where the data have been: in a
       cell, of a grid over those dimensions (``support_width`` standard deviations of each
       wide), that holds a state of the support data (with ``support_next``, the translated
-      next state too). Models that agree can still both be wrong where no data ever was:
-      inside a maze's walls, which free corridors surround, they interpolate free motion.
+      next state too; with ``support_goals``, each translated goal too). Models that agree
+      can still both be wrong where no data ever was: inside a maze's walls, which free
+      corridors surround, they interpolate free motion.
 
     :meth:`calibrate` sets both thresholds to the ``quantile`` of the same statistics on
     untranslated transitions: a translation is kept when it looks like the data itself to
@@ -158,6 +159,12 @@ class ValidityCheck(nn.Module):
         support_width: the grid's cell size, in standard deviations of each support feature.
         support_next: test the translated next state ``s' + u`` against the support too.
             Default ``False`` (docs/design-notes.md, "The next state in the support").
+        support_goals: ``{goal_key: dims}``, goals that must land in the support too: the
+            goal's coordinates are the flat state features ``dims`` and move by the state's
+            offset on them (as :class:`~torchrl_edas.EquivariantAugment`'s ``goal_keys``
+            map them; e.g. ``{"desired_goal": [0, 1]}`` for a maze's position). ``dims`` must
+            cover ``support_dims``. A state translated into free space can carry its goal
+            into a wall (docs/design-notes.md, "Goals in the support").
 
     Examples:
         >>> import torch
@@ -187,6 +194,7 @@ class ValidityCheck(nn.Module):
         support_dims: Sequence[int] | None = None,
         support_width: float = 0.25,
         support_next: bool = False,
+        support_goals: Mapping[NestedKey, Sequence[int]] | None = None,
     ) -> None:
         super().__init__()
         models = list(models)
@@ -221,6 +229,17 @@ class ValidityCheck(nn.Module):
             raise ValueError(f"support_width must be > 0, got {support_width}")
         self.support_dims, self.support_width = support_dims, float(support_width)
         self.support_next = bool(support_next)
+        self.support_goals = {
+            unravel_key(k): [int(d) for d in v] for k, v in (support_goals or {}).items()
+        }
+        if self.support_goals and support_dims is None:
+            raise ValueError("support_goals needs support_dims: the grid the goals must land in")
+        for key, dims in self.support_goals.items():
+            if not set(support_dims) <= set(dims):
+                raise ValueError(
+                    f"support_goals[{key_str(key)!r}] = {dims} must cover support_dims "
+                    f"{support_dims}: the goal is tested on the support's features"
+                )
         self.models = nn.ModuleList(models)
         self.quantile = float(quantile)
         self.register_buffer("delta_scale", torch.empty(0))
@@ -262,12 +281,17 @@ class ValidityCheck(nn.Module):
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        """Every entry the check reads: the models' inputs, the states and next states."""
+        """Every entry the check reads: the models' inputs, the states and next states, and
+        the ``support_goals``."""
+        return list(dict.fromkeys([*self._transition_keys(), *self.support_goals]))
+
+    def _transition_keys(self) -> list[NestedKey]:
+        """What calibration reads: the models' inputs, the states and next states."""
         inputs = [unravel_key(k) for m in self.models for k in m.in_keys]
         return list(dict.fromkeys([*inputs, *self.state_keys, *self.next_keys]))
 
     def _transitions(self, data: TensorDictBase | ReplayBuffer) -> TensorDictBase:
-        return transitions(data, self.in_keys)
+        return transitions(data, self._transition_keys())
 
     @torch.no_grad()
     def statistics(
@@ -335,10 +359,22 @@ class ValidityCheck(nn.Module):
         valid = (error <= self.max_error) & (disagreement <= self.max_disagreement)
         if self.support_dims is not None:
             n = data.batch_size
-            valid &= self._occupied(flatten([data.get(k) for k in self.state_keys], n) + offsets)
+            moved = flatten([data.get(k) for k in self.state_keys], n) + offsets
+            valid &= self._occupied(moved)
             if self.support_next:
                 moved_next = flatten([data.get(k) for k in self.next_keys], n) + offsets
                 valid &= self._occupied(moved_next)
+            for key, dims in self.support_goals.items():
+                if data.get(key).reshape(*n, -1).shape[-1] != len(dims):
+                    raise ValueError(
+                        f"goal {key_str(key)!r} has {data.get(key).reshape(*n, -1).shape[-1]} "
+                        f"features, support_goals gives it {len(dims)} state features {dims}"
+                    )
+                # A state whose support features are the translated goal's: the grid test
+                # reads those features only.
+                goal = moved.clone()
+                goal[..., dims] = data.get(key).reshape(*n, -1).to(moved.dtype) + offsets[..., dims]
+                valid &= self._occupied(goal)
         return valid
 
     def _cell_ids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

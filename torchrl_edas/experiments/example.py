@@ -108,6 +108,7 @@ class ExampleRun:
         periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
         support_dims: Sequence[int] | None = None,
         support_width: float = 0.25,
+        support_goals: Mapping[NestedKey, Sequence[int]] | None = None,
     ) -> dict[str, Any]:
         """The learned bounds of ``fit`` (:meth:`learn_bounds`' result) certified on the
         transitions ``held_out()`` builds, with an ensemble of ``cfg.ensemble`` dynamics models
@@ -129,6 +130,7 @@ class ExampleRun:
             periods=periods,
             support_dims=support_dims,
             support_width=support_width,
+            support_goals=support_goals,
             seed=cfg.seed,
             progress=cfg.progress,
         )

@@ -145,6 +145,7 @@ def certify_learned(
     periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
     support_dims: Sequence[int] | None = None,
     support_width: float = 0.25,
+    support_goals: Mapping[NestedKey, Sequence[int]] | None = None,
     seed: int = 0,
     prefix: str = "",
     progress: bool = True,
@@ -157,8 +158,9 @@ def certify_learned(
     calibrated and :func:`~torchrl_edas.certify_bounds` run on ``held_out``, transitions the
     models never saw; with ``support_dims`` the check also keeps translated states inside
     the region ``data`` occupies over those state features (``ValidityCheck``'s
-    ``support_dims`` and ``support_width``). The check is rebuilt around the stage's models
-    each time (calibrating takes a second), so its settings can change without refitting them.
+    ``support_dims``, ``support_width`` and ``support_goals``). The check is rebuilt around
+    the stage's models each time (calibrating takes a second), so its settings can change
+    without refitting them.
 
     Returns:
         ``{"check": ValidityCheck, "certificate": dict (Certificate.to_dict()),
@@ -204,6 +206,7 @@ def certify_learned(
         periods=periods,
         support_dims=support_dims,
         support_width=support_width,
+        support_goals=support_goals,
     )
 
     def certify() -> dict:
@@ -226,6 +229,7 @@ def calibrated_check(
     periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
     support_dims: Sequence[int] | None = None,
     support_width: float = 0.25,
+    support_goals: Mapping[NestedKey, Sequence[int]] | None = None,
 ) -> ValidityCheck:
     """The :class:`~torchrl_edas.ValidityCheck` of an ensemble, calibrated on ``held_out``,
     its support (with ``support_dims``) the states of ``data``: what :func:`certify_learned`
@@ -248,6 +252,7 @@ def calibrated_check(
         periods=periods,
         support_dims=support_dims,
         support_width=support_width,
+        support_goals=support_goals,
     ).calibrate(held_out, support=data)
 
 
