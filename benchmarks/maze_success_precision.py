@@ -9,7 +9,7 @@ episodes), and reports each variant's success with its standard error and the pa
 difference to its baseline (``none`` for CRR, ``iql_none`` for IQL) with a 95% interval
 (normal approximation over episodes); and, per variant, the success by the length of the
 shortest path from the start's cell to the goal's, in cells (``MazeTask.shortest_path``).
-Writes ``--out/maze_success_precision.json``.
+Writes ``--out/<--name>.json`` (default ``maze_success_precision``).
 
     python benchmarks/maze_success_precision.py --runs runs/maze/umaze-0 runs/maze/medium-0
         [--episodes 200] [--seed-offset 100] [--out benchmarks/results]
@@ -47,6 +47,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed-offset", type=int, default=100)
     parser.add_argument("--out", default="benchmarks/results")
+    parser.add_argument("--name", default="maze_success_precision")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = []
@@ -95,7 +96,7 @@ def main() -> None:
             print(f"{'':<22} by path length in cells: {by}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "maze_success_precision.json").write_text(
+    (out / f"{args.name}.json").write_text(
         json.dumps({"settings": vars(args), "rows": rows}, indent=2)
     )
 
