@@ -190,6 +190,54 @@ def test_quick_applies_only_to_what_the_command_line_leaves_unset():
 
 
 @pytest.mark.slow
+def test_the_maze_example_and_its_benchmarks_run_on_any_env_id(tmp_path):
+    """A quick maze run (Open, every variant): the layout, the ground truth, the figures; then
+    the two benchmarks that re-measure finished runs read its folder."""
+    run("point_maze.py", tmp_path, "--quick", "--no-progress", "--env-id", "PointMaze_Open-v3")
+    results = json.loads((tmp_path / "results.json").read_text())
+    check_layout(results, MAZE_VARIANTS)
+    assert results["config"]["env_id"] == "PointMaze_Open-v3"
+    assert results["bounds"] == results["certificate"]["bounds"]
+    for box in ("learned", "certified", "learned_positions"):
+        for suffix in ("", "_valid_redraws0", "_valid_redraws1", "_valid_redraws3"):
+            rate = results["validity"][f"{box}{suffix}"]
+            assert 0 <= rate["valid"] <= 1 and 0 <= rate["translated"] <= 1
+    assert sum(results["check_vs_truth"].values()) == 3000
+    for name in ("maze_validity", "returns"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 0
+        json.loads((tmp_path / f"{name}.json").read_text())
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
+    for script, *args in (
+        ("maze_success_precision.py", "--episodes", "4"),
+        (
+            "maze_support_width.py",
+            "--widths",
+            "0.15",
+            "--batches",
+            "1",
+            "--support-goals",
+            "off",
+            "on",
+        ),
+    ):
+        name = script.removesuffix(".py")
+        command = [sys.executable, str(ROOT / "benchmarks" / script), "--runs", str(tmp_path),
+                   *args, "--out", str(tmp_path), "--name", name]  # fmt: skip
+        proc = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        rows = json.loads((tmp_path / f"{name}.json").read_text())["rows"]
+        assert rows and all(0 <= row["valid" if "valid" in row else "success"] <= 1 for row in rows)
+    precision = {row["variant"]: row for row in json.loads(
+        (tmp_path / "maze_success_precision.json").read_text())["rows"]}  # fmt: skip
+    assert set(precision) == set(MAZE_VARIANTS)
+    assert precision["edas_valid"]["vs"]["baseline"] == "none"
+    assert sum(c for _, c in precision["none"]["by_path_cells"].values()) == 4
+    support = json.loads((tmp_path / "maze_support_width.json").read_text())["rows"]
+    assert [row["support_goals"] for row in support] == ["off", "on"]
+    assert support[1]["goals_free"] >= max(0.9, support[0]["goals_free"])  # held in the support
+
+
+@pytest.mark.slow
 def test_point_mass_default_run_shows_the_papers_claims(tmp_path):
     """The README's main job with its defaults (seed 0): minutes on 2 CPU cores."""
     run("crr_point_mass.py", tmp_path, "--no-progress", timeout=1800)
