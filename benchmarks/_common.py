@@ -126,6 +126,18 @@ def interleaved_medians(
     return medians, statistics.median(stepped) * 1e6
 
 
+def write_rows(args, rows: list[dict]) -> None:
+    """``{"settings": vars(args), "rows": rows}`` as ``<args.out>/<args.name>.json``: what the
+    benchmarks that re-measure finished runs leave behind."""
+    import json
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{args.name}.json").write_text(
+        json.dumps({"settings": vars(args), "rows": rows}, indent=2)
+    )
+
+
 def maze_run(path: str | Path) -> dict:
     """The pieces of a finished ``examples/point_maze.py`` run (``path``, its output dir): its
     config, task, dataset, held-out data, step 1's model and the ensemble's models (from the

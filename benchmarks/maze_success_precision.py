@@ -23,6 +23,7 @@ import math
 from pathlib import Path
 
 import torch
+from _common import write_rows
 
 from torchrl_edas.experiments.stages import load_stage
 from torchrl_edas.experiments.tasks import MazeTask, maze_split_evaluators
@@ -94,11 +95,7 @@ def main() -> None:
             print(f"{run_dir:<22} {variant:<15} {row['success']:.3f} +- {row['se']:.3f}{against}")
             by = ", ".join(f"{n}: {m:.2f} (n={c})" for n, (m, c) in row["by_path_cells"].items())
             print(f"{'':<22} by path length in cells: {by}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{args.name}.json").write_text(
-        json.dumps({"settings": vars(args), "rows": rows}, indent=2)
-    )
+    write_rows(args, rows)
 
 
 if __name__ == "__main__":

@@ -18,11 +18,9 @@ name).
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import torch
-from _common import maze_run
+from _common import maze_run, write_rows
 
 from torchrl_edas import EquivariantAugment, ValidityCheck
 from torchrl_edas.experiments.tasks import translation_validity
@@ -84,11 +82,7 @@ def main() -> None:
             print(f"{path:<24} width {width:<5} next {support_next:<3} goals {support_goals:<3} "
                   f"{row['valid']:.1%} valid, {row['translated']:.1%} of the batch translated, "
                   f"{row['goals_free']:.1%} of their goals in a free cell")  # fmt: skip
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{args.name}.json").write_text(
-        json.dumps({"settings": vars(args), "rows": rows}, indent=2)
-    )
+    write_rows(args, rows)
 
 
 if __name__ == "__main__":

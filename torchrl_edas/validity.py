@@ -365,16 +365,17 @@ class ValidityCheck(nn.Module):
                 moved_next = flatten([data.get(k) for k in self.next_keys], n) + offsets
                 valid &= self._occupied(moved_next)
             for key, dims in self.support_goals.items():
-                if data.get(key).reshape(*n, -1).shape[-1] != len(dims):
+                goal = data.get(key).reshape(*n, -1)
+                if goal.shape[-1] != len(dims):
                     raise ValueError(
-                        f"goal {key_str(key)!r} has {data.get(key).reshape(*n, -1).shape[-1]} "
-                        f"features, support_goals gives it {len(dims)} state features {dims}"
+                        f"goal {key_str(key)!r} has {goal.shape[-1]} features, support_goals "
+                        f"gives it {len(dims)} state features {dims}"
                     )
                 # A state whose support features are the translated goal's: the grid test
                 # reads those features only.
-                goal = moved.clone()
-                goal[..., dims] = data.get(key).reshape(*n, -1).to(moved.dtype) + offsets[..., dims]
-                valid &= self._occupied(goal)
+                as_state = moved.clone()
+                as_state[..., dims] = goal.to(moved.dtype) + offsets[..., dims]
+                valid &= self._occupied(as_state)
         return valid
 
     def _cell_ids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
