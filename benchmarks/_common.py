@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import torch
 from tensordict import TensorDict
@@ -126,15 +127,15 @@ def interleaved_medians(
     return medians, statistics.median(stepped) * 1e6
 
 
-def write_rows(args, rows: list[dict]) -> None:
-    """``{"settings": vars(args), "rows": rows}`` as ``<args.out>/<args.name>.json``: what the
-    benchmarks that re-measure finished runs leave behind."""
+def write_rows(args, rows: list[dict], **extra: Any) -> None:
+    """``{"settings": vars(args), "rows": rows, **extra}`` as ``<args.out>/<args.name>.json``:
+    what the benchmarks that re-measure finished runs leave behind."""
     import json
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{args.name}.json").write_text(
-        json.dumps({"settings": vars(args), "rows": rows}, indent=2)
+        json.dumps({"settings": vars(args), "rows": rows, **extra}, indent=2)
     )
 
 

@@ -9,6 +9,13 @@ episodes), and reports each variant's success with its standard error and the pa
 difference to its baseline (``none`` for CRR, ``iql_none`` for IQL) with a 95% interval
 (normal approximation over episodes); and, per variant, the success by the length of the
 shortest path from the start's cell to the goal's, in cells (``MazeTask.shortest_path``).
+
+Runs of the same maze and seed that differ only in ``--train-seed`` (the example's setting)
+draw the same episodes, so their policies pair too: for each such group the summary gives
+every variant's paired difference to its baseline per training seed, their mean, and a 95%
+t-interval over the training seeds, the unit a training noise varies with (a difference
+clear of zero over episodes can still be one training draw's), next to the spread of the
+baseline itself over the training seeds.
 Writes ``--out/<--name>.json`` (default ``maze_success_precision``).
 
     python benchmarks/maze_success_precision.py --runs runs/maze/umaze-0 runs/maze/medium-0
@@ -40,6 +47,37 @@ def paired(success: torch.Tensor, base: torch.Tensor) -> dict:
     diff = success.double() - base.double()
     mean, se = diff.mean().item(), diff.std().item() / math.sqrt(len(diff))
     return {"diff": mean, "se": se, "ci": [mean - 1.96 * se, mean + 1.96 * se]}
+
+
+def across_train_seeds(rows: list[dict]) -> list[dict]:
+    """Per maze, seed and variant with a baseline, over the runs that differ in train seed
+    (two or more): each run's paired difference, their mean and 95% t-interval, and the
+    baseline's success per run."""
+    from scipy.stats import t  # a lab dependency (torchrl_edas[sweep]), not the library's
+
+    groups: dict[tuple, dict[str, list[dict]]] = {}
+    for row in rows:
+        groups.setdefault((row["env_id"], row["seed"]), {}).setdefault(row["variant"], []).append(
+            row
+        )
+    summary = []
+    for (env_id, seed), variants in groups.items():
+        for variant, runs in variants.items():
+            if len(runs) < 2 or "vs" not in runs[0]:
+                continue
+            base = {r["run"]: r["success"] for r in variants[runs[0]["vs"]["baseline"]]}
+            diffs = torch.tensor([r["vs"]["diff"] for r in runs], dtype=torch.float64)
+            mean, sd = diffs.mean().item(), diffs.std().item()
+            half = t.ppf(0.975, len(diffs) - 1) * sd / math.sqrt(len(diffs))
+            summary.append({
+                "env_id": env_id, "seed": seed, "variant": variant,
+                "baseline": runs[0]["vs"]["baseline"],
+                "train_seeds": [r["train_seed"] for r in runs],
+                "diffs": diffs.tolist(), "mean": mean, "sd": sd, "ci": [mean - half, mean + half],
+                "success": [r["success"] for r in runs],
+                "baseline_success": [base[r["run"]] for r in runs],
+            })  # fmt: skip
+    return summary
 
 
 def main() -> None:
@@ -75,6 +113,9 @@ def main() -> None:
             s = success[variant].double()
             row = {
                 "run": run_dir,
+                "env_id": config["env_id"],
+                "seed": config["seed"],
+                "train_seed": config.get("train_seed"),
                 "variant": variant,
                 "episodes": len(s),
                 "success": s.mean().item(),
@@ -95,7 +136,14 @@ def main() -> None:
             print(f"{run_dir:<22} {variant:<15} {row['success']:.3f} +- {row['se']:.3f}{against}")
             by = ", ".join(f"{n}: {m:.2f} (n={c})" for n, (m, c) in row["by_path_cells"].items())
             print(f"{'':<22} by path length in cells: {by}")
-    write_rows(args, rows)
+    summary = across_train_seeds(rows)
+    for row in summary:
+        diffs = ", ".join(f"{d:+.3f}" for d in row["diffs"])
+        print(f"{row['env_id']} seed {row['seed']} {row['variant']} - {row['baseline']} over "
+              f"{len(row['diffs'])} train seeds: {diffs}; mean {row['mean']:+.3f} "
+              f"(95% t [{row['ci'][0]:+.3f}, {row['ci'][1]:+.3f}]); {row['baseline']} "
+              + ", ".join(f"{b:.3f}" for b in row["baseline_success"]))  # fmt: skip
+    write_rows(args, rows, summary=summary)
 
 
 if __name__ == "__main__":

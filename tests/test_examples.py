@@ -206,6 +206,11 @@ def test_the_maze_example_and_its_benchmarks_run_on_any_env_id(tmp_path):
     for name in ("maze_validity", "returns"):
         assert (tmp_path / f"{name}.png").stat().st_size > 0
         json.loads((tmp_path / f"{name}.json").read_text())
+    # The same run with another training seed: same data and bounds, other policies.
+    reseeded = tmp_path / "train-seed-1"
+    run("point_maze.py", reseeded, "--quick", "--no-progress", "--env-id", "PointMaze_Open-v3",
+        "--train-seed", "1", "--variants", "none", "edas_valid")  # fmt: skip
+    assert json.loads((reseeded / "results.json").read_text())["bounds"] == results["bounds"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
     for script, *args in (
         ("maze_success_precision.py", "--episodes", "4"),
@@ -221,17 +226,24 @@ def test_the_maze_example_and_its_benchmarks_run_on_any_env_id(tmp_path):
         ),
     ):
         name = script.removesuffix(".py")
-        command = [sys.executable, str(ROOT / "benchmarks" / script), "--runs", str(tmp_path),
+        runs = [str(tmp_path)] + [str(reseeded)] * (name == "maze_success_precision")
+        command = [sys.executable, str(ROOT / "benchmarks" / script), "--runs", *runs,
                    *args, "--out", str(tmp_path), "--name", name]  # fmt: skip
         proc = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
         assert proc.returncode == 0, proc.stderr[-3000:]
         rows = json.loads((tmp_path / f"{name}.json").read_text())["rows"]
         assert rows and all(0 <= row["valid" if "valid" in row else "success"] <= 1 for row in rows)
     precision = {row["variant"]: row for row in json.loads(
-        (tmp_path / "maze_success_precision.json").read_text())["rows"]}  # fmt: skip
+        (tmp_path / "maze_success_precision.json").read_text())["rows"]
+        if row["run"] == str(tmp_path)}  # fmt: skip
     assert set(precision) == set(MAZE_VARIANTS)
     assert precision["edas_valid"]["vs"]["baseline"] == "none"
     assert sum(c for _, c in precision["none"]["by_path_cells"].values()) == 4
+    [summary] = json.loads((tmp_path / "maze_success_precision.json").read_text())["summary"]
+    assert (summary["variant"], summary["baseline"]) == ("edas_valid", "none")
+    assert summary["train_seeds"] == [None, 1] and len(summary["diffs"]) == 2
+    assert summary["diffs"][0] == precision["edas_valid"]["vs"]["diff"]
+    assert summary["ci"][0] <= summary["mean"] <= summary["ci"][1]
     support = json.loads((tmp_path / "maze_support_width.json").read_text())["rows"]
     assert [row["support_goals"] for row in support] == ["off", "on"]
     assert support[1]["goals_free"] >= max(0.9, support[0]["goals_free"])  # held in the support

@@ -130,6 +130,33 @@ def test_variants_in_worker_processes_match_one_after_another(tmp_path, data):
     assert par_logged == seq_logged and "edas/loss_actor" in par_logged
 
 
+def test_a_train_seed_reseeds_the_policies_and_nothing_else(tmp_path, data):
+    """Same train_seed, same policy; another (or None), another policy; the evaluation
+    episodes (seeded apart) are the same, so policies of different train seeds pair."""
+    task = PointMassTask()
+    training = TrainConfig(steps=3, batch_size=8, num_cells=(8,), relabel_ratio=0.5)
+    evaluators = split_evaluators(task, episodes=2, steps=200, seed=0)
+    policies = {}
+    for folder, train_seed in (("a", None), ("b", 7), ("c", 7), ("d", 8)):
+        train_variants(
+            Stages(tmp_path / folder, {}), data, {"none": Variant()}, evaluators,
+            training=training, train_seed=train_seed, in_keys=["position", "velocity", "goal"],
+            goal_keys={"goal": "position"}, reward_fn=task.reward, progress=False,
+        )  # fmt: skip
+        result = tmp_path / folder / "stages" / "train_none" / "result.pt"
+        policies[folder] = torch.load(result, weights_only=True)["loss"]
+
+    def same(a, b):
+        return all(torch.equal(policies[a][k], policies[b][k]) for k in policies[a])
+
+    assert same("b", "c") and not same("a", "b") and not same("b", "d")
+    with pytest.raises(ValueError, match="train_seed must be an int or None, got '7'"):
+        train_variants(
+            Stages(tmp_path / "e", {}), data, {}, {}, training=training, in_keys=[],
+            train_seed="7",
+        )  # fmt: skip
+
+
 def test_workers_must_be_a_positive_int(tmp_path, data):
     with pytest.raises(ValueError, match="workers must be a positive int, got 0"):
         train_variants(

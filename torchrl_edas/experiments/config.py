@@ -87,6 +87,10 @@ class EDASConfig(ExperimentConfig):
     """Episodes per split (train goals, test goals), one goal each."""
     eval_steps: int = 300
     """Steps per evaluation episode."""
+    train_seed: int | None = None
+    """Seeds the policies alone (networks, batch draws, relabelling, translations), with the
+    data, the bounds and the evaluation episodes still drawn from seed; None: seed. Runs that
+    differ only in it measure how much a result moves with the training's own randomness."""
     workers: int = 0
     """Variants trained at once, one process each with num_threads torch threads (0: one per
     CPU core this process may use; 1: one after another, here). Results do not depend on it."""

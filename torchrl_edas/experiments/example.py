@@ -161,6 +161,7 @@ class ExampleRun:
             goal_keys=goal_keys,
             reward_fn=reward_fn,
             seed=cfg.seed,
+            train_seed=cfg.train_seed,
             logger=self.logger,
             distance_bins=distance_bins,
             workers=cfg.variant_workers(),

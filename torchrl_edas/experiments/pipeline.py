@@ -323,6 +323,7 @@ def train_variants(
     achieved_key: NestedKey = "position",
     goal_key: NestedKey = "goal",
     seed: int = 0,
+    train_seed: int | None = None,
     logger: Logger | None = None,
     distance_bins: Sequence[float] = (),
     workers: int = 1,
@@ -349,6 +350,9 @@ def train_variants(
         in_keys, goal_keys, reward_fn, achieved_key, goal_key: passed to
             :func:`~torchrl_edas.experiments.training.train_policy`.
         seed: seeds the buffers' sampling, relabelling and translations.
+        train_seed: when given, seeds the networks, sampling, relabelling and translations in
+            place of ``seed`` and the run's seed (both drawn from a hash of it, neither equal
+            to what ``None`` gives); the stages before training are untouched.
         logger: a TorchRL logger (training metrics under ``<name>/``, evaluation under
             ``eval/<name>/``).
         distance_bins: passed to :func:`~torchrl_edas.experiments.evaluation.evaluate_splits`.
@@ -367,6 +371,12 @@ def train_variants(
             stacklevel=2,
         )
         workers = 1
+
+    if train_seed is not None and (isinstance(train_seed, bool) or not isinstance(train_seed, int)):
+        raise ValueError(f"train_seed must be an int or None, got {train_seed!r}")
+    seed_key = "train" if train_seed is None else f"train/{train_seed}"
+    if train_seed is not None:
+        seed = stages.seed_of(f"batches/{train_seed}")
 
     def run(name: str, log: Logger | None, bars: bool) -> dict:
         variant = variants[name]
@@ -391,7 +401,7 @@ def train_variants(
             )
             return run.checkpoint
 
-        checkpoint = stages.run(f"train_{name}", train, kind="checkpoint", seed_key="train")
+        checkpoint = stages.run(f"train_{name}", train, kind="checkpoint", seed_key=seed_key)
         policy = load_policy(checkpoint)
         return stages.run(
             f"eval_{name}", lambda: evaluate_splits(policy, evaluators, distance_bins=distance_bins)
