@@ -163,6 +163,25 @@ def test_ogbench_task_reads_its_maze_and_tasks(tasks):
     assert task.is_free(task.tasks.reshape(-1, 2)).all()
 
 
+def test_the_planner_picks_ogbenchs_oracle_subgoal_for_every_pair_of_cells(tasks):
+    """OGBench's experts follow its env's ``get_oracle_subgoal`` (a BFS toward the goal, the
+    first nearer neighbour in its order); the planner's next cell is that subgoal for every
+    start and goal cell, so the expert's way through the maze is the env's own."""
+    task = tasks[OGBENCH]
+    env = task.make_env().unwrapped
+    cells = [tuple(c) for c in task.free_cells.tolist()]
+    for start in cells:
+        for goal in cells:
+            path = task.shortest_path(start, goal)
+            planned = task.cell_to_xy(path[min(1, len(path) - 1)])
+            oracle, _ = env.get_oracle_subgoal(
+                task.cell_to_xy(torch.tensor(start)).numpy(),
+                task.cell_to_xy(torch.tensor(goal)).numpy(),
+            )
+            assert np.allclose(planned.numpy(), oracle), (start, goal)
+    env.close()
+
+
 # ----- the simulator and the expert ------------------------------------------------------
 
 
