@@ -19,7 +19,7 @@ baseline itself over the training seeds.
 Writes ``--out/<--name>.json`` (default ``maze_success_precision``).
 
     python benchmarks/maze_success_precision.py --runs runs/maze/umaze-0 runs/maze/medium-0
-        [--episodes 200] [--seed-offset 100] [--out benchmarks/results]
+        [--episodes 200] [--seed-offset 100] [--variants none edas_valid] [--out benchmarks/results]
 """
 
 from __future__ import annotations
@@ -87,6 +87,7 @@ def main() -> None:
     parser.add_argument("--seed-offset", type=int, default=100)
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--name", default="maze_success_precision")
+    parser.add_argument("--variants", nargs="+", help="only these (default: every one trained)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = []
@@ -101,6 +102,8 @@ def main() -> None:
         )["test"]
         trained = Path(run_dir) / "stages"
         variants = [v for v in config["variants"] if (trained / f"train_{v}").is_dir()]
+        if args.variants is not None:
+            variants = [v for v in variants if v in args.variants]
         cells = zip(task.xy_to_cell(evaluator.starts[:, :2]), task.xy_to_cell(evaluator.goals))
         path = torch.tensor([len(task.shortest_path(tuple(a.tolist()), tuple(b.tolist()))) - 1
                              for a, b in cells])  # fmt: skip

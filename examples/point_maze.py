@@ -70,8 +70,10 @@ class Config(CertifiedConfig):
     """The check also keeps each translated goal in the grid of visited positions (a state
     translated into a corridor can carry its goal into a wall; docs/results.md, "Point
     Maze")."""
-    validity_batches: int = 20
-    """Batches of 256 whose translated transitions the simulator checks (ground truth)."""
+    validity_batches: int = 100
+    """Batches of 256 whose translated transitions the simulator checks (ground truth): 100
+    give 16,000 to 24,000 translated transitions, a standard error of 0.02 to 0.07 points at
+    99% valid (20 gave 0.15, and one run's 98.99%: docs/results.md, "Point Maze")."""
     crr_steps: int = 1500
     """Gradient steps of each offline policy (CRR and IQL; docs/results.md, "Point Maze")."""
     eval_episodes: int = 50
