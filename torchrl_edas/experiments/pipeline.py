@@ -372,10 +372,11 @@ def train_variants(
         )
         workers = 1
 
-    if train_seed is not None and (isinstance(train_seed, bool) or not isinstance(train_seed, int)):
-        raise ValueError(f"train_seed must be an int or None, got {train_seed!r}")
-    seed_key = "train" if train_seed is None else f"train/{train_seed}"
+    seed_key = "train"
     if train_seed is not None:
+        if isinstance(train_seed, bool) or not isinstance(train_seed, int):
+            raise ValueError(f"train_seed must be an int or None, got {train_seed!r}")
+        seed_key = f"train/{train_seed}"
         seed = stages.seed_of(f"batches/{train_seed}")
 
     def run(name: str, log: Logger | None, bars: bool) -> dict:
