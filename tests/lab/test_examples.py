@@ -19,7 +19,7 @@ import pytest
 
 from torchrl_edas.experiments.config import parse_config
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = {  # script: (variants, figures)
     "crr_point_mass.py": (
         ("none", "edas", "oracle", "bc_edas"),

@@ -34,7 +34,7 @@ from torchrl_edas.experiments.aggregate import (
 from torchrl_edas.experiments.stages import Stages, load_stage
 from torchrl_edas.experiments.sweep import Cell, SweepConfig, grid, run_sweep
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 GRID = {"tasks": ("point_mass",), "seeds": (0,), "learners": ("crr", "bc_mse")}
 
 

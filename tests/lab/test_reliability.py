@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from torchrl_edas.experiments.stages import Stages, check_manifest
 from torchrl_edas.experiments.tasks import point_mass_dataset
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def dataset() -> TensorDict:

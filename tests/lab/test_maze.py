@@ -482,7 +482,7 @@ def test_validity_benchmark_measures_hand_set_and_learned_boxes(tmp_path):
     TranslationBounds({"observation": ([-0.05, -0.05, 0.0, 0.0], [0.05, 0.05, 0.0, 0.0])}).save(
         bounds
     )
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     command = [sys.executable, str(root / "benchmarks/maze_validity.py"), "--env-id",
                "PointMaze_UMaze-v3", "--trajectories", "3", "--steps", "50", "--bounds",
                str(bounds), "--out", str(tmp_path)]  # fmt: skip

@@ -21,7 +21,7 @@ import pytest
 
 import torchrl_edas
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TESTS = Path(__file__).resolve().parent
 PACKAGE = Path(torchrl_edas.__file__).resolve().parent  # the imported copy, wherever it is
 LAB = PACKAGE / "experiments"
@@ -43,24 +43,10 @@ FORBIDDEN = (
 DEPENDENCIES = {"torch", "torchrl", "tensordict", "tqdm", "numpy"}
 LAB_EXTRAS = {"dm-control", "mujoco", "gymnasium", "matplotlib", "tyro"}
 
-# The library's test files and their helpers: they import no lab at module level, and the
-# slow test runs them where the lab is not installed.
-LIBRARY_TESTS = (
-    "_double_integrator.py",
-    "offline_nets.py",
-    "test_augment.py",
-    "test_bounds.py",
-    "test_crr.py",
-    "test_dynamics.py",
-    "test_export.py",
-    "test_layers.py",
-    "test_learner.py",
-    "test_networks.py",
-    "test_offline_losses.py",
-    "test_relabel.py",
-    "test_user_mistakes.py",
-    "test_utils.py",
-)
+# The library's tests and their helpers are the files of tests/library/ (the lab's are in
+# tests/lab/): they import no lab at module level, and the slow test runs them where the lab
+# is not installed.
+LIBRARY_TESTS = tuple(sorted(p.name for p in TESTS.glob("*.py")))
 
 
 def _forbidden(module: str) -> bool:
@@ -168,8 +154,7 @@ def test_the_library_never_imports_the_lab_or_its_extras():
 def test_library_tests_do_not_import_the_lab_at_module_level():
     """The library's tests run where the lab is not installed (see the slow test below); a
     test that needs the lab imports it inside itself, after ``pytest.importorskip``."""
-    missing = [name for name in LIBRARY_TESTS if not (TESTS / name).is_file()]
-    assert not missing, f"LIBRARY_TESTS names files that are not in {TESTS}: {missing}"
+    assert "test_layers.py" in LIBRARY_TESTS, f"no library tests found in {TESTS}"
     bad = [v for name in LIBRARY_TESTS for v in _violations(TESTS / name, module_level_only=True)]
     assert not bad, "library tests import the lab at module level:\n" + "\n".join(bad)
 
