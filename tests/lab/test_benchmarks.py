@@ -30,7 +30,7 @@ def test_paired_gain_reproduces_the_runs_returns(tmp_path):
     variants = ["none", "edas", "bc_none", "bc_edas"]
     script("examples/crr_reacher.py", "--quick", "--no-progress", "--output-dir", str(run),
            "--variants", *variants)  # fmt: skip
-    script("benchmarks/paired_gain.py", str(run), "--out", str(tmp_path))
+    script("benchmarks/studies/paired_gain.py", str(run), "--out", str(tmp_path))
     rows = json.loads((tmp_path / "paired_gain_crr_reacher.json").read_text())
     returns = json.loads((run / "results.json").read_text())["variants"]
     assert [r["pair"] for r in rows] == ["edas - none", "bc_edas - bc_none"]
@@ -43,7 +43,7 @@ def test_paired_gain_reproduces_the_runs_returns(tmp_path):
 
 
 def test_augment_overhead_prints_every_configuration():
-    out = script("benchmarks/augment_overhead.py", "--repeats", "1", "--calls", "2",
+    out = script("benchmarks/speed/augment_overhead.py", "--repeats", "1", "--calls", "2",
                  "--size", "5000", "--copies", "2").stdout  # fmt: skip
     rows = [line.split() for line in out.splitlines() if line.strip()[:1].isdigit()]
     assert [(r[0], r[1]) for r in rows] == [("256", "4"), ("256", "64"), ("4096", "4"),
@@ -54,7 +54,7 @@ def test_augment_overhead_prints_every_configuration():
 
 
 def test_crr_throughput_times_every_loss_and_its_plain_reference():
-    out = script("benchmarks/crr_throughput.py", "--threads", "1", "--repeats", "1",
+    out = script("benchmarks/speed/crr_throughput.py", "--threads", "1", "--repeats", "1",
                  "--steps", "1", "--warmup", "1").stdout  # fmt: skip
     rate = re.compile(r"^  (\S.*?)\s+(eager|loop)\s+([\d.]+)  \(")
     rates = {(m[1], m[2]): float(m[3]) for m in map(rate.match, out.splitlines()) if m is not None}
@@ -68,7 +68,7 @@ def test_crr_throughput_times_every_loss_and_its_plain_reference():
 
 @pytest.mark.slow
 def test_reacher_bounds_reports_the_wrist_against_its_range_and_the_shoulder(tmp_path):
-    script("benchmarks/reacher_bounds.py", "--dynamics-steps", "20", "--lambda-e", "1e-3",
+    script("benchmarks/studies/reacher_bounds.py", "--dynamics-steps", "20", "--lambda-e", "1e-3",
            "--objective", "relative", "--out", str(tmp_path), "--stem", "rb")  # fmt: skip
     report = json.loads((tmp_path / "rb.json").read_text())
     assert report["command"]["objective"] == "relative" and (tmp_path / "rb.png").exists()
@@ -79,7 +79,7 @@ def test_reacher_bounds_reports_the_wrist_against_its_range_and_the_shoulder(tmp
 
 def test_augment_share_prints_the_share_of_a_full_step():
     out = script(
-        "benchmarks/augment_share.py", "--repeats", "1", "--calls", "3", "--steps", "2",
+        "benchmarks/speed/augment_share.py", "--repeats", "1", "--calls", "3", "--steps", "2",
         "--num-cells", "8", "--size", "512", "--baseline", "HEAD",
     ).stdout  # fmt: skip
     for name in ("identity", "edas", "edas@HEAD"):
@@ -92,7 +92,9 @@ def test_augment_share_prints_the_share_of_a_full_step():
 @pytest.mark.slow
 def test_large_data_measures_every_storage_against_the_datas_size(tmp_path):
     out = tmp_path / "large.json"
-    script("benchmarks/large_data.py", "--sizes", "2500", "--steps", "3", "--output", str(out))
+    script(
+        "benchmarks/speed/large_data.py", "--sizes", "2500", "--steps", "3", "--output", str(out)
+    )
     runs = json.loads(out.read_text())["runs"]
     assert [r["storage"] for r in runs] == ["memory", "memmap", "sweep"]
     for run in runs:

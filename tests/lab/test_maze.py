@@ -483,7 +483,7 @@ def test_validity_benchmark_measures_hand_set_and_learned_boxes(tmp_path):
         bounds
     )
     root = Path(__file__).resolve().parents[2]
-    command = [sys.executable, str(root / "benchmarks/maze_validity.py"), "--env-id",
+    command = [sys.executable, str(root / "benchmarks/studies/maze_validity.py"), "--env-id",
                "PointMaze_UMaze-v3", "--trajectories", "3", "--steps", "50", "--bounds",
                str(bounds), "--out", str(tmp_path)]  # fmt: skip
     subprocess.run(command, check=True, capture_output=True, text=True, cwd=root)

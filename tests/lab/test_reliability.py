@@ -150,7 +150,7 @@ def test_what_a_killed_stage_was_writing_is_cleared(tmp_path):
 @pytest.mark.slow
 def test_fault_injection_suite_ends_with_the_uninterrupted_results(tmp_path):
     """The main job (--quick) killed at every stage boundary and at random points, resumed
-    each time, and every cached file truncated in turn: benchmarks/fault_injection.py."""
+    each time, and every cached file truncated in turn: benchmarks/studies/fault_injection.py."""
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "fault_injection.py"), "--kills", "20",
          "--out", str(tmp_path)],

@@ -101,12 +101,12 @@ class TrainConfig:
     learner. The same algorithm, rounded differently: the networks agree with the default's
     to float32 rounding, not bit for bit (on the Point Mass main job, seed 0, to 2.7e-7
     after 1,500 steps, every evaluated return equal to the last digit). Off by default, so a
-    seeded run of the documented settings stays bit-identical (benchmarks/vs_d3rlpy.py,
+    seeded run of the documented settings stays bit-identical (benchmarks/speed/vs_d3rlpy.py,
     docs/design-notes.md "Fast settings")."""
     compile: bool = False
     """``torch.compile`` the loss's forward (its backward through AOT autograd); the
     optimizer and the target update stay eager. Costs a warm-up of tens of seconds on a CPU
-    and then saves about 7.7 ms a CRR step with ``fast`` (benchmarks/vs_d3rlpy.py): worth it
+    and then saves about 7.7 ms a CRR step with ``fast`` (benchmarks/speed/vs_d3rlpy.py): worth it
     for runs of more than a few thousand steps."""
     loss_kwargs: dict = dataclasses.field(default_factory=dict)
     """Further keyword arguments of the learner's loss, passed as they are (e.g. CRRLoss's

@@ -67,7 +67,7 @@ class CRRLoss(LossModule):
     the half-width) inside the bounds, where ``atanh`` is finite; actions outside the bounds
     raise. The critic ensemble runs under :func:`torch.vmap` with the loss's
     ``vmap_randomness`` (``"different"`` when a critic has dropout); ``deactivate_vmap=True``
-    loops over the critics instead, which is faster on CPU (``benchmarks/crr_throughput.py``).
+    loops over the critics instead, which is faster on CPU (``benchmarks/speed/crr_throughput.py``).
 
     The exp weight is only as informative as A is large against ``beta`` and accurate against
     the critic's error. With ``beta = 1`` and values of tens to hundreds, a one-step action gap

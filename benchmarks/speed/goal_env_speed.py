@@ -5,7 +5,7 @@ with ``GoalEnv(batch_size=(50,))`` (one compiled dm_control model, 50 MuJoCo sta
 with ``SerialEnv`` of 50 ``TransformedEnv(DMControlEnv, GoalConditioning)``. Build and
 rollout times are reported separately, and the ratios printed.
 
-    python benchmarks/goal_env_speed.py [--envs 50] [--steps 300] [--threads 1]
+    python benchmarks/speed/goal_env_speed.py [--envs 50] [--steps 300] [--threads 1]
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ intervals and the x/y width ratio (the paper's claim, Fig. 6b: x suppressed; the
 criterion: x width at most half the y width) and writes ``noisy_bounds_sweep.json`` and
 ``noisy_bounds_sweep.png`` to ``--out``.
 
-    python benchmarks/noisy_bounds_sweep.py [--seeds 0 1 2] [--lambda-e 3e-3]
+    python benchmarks/studies/noisy_bounds_sweep.py [--seeds 0 1 2] [--lambda-e 3e-3]
         [--trajectory-steps 300] [--num-trajectories 100] [--threads 1] [--out benchmarks/results]
 
 The defaults are the example's data. 300 steps leave 80% of the transitions still at (0, 0),

@@ -16,7 +16,7 @@ its peak in each phase, the peak's growth over that baseline as a multiple of th
 size, and each phase's time. ``--baseline REV`` runs the same with the package as it was at
 git revision REV, side by side.
 
-    python benchmarks/large_data.py [--sizes 1000000 10000000] [--storages memory memmap]
+    python benchmarks/speed/large_data.py [--sizes 1000000 10000000] [--storages memory memmap]
         [--steps 300] [--baseline REV] [--output benchmarks/results/large_data.json]
 """
 

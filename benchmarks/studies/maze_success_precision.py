@@ -18,7 +18,7 @@ clear of zero over episodes can still be one training draw's), next to the sprea
 baseline itself over the training seeds.
 Writes ``--out/<--name>.json`` (default ``maze_success_precision``).
 
-    python benchmarks/maze_success_precision.py --runs runs/maze/umaze-0 runs/maze/medium-0
+    python benchmarks/studies/maze_success_precision.py --runs runs/maze/umaze-0 runs/maze/medium-0
         [--episodes 200] [--seed-offset 100] [--variants none edas_valid] [--out benchmarks/results]
 """
 
@@ -27,9 +27,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
 from _common import write_rows
 
 from torchrl_edas.experiments.stages import load_stage

@@ -11,7 +11,7 @@ mean and with a model that also predicts its noise (``scale_key``).
 Writes ``bounds.json`` (every run's bounds per logged step, its loss terms, the timings)
 and ``bounds.png`` (bounds over iterations, Fig. 3a/3b style) to ``--out``.
 
-    python benchmarks/bound_fitting.py [--num-trajectories 100] [--seed 0] [--threads 1]
+    python benchmarks/studies/bound_fitting.py [--num-trajectories 100] [--seed 0] [--threads 1]
         [--cache-dir DIR] [--out outputs/bound_fitting] [--noisy]
 """
 

@@ -11,7 +11,7 @@ whole maze; velocities only, +-0.1 (Gymnasium's mazes: OGBench's point has no ve
 whose two translated states have the ball's centre in a free cell, the median error, and how
 fast the check ran.
 
-    python benchmarks/maze_validity.py --env-id PointMaze_Medium-v3 [--trajectories 100]
+    python benchmarks/studies/maze_validity.py --env-id PointMaze_Medium-v3 [--trajectories 100]
         [--steps N] [--seed 0] [--bounds bounds.pt] [--atol 1e-5] [--threads 1]
         [--out benchmarks/results]
 """

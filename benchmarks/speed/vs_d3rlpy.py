@@ -19,18 +19,23 @@ interleaved repeat after repeat, medians compared:
 and the target update stay eager).
 
     pip install d3rlpy==2.8.1   # or: pip install -e ".[benchmarks]"
-    python benchmarks/vs_d3rlpy.py [--num-cells 128 128] [--repeats 10] [--steps 20] [--compiled]
+    python benchmarks/speed/vs_d3rlpy.py [--num-cells 128 128] [--repeats 10] [--steps 20] \
+        [--compiled]
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
 from _common import point_mass_like
 from tensordict import TensorDict
 from torch import nn

@@ -17,7 +17,7 @@ measures what tensordict 0.14's ``TensorDict.from_any`` costs: it calls
 ``find_spec("pandas")``, a scan of ``sys.path`` when pandas is not installed, for every tensor a
 TensorDictModule writes.
 
-    python benchmarks/crr_throughput.py [--threads 2 1] [--repeats 5] [--steps 40] [--compile]
+    python benchmarks/speed/crr_throughput.py [--threads 2 1] [--repeats 5] [--steps 40] [--compile]
         [--baseline REV] [--find-spec]
 """
 
@@ -29,9 +29,13 @@ import functools
 import importlib.util
 import os
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
 from _common import module_at_revision
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential

@@ -6,7 +6,7 @@ CRRLoss with ``beta = 1e6`` (every weight 1: behaviour cloning while the critic 
 more updates with each weighting. Prints and writes, for the warm-up and each weighting, the
 train-goal success, the critic's diagnostics and its advantage against the simulated one.
 
-    python benchmarks/crr_critic_warmup.py [--warmup 15000] [--switch 3000] [--out DIR]
+    python benchmarks/studies/crr_critic_warmup.py [--warmup 15000] [--switch 3000] [--out DIR]
 """
 
 from __future__ import annotations

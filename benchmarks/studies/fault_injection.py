@@ -15,7 +15,7 @@
 Prints a markdown table and writes it with the rows as JSON to ``--out``
 (docs/reliability.md shows a run of it).
 
-    python benchmarks/fault_injection.py [--kills 20] [--seed 0] [--out benchmarks/results]
+    python benchmarks/studies/fault_injection.py [--kills 20] [--seed 0] [--out benchmarks/results]
 """
 
 from __future__ import annotations

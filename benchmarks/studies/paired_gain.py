@@ -9,7 +9,7 @@ seed, episodes, steps and test starts), checks that the mean reproduces the run'
 and the share of episodes where the first variant does better. Writes ``paired_gain_<example>.json``
 to ``--out``.
 
-    python benchmarks/paired_gain.py runs/crr_reacher-s0 runs/crr_reacher-s1 ...
+    python benchmarks/studies/paired_gain.py runs/crr_reacher-s0 runs/crr_reacher-s1 ...
         [--example crr_reacher] [--pairs edas:none bc_edas:bc_none] [--out benchmarks/results]
 """
 

@@ -20,7 +20,7 @@ records, on a fixed batch of the data, what the exp / binary weights are made of
   samples. Its std is the true one-step action gap; the correlation and sign agreement
   (where the simulated A is not exactly 0) say whether the critic's advantage carries it.
 
-    python benchmarks/crr_critic_study.py [--steps 3000] [--configs bc exp binary ...]
+    python benchmarks/studies/crr_critic_study.py [--steps 3000] [--configs bc exp binary ...]
 
 Writes ``crr_critic_study.json`` and ``crr_critic_study.png`` to ``--out``, and CSV logs.
 """

@@ -9,15 +9,19 @@ interleaved over many calls (its differences are tens of microseconds, far below
 noise), the full step separately. Printed: each transform's sampling time, the step's time,
 and the sampling differences as shares of the step.
 
-    python benchmarks/augment_share.py [--repeats 15] [--calls 300] [--steps 30]
+    python benchmarks/speed/augment_share.py [--repeats 15] [--calls 300] [--steps 30]
         [--num-cells 128 128] [--batch 256] [--baseline REV]
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
 from _common import (
     buffer,
     crr_step_seconds,

@@ -10,7 +10,7 @@ simulator (``translation_validity``); also the share of translated goals that li
 cell. Writes ``benchmarks/results/maze_support_width.json`` (``--name`` changes the file's
 name).
 
-    python benchmarks/maze_support_width.py --runs runs/maze/umaze-0 runs/maze/medium-0
+    python benchmarks/studies/maze_support_width.py --runs runs/maze/umaze-0 runs/maze/medium-0
         [--widths 0.25 0.1 0.05] [--support-next on off] [--support-goals on off]
         [--batches 20] [--redraws 3]
 """
@@ -18,8 +18,12 @@ name).
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
 from _common import maze_run, write_rows
 
 from torchrl_edas import EquivariantAugment, ValidityCheck

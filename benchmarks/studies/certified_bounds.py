@@ -10,7 +10,7 @@ shoulder wider than pi; Point Mass: positions reach the test goals at +-0.25, ve
 collapse) and writes ``certified_bounds.json`` and ``.png`` to ``--out``. Stages are cached in
 ``--cache`` (a re-run reuses them).
 
-    python benchmarks/certified_bounds.py [--tasks reacher point_mass] [--seeds 0 1 2]
+    python benchmarks/studies/certified_bounds.py [--tasks reacher point_mass] [--seeds 0 1 2]
         [--ensemble 4] [--held-out 20] [--threads 1] [--cache runs/certified_bounds]
         [--out benchmarks/results]
 """

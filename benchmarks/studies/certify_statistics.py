@@ -2,7 +2,7 @@
 Point Mass (the evidence of docs/design-notes.md, "Certified bounds: a sign test, the
 ensemble's disagreement excused").
 
-Reads the stages ``benchmarks/certified_bounds.py`` cached (run it first, same ``--cache``):
+Reads the stages ``benchmarks/studies/certified_bounds.py`` cached (run it first, same ``--cache``):
 step 1's model, the learned bounds and the ensemble. For each dimension alone, translated by
 offsets from its learned interval scaled by 1, 1/2, ..., 1/256, on ``--held-out`` fresh
 trajectories, prints:
@@ -12,7 +12,7 @@ trajectories, prints:
 - ``ensemble``: the share whose error grows by more than the ensemble's disagreement does
   (what :func:`torchrl_edas.certify_bounds` tests).
 
-    python benchmarks/certify_statistics.py [--seed 0] [--held-out 100]
+    python benchmarks/studies/certify_statistics.py [--seed 0] [--held-out 100]
         [--cache runs/certified_bounds]
 """
 
@@ -41,7 +41,9 @@ def main() -> None:
         build = SWEEP_TASKS[task].dataset
         folder = Path(args.cache) / f"{task}-{args.seed}"
         if not (folder / "stages" / "ensemble").exists():
-            raise SystemExit(f"{folder} has no ensemble stage: run benchmarks/certified_bounds.py")
+            raise SystemExit(
+                f"{folder} has no ensemble stage: run benchmarks/studies/certified_bounds.py"
+            )
         ensemble = load_stage(folder, "ensemble", kind="torch")
         bounds = TranslationBounds(**load_stage(folder, "bounds")["bounds"])
         held = build(args.held_out, seed=1000 + args.seed)

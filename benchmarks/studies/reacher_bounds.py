@@ -7,7 +7,7 @@ relative`` for Eq. 4, with ``--tolerance``) on the 100-trajectory dataset and pr
 angle's width against its range in the data and the wrist against the shoulder. Writes
 ``<stem>.json`` and ``<stem>.png`` to ``--out``.
 
-    python benchmarks/reacher_bounds.py [--seeds 0] [--dynamics-steps 3000 10000]
+    python benchmarks/studies/reacher_bounds.py [--seeds 0] [--dynamics-steps 3000 10000]
         [--lambda-e 3e-3] [--objective equivariance] [--tolerance shared] [--threads 1]
         [--out benchmarks/results] [--stem reacher_bounds]
 """

@@ -9,15 +9,19 @@ with validity + CRRLoss forward and backward + Adam + SoftUpdate, the example's
 networks). Printed: each sampling time, the step's, and what the check adds as a share of the
 step, with the share of the batch translated.
 
-    python benchmarks/validity_share.py --run runs/maze/umaze-0 [--repeats 9] [--calls 100]
+    python benchmarks/speed/validity_share.py --run runs/maze/umaze-0 [--repeats 9] [--calls 100]
         [--steps 30] [--batch 256] [--threads 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
 from _common import buffer, crr_step_seconds, interleaved_medians, maze_run
 from torchrl.envs.transforms import Transform
 from torchrl.objectives import SoftUpdate

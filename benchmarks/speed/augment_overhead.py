@@ -13,7 +13,7 @@ materialized ``augment(copies=M)`` is compared with on-the-fly augmentation, whi
 ``--baseline REV`` adds EquivariantAugment as ``augment.py`` was at git revision REV
 (``edas@REV``), so a change is timed before and after in the same run.
 
-    python benchmarks/augment_overhead.py [--repeats 30] [--calls 200] [--threads 1]
+    python benchmarks/speed/augment_overhead.py [--repeats 30] [--calls 200] [--threads 1]
         [--batches 256 4096] [--dims 4 64] [--baseline REV]
 """
 
@@ -21,8 +21,12 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
 from _common import buffer, module_at_revision, sample_seconds
 from tensordict import TensorDict
 from torchrl.envs.transforms import Transform
