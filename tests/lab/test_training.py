@@ -232,7 +232,7 @@ def test_the_target_update_is_torchrls_soft_update_bit_for_bit(monkeypatch):
     copies: every parameter and target ends the same after a run."""
     from torchrl.objectives import SoftUpdate
 
-    from torchrl_edas.experiments import training
+    from torchrl_edas.experiments.training import policy as training
 
     config = TrainConfig(steps=6, batch_size=16, num_cells=(8,))
     ours = _run(config)
