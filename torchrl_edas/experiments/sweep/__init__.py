@@ -1,0 +1,43 @@
+"""Sweeps: every task x variant x learner x seed, one cached run per cell, on Ray.
+
+A **cell** is one offline policy: a task's data, its bounds (or none: the variant), a learner,
+a seed. Cells of the same task and seed share one dataset, dynamics model and bounds,
+computed once by that pair's **shared** stages; each cell then trains, evaluates, and writes
+``result.json`` in its own folder. A cell with a ``result.json`` is done and is never computed
+again, so an interrupted sweep resumes where it stopped, and every stage seeds itself
+(:class:`~torchrl_edas.experiments.stages.Stages`), so a cell computed twice (its worker
+killed, say) gives the same numbers::
+
+    <output_dir>/<task>/seed-<s>/shared/                  dataset, dynamics, bounds, ...
+    <output_dir>/<task>/seed-<s>/<learner>-<variant>/     train, eval stages; result.json
+    <output_dir>/sweep.json                               the grid, wall time, failures
+
+:func:`run_sweep` runs the cells as Ray tasks (``engine="ray"``: a local Ray instance, or
+the cluster at ``address``; a task whose worker dies is retried) or one after another in
+this process (``engine="serial"``, no Ray needed). Ray is an optional extra
+(``pip install "torchrl_edas[sweep]"``); the aggregates are
+:mod:`torchrl_edas.experiments.aggregate`'s.
+
+The parts: :mod:`.recipes` (:class:`SweepTask`, :data:`SWEEP_TASKS`), :mod:`.config`
+(:class:`SweepConfig`, :class:`Cell`, :func:`grid`), :mod:`.cells` (:func:`run_shared`,
+:func:`run_cell`) and :mod:`.engines` (:func:`run_sweep`, :func:`ray_init`).
+"""
+
+from torchrl_edas.experiments.sweep.cells import run_cell, run_shared
+from torchrl_edas.experiments.sweep.config import Cell, SweepConfig, grid
+from torchrl_edas.experiments.sweep.engines import ray_init, run_sweep
+from torchrl_edas.experiments.sweep.recipes import STATE_KEYS, SWEEP_TASKS, VARIANTS, SweepTask
+
+__all__ = [
+    "STATE_KEYS",
+    "SWEEP_TASKS",
+    "VARIANTS",
+    "Cell",
+    "SweepConfig",
+    "SweepTask",
+    "grid",
+    "ray_init",
+    "run_cell",
+    "run_shared",
+    "run_sweep",
+]

@@ -1,0 +1,174 @@
+"""How a sweep's cells run: one after another here, or as Ray tasks (:func:`run_sweep`,
+:func:`ray_init`), and the ``sweep.json`` record of each run."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from torchrl_edas.experiments.config import resolve_workers
+from torchrl_edas.experiments.sweep.cells import run_cell, run_shared
+from torchrl_edas.experiments.sweep.config import Cell, SweepConfig, _check_done, grid
+
+__all__ = ["ray_init", "run_sweep"]
+
+
+def run_sweep(cfg: SweepConfig) -> dict:
+    """Runs every cell of ``cfg``'s grid that has no ``result.json`` yet; writes and returns
+    ``sweep.json``. A ``result.json`` made with other settings (``--steps``, say) is refused,
+    naming the fields, before anything runs.
+
+    ``sweep.json`` holds the grid, ``stage_seconds`` (the compute time of every stage its
+    cells and shared stages hold, whichever run computed them: what one process would take
+    for the grid) and one record per call of a grid in that folder (a resumed sweep adds
+    one): its wall time, each cell's seconds (the sum over the cells and
+    shared stages it computed is what one process would have taken for them, measured while
+    the others ran beside them), the cells it computed and the ones it found done, and its
+    failures: ``{cell name: the error}``, also printed. A failure stops no other cell.
+    """
+    cells = grid(cfg)
+    root = Path(cfg.output_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    done = _check_done(cfg, cells)
+    todo = [c for c in cells if c not in done]
+    start = time.perf_counter()
+    run = _serial if cfg.engine == "serial" or not todo else _on_ray  # nothing to do: no Ray
+    results, shared_seconds, failures = run(cfg, todo)
+    wall = time.perf_counter() - start
+    record = {
+        "engine": cfg.engine,
+        "address": cfg.address,
+        "workers": None if cfg.engine == "serial" or cfg.address else resolve_workers(cfg.workers),
+        "computed": sorted(c.name for c in todo if c.name in results),
+        "found_done": sorted(c.name for c in done),
+        "wall_seconds": wall,
+        "cell_seconds": {name: r["seconds"] for name, r in sorted(results.items())},
+        "shared_seconds": shared_seconds,
+        "single_process_seconds": sum(r["seconds"] for r in results.values())
+        + sum(shared_seconds.values()),
+        "failures": failures,
+    }
+    summary = {
+        "grid": {f: list(getattr(cfg, f)) for f in ("tasks", "variants", "learners", "seeds")},
+        "cells": len(cells),
+        "stage_seconds": _stage_seconds(root, cells),
+    }
+    record["grid"] = summary["grid"]
+    path = root / "sweep.json"
+    earlier = json.loads(path.read_text()) if path.exists() else {}
+    # Every run is kept, each with the grid it ran: a wider grid's run adds to the record of
+    # the narrower one's (its wall time and compute stay quoted), it does not replace it.
+    runs = [{"grid": earlier.get("grid"), **r} for r in earlier.get("runs", [])]
+    summary["runs"] = [*runs, record]
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, path)
+    if failures:
+        print(f"{len(failures)} of {len(todo)} cells failed:", file=sys.stderr)
+        for name, error in failures.items():
+            print(f"  {name}: {error.strip().splitlines()[-1]}", file=sys.stderr)
+    return summary
+
+
+def _stage_seconds(root: Path, cells: list[Cell]) -> float:
+    """The compute time of every stage the grid's cells and shared folders hold, as each
+    stage recorded it when computed (in whichever run): what one process would take for the
+    whole grid."""
+    folders = {c.folder(root) for c in cells} | {c.shared(root) for c in cells}
+    return sum(
+        json.loads(p.read_text())
+        for folder in folders
+        for p in (folder / "stages").glob("*/seconds.json")
+    )
+
+
+def _serial(cfg: SweepConfig, todo: list[Cell]) -> tuple[dict, dict, dict]:
+    results, shared, failures = {}, {}, {}
+    for cell in tqdm(todo, desc="cells", disable=not cfg.progress):
+        pair = (cell.task, cell.seed)
+        try:
+            if pair not in shared:
+                shared[pair] = run_shared(cfg, *pair)
+            results[cell.name] = run_cell(cfg, cell)
+        except Exception:
+            failures[cell.name] = traceback.format_exc()
+    return results, {f"{t}/seed-{s}": v for (t, s), v in shared.items()}, failures
+
+
+def ray_init(address: str | None = None, *, num_cpus: int | None = None) -> None:
+    """Starts (or joins, at ``address``) Ray the project's way: no usage statistics, no
+    dashboard, and a local instance listening on 127.0.0.1 only.
+
+    ``RAY_USAGE_STATS_ENABLED=0`` and ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` are set unless
+    the environment sets them (docs/design-notes.md, "Ray on loopback"): without them Ray
+    binds its services to the machine's network interface and reports usage to its servers.
+    """
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    try:
+        import ray
+        from ray._private import ray_constants
+    except ImportError as err:
+        raise ImportError(
+            'engine="ray" needs Ray: pip install "torchrl_edas[sweep]" (or engine="serial")'
+        ) from err
+    # Ray reads the second variable once, when it is imported, and torchrl imports Ray
+    # whenever it is installed: by now it holds what the environment said before torchrl was
+    # imported. What the variable says now is what Ray would have read had it come first.
+    flag = os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"].lower()
+    ray_constants.ENABLE_RAY_CLUSTER = flag in ("1", "true")  # Ray's own reading of it
+    if ray.is_initialized():
+        return
+    if address is None:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    else:
+        ray.init(address=address, log_to_driver=False)
+
+
+def _on_ray(cfg: SweepConfig, todo: list[Cell]) -> tuple[dict, dict, dict]:
+    import ray
+
+    local = cfg.address is None
+    ray_init(cfg.address, num_cpus=resolve_workers(cfg.workers) if local else None)
+    try:
+        options = {"num_cpus": 1, "max_retries": cfg.retries, "retry_exceptions": False}
+        shared_task = ray.remote(**options)(run_shared)
+        cell_task = ray.remote(**options)(_cell_after_shared)
+        shared = {
+            pair: shared_task.remote(cfg, *pair)
+            for pair in dict.fromkeys((c.task, c.seed) for c in todo)
+        }
+        # A cell's shared stages are an argument: Ray starts the cell when they are done.
+        pending = {cell_task.remote(cfg, c, shared[(c.task, c.seed)]): c for c in todo}
+        results, failures = {}, {}
+        bar = tqdm(total=len(todo), desc="cells", disable=not cfg.progress)
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            cell = pending.pop(ready[0])
+            try:
+                results[cell.name] = ray.get(ready[0])
+            except ray.exceptions.RayError as err:
+                failures[cell.name] = str(err)
+            bar.set_postfix_str(f"{len(failures)} failed" if failures else cell.name)
+            bar.update()
+        bar.close()
+        shared_seconds = {}
+        for (task, seed), ref in shared.items():
+            with contextlib.suppress(ray.exceptions.RayError):  # its cells' failures say why
+                shared_seconds[f"{task}/seed-{seed}"] = ray.get(ref)
+        return results, shared_seconds, failures
+    finally:
+        if local:
+            ray.shutdown()
+
+
+def _cell_after_shared(cfg: SweepConfig, cell: Cell, shared_seconds: float) -> dict:
+    """:func:`run_cell`, as a Ray task whose argument is its shared stages' task."""
+    return run_cell(cfg, cell)
