@@ -12,11 +12,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import LossModule
 
 from torchrl_edas import TranslationBounds, export_policy
 from torchrl_edas.experiments.training import LEARNERS, TrainConfig, make_loss, train_policy
 
 KEYS = ["position", "velocity", "goal"]
+KEYS_MOVED = ["position", "goal", ("next", "position")]
 
 
 def batch(n: int = 64, seed: int = 0) -> TensorDict:
@@ -77,12 +79,20 @@ def test_behaviour_cloning_trains_the_actor_alone_on_float64_data():
 
 @pytest.mark.parametrize("learner", LEARNERS)
 @pytest.mark.filterwarnings("ignore::UserWarning")
-def test_every_learner_trains_on_translated_float64_batches(learner):
+def test_every_learner_trains_on_translated_float64_batches(learner, monkeypatch):
     data = batch(256)
     bounds = TranslationBounds({"position": ([-0.5, -0.5], [0.5, 0.5])})
     config = TrainConfig(learner=learner, steps=3, batch_size=16, num_cells=(8,))
     torch.manual_seed(0)
     before = make_loss(data, config, in_keys=KEYS, goal_keys={"goal": "position"})[1]
+    seen = []  # every batch the loss is given
+    call = LossModule.__call__
+
+    def spy(self, td, *args, **kwargs):
+        seen.append(td.clone())
+        return call(self, td, *args, **kwargs)
+
+    monkeypatch.setattr(LossModule, "__call__", spy)
     torch.manual_seed(0)
     policy = train_policy(
         data,
@@ -93,13 +103,25 @@ def test_every_learner_trains_on_translated_float64_batches(learner):
         generator=torch.Generator().manual_seed(0),
         progress=False,
     ).policy
+    monkeypatch.undo()
+    # The loss saw translated batches: each row, against the data's (positions within 0.15
+    # of the origin), moved by up to 0.5, its goal (at the origin) with it, next - state kept.
+    assert len(seen) == config.steps
+    for seen_batch in seen:
+        raw = data[seen_batch["index"]]
+        position, goal, after = (seen_batch[k].double() for k in KEYS_MOVED)
+        moved = position - raw["position"]
+        assert moved.abs().max() > 0.3, "the loss was given untranslated batches"
+        torch.testing.assert_close(goal, moved, rtol=0, atol=1e-6)
+        step = raw["next", "position"] - raw["position"]
+        torch.testing.assert_close(after - position, step, rtol=0, atol=1e-6)
     # The same initialization, then trained: the parameters moved, and stayed finite.
     moved = [not torch.equal(p, q) for p, q in zip(before.parameters(), policy.parameters())]
     assert any(moved)
     assert all(torch.isfinite(p).all() for p in policy.parameters())
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        action = policy(data.float())["action"]
-    assert action.shape == (256, 2) and bool(action.abs().le(1).all())
+        action, untrained = (actor(data.float())["action"] for actor in (policy, before))
+    assert action.shape == (256, 2) and not torch.equal(action, untrained)
 
 
 def test_learner_is_chosen_by_name_and_checked():

@@ -113,10 +113,12 @@ def test_loss_trains_on_augmented_batches(make_loss):
         optim.step()
         updater.step()
         history.append(out["loss_qvalue"].detach())
-    # The batches really were translated: the positions leave the data's [-1, 1] box.
-    assert batch["position"].abs().max() > 1.5
-    torch.testing.assert_close(
-        batch["goal"] - batch["position"], batch["next", "goal"] - batch["position"]
-    )
+    # The batches really were translated, goals with their positions: each sampled row,
+    # against its stored (untranslated) one, moved by the offset the batch records.
+    raw = rb.storage[batch["index"]]
+    offset = batch["edas", "offset", "position"]
+    assert (offset.norm(dim=-1) > 0.1).float().mean() > 0.9
+    for key in ("position", ("next", "position"), "goal", ("next", "goal")):
+        torch.testing.assert_close(batch[key], raw[key] + offset, msg=f"{key} not translated")
     first, last = torch.stack(history[:20]).mean(), torch.stack(history[-20:]).mean()
     assert last < 0.5 * first, (first, last)
