@@ -25,6 +25,7 @@ import pytest
 import torch
 from scipy import stats
 
+from torchrl_edas import EquivariantAugment, TranslationBounds
 from torchrl_edas.experiments.aggregate import (
     aggregate,
     collect,
@@ -128,8 +129,35 @@ def test_aggregates_are_rliables_iqm_intervals_and_probability_of_improvement():
     assert again == agg  # seeded: the same results give the same intervals
 
 
-def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path):
+def _translated_by(monkeypatch) -> dict[str, list]:
+    """``{folder name: [bounds]}``: the bounds of every EquivariantAugment made while the
+    stages of that folder were the last ones opened (a cell's, as it trains)."""
+    opened, made = [None], {}
+    init_stages, init_augment = Stages.__init__, EquivariantAugment.__init__
+
+    def stages(self, folder, *args, **kwargs):
+        opened[0] = Path(folder).name
+        init_stages(self, folder, *args, **kwargs)
+
+    def augment(self, *args, **kwargs):
+        init_augment(self, *args, **kwargs)
+        made.setdefault(opened[0], []).append(self.bounds)
+
+    monkeypatch.setattr(Stages, "__init__", stages)
+    monkeypatch.setattr(EquivariantAugment, "__init__", augment)
+    return made
+
+
+def _same(a: TranslationBounds, b: TranslationBounds) -> bool:
+    return a.keys == b.keys and all(
+        torch.allclose(x.double(), y.double(), rtol=0, atol=1e-6)
+        for x, y in zip(a.flat(), b.flat(), strict=True)
+    )
+
+
+def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path, monkeypatch):
     cfg = quick(tmp_path, variants=("none", "edas", "edas_learned"))
+    translated_by = _translated_by(monkeypatch)
     # A cell folder that holds another run's stages: that cell fails, the others finish.
     cell = Cell("point_mass", 0, "bc_mse", "edas_learned")
     broken = cell.folder(tmp_path)
@@ -141,8 +169,16 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     assert len(run["computed"]) == 5 and first["cells"] == 6
     done = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*/seed-*/*/result.json")}
     assert len(done) == 5
+    # edas_learned trains with the bounds step 2 learned, edas with the certified ones (Point
+    # Mass certifies, and its certificate narrows the velocities' range), none with neither.
     shared = Cell("point_mass", 0, "crr", "edas").shared(tmp_path)
-    assert load_stage(shared, "learned_bounds") == load_stage(shared, "bounds")["bounds"]
+    learned = TranslationBounds(**load_stage(shared, "bounds")["bounds"])
+    certified = TranslationBounds(**load_stage(shared, "certified")["bounds"])
+    assert not _same(learned, certified)
+    assert sorted(translated_by) == ["bc_mse-edas", "crr-edas", "crr-edas_learned"]
+    for name, used in translated_by.items():
+        expected = learned if name.endswith("edas_learned") else certified
+        assert all(_same(bounds, expected) for bounds in used), name
 
     (broken / "config.json").unlink()
     shutil.rmtree(broken / "stages")
