@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.metadata
-import json
 import platform
 import subprocess
 from pathlib import Path
@@ -12,6 +11,7 @@ from typing import Any
 import torch
 
 from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.experiments.files import write_json
 
 __all__ = [
     "claim",
@@ -180,7 +180,7 @@ def write_results(output_dir: str | Path, document: dict) -> Path:
         results: .../results.json
     """
     path = Path(output_dir) / "results.json"
-    path.write_text(json.dumps(document, indent=2))
+    write_json(path, document)
     print(format_table(document["variants"]))
     for item in document.get("claims", {}).values():
         print(f"[{'holds' if item['holds'] else 'FAILS'}] {item['claim']}: {item['value']}")

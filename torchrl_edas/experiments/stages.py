@@ -28,6 +28,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.record.loggers import Logger, get_logger
 
+from torchrl_edas.experiments.files import write_json
 from torchrl_edas.utils import make_generator
 
 __all__ = [
@@ -99,7 +100,7 @@ def write_manifest(folder: str | Path) -> None:
         for p in sorted(folder.rglob("*"))
         if p.is_file() and p.name != MANIFEST
     }
-    (folder / MANIFEST).write_text(json.dumps(files, indent=1))
+    write_json(folder / MANIFEST, files, indent=1)
 
 
 def check_manifest(folder: str | Path) -> str | None:
@@ -262,7 +263,7 @@ class Stages:
                     f"{self.output_dir} holds stages of a run with another config (fields "
                     f"{differ} differ); choose another --output-dir or delete that folder"
                 )
-        path.write_text(json.dumps(kept, indent=2))
+        write_json(path, kept)
 
     def __del__(self) -> None:
         # At interpreter exit the module's globals may already be gone: the OS frees the
@@ -325,7 +326,7 @@ class Stages:
         # What a killed run left of this stage (no seconds.json) makes way for the result.
         with atomic_folder(path) as tmp:
             _save(result, tmp, kind)
-            (tmp / "seconds.json").write_text(json.dumps(seconds))
+            write_json(tmp / "seconds.json", seconds, indent=None)
             write_manifest(tmp)
         self.timings[name] = seconds
         return _load(path, kind) if kind == "tensordict" else result
@@ -408,7 +409,7 @@ def _unlock(path: Path) -> None:
 
 def _save(result: Any, folder: Path, kind: str) -> None:
     if kind == "json":
-        (folder / "result.json").write_text(json.dumps(result, indent=2))
+        write_json(folder / "result.json", result)
     elif kind in ("torch", "checkpoint"):
         torch.save(result, folder / "result.pt")
     else:

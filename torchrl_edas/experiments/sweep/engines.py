@@ -14,6 +14,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from torchrl_edas.experiments.config import resolve_workers
+from torchrl_edas.experiments.files import write_json
 from torchrl_edas.experiments.sweep.cells import run_cell, run_shared
 from torchrl_edas.experiments.sweep.config import Cell, SweepConfig, _check_done, grid
 
@@ -67,9 +68,7 @@ def run_sweep(cfg: SweepConfig) -> dict:
     # the narrower one's (its wall time and compute stay quoted), it does not replace it.
     runs = [{"grid": earlier.get("grid"), **r} for r in earlier.get("runs", [])]
     summary["runs"] = [*runs, record]
-    tmp = path.with_name(f".{path.name}.{os.getpid()}")
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, path)
+    write_json(path, summary)
     if failures:
         print(f"{len(failures)} of {len(todo)} cells failed:", file=sys.stderr)
         for name, error in failures.items():

@@ -4,13 +4,13 @@ atomically; :func:`load_policy` rebuilds the policy from it."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 from tensordict import NestedKey, TensorDict
 from tensordict.nn import TensorDictModuleBase
 
+from torchrl_edas.experiments.files import atomic_write
 from torchrl_edas.experiments.training.learners import TrainConfig, make_loss
 from torchrl_edas.utils import key_str
 
@@ -34,9 +34,7 @@ def _save(state: dict, path: str | Path) -> None:
     half-written checkpoint."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
 
 
 def _read_checkpoint(path: str | Path | dict) -> dict:
