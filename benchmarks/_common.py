@@ -1,8 +1,10 @@
 """Helpers the benchmark scripts share: code at a git revision, Point Mass-sized data, buffers,
-a finished run of the maze example."""
+the CRR learner and its update, interleaved timing, output folders, a finished run of the maze
+example."""
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import statistics
 import subprocess
@@ -19,7 +21,34 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
 
+from torchrl_edas import TranslationBounds
+
 ROOT = Path(__file__).resolve().parents[1]
+POINT_MASS_GOALS = {"goal": "position"}
+# The tasks of certified_bounds.py and certify_statistics.py, built as the sweep builds them.
+CERTIFIED_TASKS = ("reacher", "point_mass")
+
+
+class Identity(Transform):
+    """A transform that does nothing: what having any transform costs ``rb.sample()``."""
+
+    def forward(self, tensordict):
+        return tensordict
+
+
+def output_folder(path: str | Path) -> Path:
+    """``path`` as a folder that exists (made with its parents if need be)."""
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def point_mass_bounds() -> TranslationBounds:
+    """Point Mass's bounds as the paper reports them: positions over the arena (+-0.3), the
+    velocities fixed."""
+    return TranslationBounds(
+        {"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
+    )
 
 
 def module_at_revision(path: str, rev: str) -> ModuleType:
@@ -80,26 +109,71 @@ def buffer(data: TensorDict, batch: int, transform: Transform | None) -> TensorD
     return rb
 
 
-def sample_seconds(rb: TensorDictReplayBuffer, calls: int) -> float:
-    """Mean seconds of ``rb.sample()`` over ``calls`` calls."""
+def seconds_per_call(fn: Callable[[], Any], calls: int) -> float:
+    """Mean seconds of ``fn()`` over ``calls`` calls."""
     start = time.perf_counter()
     for _ in range(calls):
-        rb.sample()
+        fn()
     return (time.perf_counter() - start) / calls
+
+
+def sample_seconds(rb: TensorDictReplayBuffer, calls: int) -> float:
+    """Mean seconds of ``rb.sample()`` over ``calls`` calls."""
+    return seconds_per_call(rb.sample, calls)
+
+
+def interleaved(timers: dict[Any, Callable[[], float]], repeats: int) -> dict[Any, list[float]]:
+    """``repeats`` rounds of every timer in turn (so a change in the machine's load hits all
+    alike): each timer's measurements, one a round."""
+    times: dict[Any, list[float]] = {name: [] for name in timers}
+    for _ in range(repeats):
+        for name, timer in timers.items():
+            times[name].append(timer())
+    return times
+
+
+def crr_learner(data: TensorDict, *, in_keys, num_cells, goal_keys) -> tuple:
+    """``(loss, optimizer, updater)``: CRRLoss on goal-conditioned TorchRL MLPs sized by
+    ``data``, gamma 0.99, Adam at 3e-4, TorchRL's SoftUpdate at tau 0.005."""
+    from torchrl.objectives import SoftUpdate
+
+    from torchrl_edas import CRRLoss, goal_conditioned_actor, goal_conditioned_qvalue
+
+    nets = {"in_keys": in_keys, "num_cells": tuple(num_cells), "goal_keys": goal_keys}
+    loss = CRRLoss(goal_conditioned_actor(data, **nets), goal_conditioned_qvalue(data, **nets))
+    loss.make_value_estimator(gamma=0.99)
+    return loss, torch.optim.Adam(loss.parameters(), lr=3e-4), SoftUpdate(loss, tau=0.005)
+
+
+def actor_and_qvalue(in_keys: list[str], obs: int, act: int, cells: list[int]) -> tuple:
+    """A TanhNormal ``ProbabilisticActor`` and a ``ValueOperator`` on TorchRL MLPs of ``cells``
+    over the ``obs`` dims of ``in_keys`` (built in that order, from torch's global seed)."""
+    from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+
+    trunk = TensorDictModule(MLP(obs, 2 * act, num_cells=cells), in_keys, ["params"])
+    split = TensorDictModule(NormalParamExtractor(), ["params"], ["loc", "scale"])
+    actor = ProbabilisticActor(
+        TensorDictSequential(trunk, split), in_keys=["loc", "scale"], distribution_class=TanhNormal
+    )
+    qvalue = ValueOperator(MLP(obs + act, 1, num_cells=cells), in_keys=[*in_keys, "action"])
+    return actor, qvalue
+
+
+def crr_update(loss, optimizer, updater, batch: TensorDict) -> None:
+    """One CRR update on ``batch``: the loss, backward, the optimizer, the target update."""
+    out = loss(batch)
+    total = out["loss_actor"] + out["loss_qvalue"]
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    optimizer.step()
+    updater.step()
 
 
 def crr_step_seconds(loss, optimizer, updater, rb: TensorDictReplayBuffer, n: int) -> float:
     """Mean seconds of a full CRR step (``rb.sample()``, the loss, backward, Adam, the target
     update) over ``n`` steps."""
-    start = time.perf_counter()
-    for _ in range(n):
-        out = loss(rb.sample())
-        total = out["loss_actor"] + out["loss_qvalue"]
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
-        updater.step()
-    return (time.perf_counter() - start) / n
+    return seconds_per_call(lambda: crr_update(loss, optimizer, updater, rb.sample()), n)
 
 
 def interleaved_medians(
@@ -117,14 +191,11 @@ def interleaved_medians(
     for rb in rbs.values():
         sample_seconds(rb, warmup)
     step(5)
-    sampled: dict[str, list[float]] = {name: [] for name in rbs}
-    stepped = []
-    for _ in range(repeats):
-        for name, rb in rbs.items():
-            sampled[name].append(sample_seconds(rb, calls))
-        stepped.append(step(steps))
-    medians = {name: statistics.median(t) * 1e6 for name, t in sampled.items()}
-    return medians, statistics.median(stepped) * 1e6
+    timers = {name: functools.partial(sample_seconds, rb, calls) for name, rb in rbs.items()}
+    full = object()  # the step's key, unlike any buffer's name
+    timers[full] = functools.partial(step, steps)
+    medians = {name: statistics.median(t) * 1e6 for name, t in interleaved(timers, repeats).items()}
+    return medians, medians.pop(full)
 
 
 def write_rows(args, rows: list[dict], **extra: Any) -> None:
@@ -132,9 +203,7 @@ def write_rows(args, rows: list[dict], **extra: Any) -> None:
     what the benchmarks that re-measure finished runs leave behind."""
     import json
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{args.name}.json").write_text(
+    (output_folder(args.out) / f"{args.name}.json").write_text(
         json.dumps({"settings": vars(args), "rows": rows, **extra}, indent=2)
     )
 

@@ -20,6 +20,7 @@ materialized ``augment(copies=M)`` is compared with on-the-fly augmentation, whi
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
 import sys
 from pathlib import Path
@@ -27,16 +28,11 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
-from _common import buffer, module_at_revision, sample_seconds
+from _common import Identity, buffer, interleaved, module_at_revision, sample_seconds
 from tensordict import TensorDict
 from torchrl.envs.transforms import Transform
 
 from torchrl_edas import EquivariantAugment, TranslationBounds, augment
-
-
-class Identity(Transform):
-    def forward(self, tensordict):
-        return tensordict
 
 
 class DrawOnly(Transform):
@@ -163,10 +159,10 @@ def main() -> None:
                 )
             for rb in rbs.values():
                 sample_seconds(rb, 20)
-            times = {name: [] for name in rbs}
-            for _ in range(args.repeats):
-                for name, rb in rbs.items():
-                    times[name].append(sample_seconds(rb, args.calls))
+            timers = {
+                name: functools.partial(sample_seconds, rb, args.calls) for name, rb in rbs.items()
+            }
+            times = interleaved(timers, args.repeats)
             med = {name: statistics.median(t) * 1e6 for name, t in times.items()}
             print(
                 f"{batch:>6} {dim:>4}"

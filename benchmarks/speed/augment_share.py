@@ -23,30 +23,21 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
 from _common import (
+    POINT_MASS_GOALS,
+    Identity,
     buffer,
+    crr_learner,
     crr_step_seconds,
     interleaved_medians,
     module_at_revision,
+    point_mass_bounds,
     point_mass_like,
 )
-from torchrl.envs.transforms import Transform
-from torchrl.objectives import SoftUpdate
 
-from torchrl_edas import (
-    CRRLoss,
-    EquivariantAugment,
-    TranslationBounds,
-    goal_conditioned_actor,
-    goal_conditioned_qvalue,
-)
+from torchrl_edas import EquivariantAugment
 
 KEYS = ["position", "velocity", "goal"]
-GOALS = {"goal": "position"}
-
-
-class Identity(Transform):
-    def forward(self, tensordict):
-        return tensordict
+GOALS = POINT_MASS_GOALS
 
 
 def main() -> None:
@@ -63,9 +54,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     data = point_mass_like(args.size)
-    bounds = TranslationBounds(
-        {"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
-    )
+    bounds = point_mass_bounds()
     transforms = {
         "identity": Identity(),
         "edas": EquivariantAugment(bounds, goal_keys=GOALS),
@@ -75,11 +64,9 @@ def main() -> None:
         transforms[f"edas@{args.baseline}"] = old(bounds, goal_keys=GOALS)
     rbs = {name: buffer(data, args.batch, t) for name, t in transforms.items()}
 
-    nets = {"in_keys": KEYS, "num_cells": tuple(args.num_cells), "goal_keys": GOALS}
-    loss = CRRLoss(goal_conditioned_actor(data, **nets), goal_conditioned_qvalue(data, **nets))
-    loss.make_value_estimator(gamma=0.99)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
-    updater = SoftUpdate(loss, tau=0.005)
+    loss, optimizer, updater = crr_learner(
+        data, in_keys=KEYS, num_cells=args.num_cells, goal_keys=GOALS
+    )
 
     def steps(n: int) -> float:
         return crr_step_seconds(loss, optimizer, updater, rbs["edas"], n)

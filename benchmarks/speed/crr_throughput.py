@@ -30,18 +30,17 @@ import importlib.util
 import os
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
-from _common import module_at_revision
+from _common import actor_and_qvalue, interleaved, module_at_revision, seconds_per_call
 from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import IQLLoss, SoftUpdate, TD3BCLoss
 
 from torchrl_edas import CRRLoss
@@ -66,16 +65,11 @@ def dataset() -> TensorDict:
 def networks() -> dict[str, nn.Module]:
     """The networks every loss shares (each loss gets deep copies of this initialisation)."""
     torch.manual_seed(0)
-    trunk = TensorDictModule(MLP(OBS, 2 * ACT, num_cells=CELLS), OBS_KEYS, ["params"])
-    split = TensorDictModule(NormalParamExtractor(), ["params"], ["loc", "scale"])
-    actor = ProbabilisticActor(
-        TensorDictSequential(trunk, split), in_keys=["loc", "scale"], distribution_class=TanhNormal
-    )
+    actor, qvalue = actor_and_qvalue(OBS_KEYS, OBS, ACT, CELLS)
     det = TensorDictSequential(
         TensorDictModule(MLP(OBS, ACT, num_cells=CELLS), OBS_KEYS, ["param"]),
         TensorDictModule(nn.Tanh(), ["param"], ["action"]),
     )
-    qvalue = ValueOperator(MLP(OBS + ACT, 1, num_cells=CELLS), in_keys=[*OBS_KEYS, "action"])
     value = ValueOperator(MLP(OBS, 1, num_cells=CELLS), in_keys=OBS_KEYS)
     return {"actor": actor, "det_actor": det, "qvalue": qvalue, "value": value}
 
@@ -253,10 +247,7 @@ class FindSpecMemoized:
 
 
 def updates_per_second(step, steps: int) -> float:
-    start = time.perf_counter()
-    for _ in range(steps):
-        step()
-    return steps / (time.perf_counter() - start)
+    return 1 / seconds_per_call(step, steps)
 
 
 def configurations(
@@ -305,10 +296,10 @@ def main() -> None:
         torch.set_num_threads(threads)
         for step in steps.values():
             updates_per_second(step, args.warmup)
-        rates = {key: [] for key in steps}
-        for _ in range(args.repeats):
-            for key, step in steps.items():
-                rates[key].append(updates_per_second(step, args.steps))
+        rate = functools.partial(updates_per_second, steps=args.steps)
+        rates = interleaved(
+            {key: functools.partial(rate, s) for key, s in steps.items()}, args.repeats
+        )
         med = {key: statistics.median(r) for key, r in rates.items()}
         print(
             f"\n{threads} thread(s), batch {BATCH}, MLPs {CELLS}, median of {args.repeats}"

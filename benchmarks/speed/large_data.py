@@ -33,7 +33,7 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the repository
 EPISODE = 250
 CHUNK = 1 << 16
 STATE_KEYS = ["position", "velocity"]
@@ -140,10 +140,11 @@ def dataset(size: int):
 
 def sweep_config(size: int, steps: int, output_dir: str):
     """A one-cell sweep (EDAS CRR, seed 0) on the synthetic task, at the sweep's widths."""
-    from torchrl_edas.experiments.sweep import SWEEP_TASKS, SweepConfig, SweepTask
+    from torchrl_edas.experiments.recipes import RECIPES, TaskRecipe
+    from torchrl_edas.experiments.sweep import SweepConfig
     from torchrl_edas.experiments.tasks import PointMassTask
 
-    SWEEP_TASKS["synthetic"] = SweepTask(
+    RECIPES["synthetic"] = TaskRecipe(
         task=PointMassTask,
         dataset=lambda n, seed: dataset(n * EPISODE),
         eval_steps=300,

@@ -22,25 +22,19 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
-from _common import buffer, crr_step_seconds, interleaved_medians, maze_run
-from torchrl.envs.transforms import Transform
-from torchrl.objectives import SoftUpdate
-
-from torchrl_edas import (
-    CRRLoss,
-    EquivariantAugment,
-    ValidityCheck,
-    goal_conditioned_actor,
-    goal_conditioned_qvalue,
+from _common import (
+    Identity,
+    buffer,
+    crr_learner,
+    crr_step_seconds,
+    interleaved_medians,
+    maze_run,
 )
+
+from torchrl_edas import EquivariantAugment, ValidityCheck
 
 GOALS = {"desired_goal": ("observation", [0, 1]), "achieved_goal": ("observation", [0, 1])}
 IN_KEYS = ["observation", "desired_goal"]
-
-
-class Identity(Transform):
-    def forward(self, tensordict):
-        return tensordict
 
 
 def main() -> None:
@@ -73,11 +67,9 @@ def main() -> None:
         if "validity" in name
     }
 
-    nets = {"in_keys": IN_KEYS, "num_cells": tuple(config["num_cells"]), "goal_keys": GOALS}
-    loss = CRRLoss(goal_conditioned_actor(data, **nets), goal_conditioned_qvalue(data, **nets))
-    loss.make_value_estimator(gamma=0.99)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
-    updater = SoftUpdate(loss, tau=0.005)
+    loss, optimizer, updater = crr_learner(
+        data, in_keys=IN_KEYS, num_cells=config["num_cells"], goal_keys=GOALS
+    )
     full = rbs["edas+validity, 1 redraws"]
 
     def steps(n: int) -> float:

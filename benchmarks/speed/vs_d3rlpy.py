@@ -14,18 +14,22 @@ interleaved repeat after repeat, medians compared:
 - ``full``: sample a batch, then the update (d3rlpy's ``ReplayBuffer.sample_transition_batch``;
   ours: a TorchRL ``TensorDictReplayBuffer`` with ``EquivariantAugment``).
 
+Without d3rlpy installed (or with ``--no-d3rlpy``) it says so and times our side alone.
+
 ``--compiled`` adds both learners compiled: d3rlpy's ``compile_graph=True`` and ours with
 ``torch.compile`` of the loss's forward, as ``TrainConfig(compile=True)`` (the optimizer
 and the target update stay eager).
 
     pip install d3rlpy==2.8.1   # or: pip install -e ".[benchmarks]"
     python benchmarks/speed/vs_d3rlpy.py [--num-cells 128 128] [--repeats 10] [--steps 20] \
-        [--compiled]
+        [--warmup 20] [--transitions 30000] [--compiled] [--no-d3rlpy]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import importlib.util
 import statistics
 import sys
 import time
@@ -36,7 +40,14 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
-from _common import point_mass_like
+from _common import (
+    POINT_MASS_GOALS,
+    crr_update,
+    interleaved,
+    point_mass_bounds,
+    point_mass_like,
+    seconds_per_call,
+)
 from tensordict import TensorDict
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -45,7 +56,6 @@ from torchrl.objectives import SoftUpdate
 from torchrl_edas import (
     CRRLoss,
     EquivariantAugment,
-    TranslationBounds,
     goal_conditioned_actor,
     goal_conditioned_qvalue,
 )
@@ -66,7 +76,7 @@ class Ours:
         fast: bool = False,
         torchrl_soft_update: bool = False,
     ) -> None:
-        nets = {"in_keys": KEYS, "num_cells": cells, "goal_keys": {"goal": "position"}}
+        nets = {"in_keys": KEYS, "num_cells": cells, "goal_keys": POINT_MASS_GOALS}
         actor = goal_conditioned_actor(data, **nets)
         qvalue = goal_conditioned_qvalue(data, **nets)
         for net in (actor, qvalue):  # d3rlpy's encoders use ReLU; TorchRL's MLP, Tanh
@@ -83,21 +93,15 @@ class Ours:
             self.updater = SoftUpdate(self.loss, tau=0.005)
         else:
             self.updater = soft_update(self.loss, 0.005)
-        self.rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), batch_size=BATCH)
+        self.rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=BATCH)
         self.rb.extend(data)
-        bounds = TranslationBounds(
-            {"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
-        )
-        self.rb.append_transform(EquivariantAugment(bounds, goal_keys={"goal": "position"}))
+        transform = EquivariantAugment(point_mass_bounds(), goal_keys=POINT_MASS_GOALS)
+        self.rb.append_transform(transform)
         self.batch = self.rb.sample()
 
     def update(self, batch=None) -> None:
-        out = self.forward(self.batch if batch is None else batch)
-        total = out["loss_actor"] + out["loss_qvalue"]
-        self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        self.optimizer.step()
-        self.updater.step()
+        batch = self.batch if batch is None else batch
+        crr_update(self.forward, self.optimizer, self.updater, batch)
 
     def full(self) -> None:
         self.update(self.rb.sample())
@@ -137,35 +141,37 @@ class D3rlpy:
         self.update(self.dataset.sample_transition_batch(BATCH))
 
 
-def seconds(fn, steps: int) -> float:
-    start = time.perf_counter()
-    for _ in range(steps):
-        fn()
-    return (time.perf_counter() - start) / steps
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--steps", type=int, default=20, help="steps per repeat")
     parser.add_argument("--warmup", type=int, default=20, help="steps before timing")
+    parser.add_argument("--transitions", type=int, default=N, help="in trajectories of 300")
     parser.add_argument("--compiled", action="store_true")
+    parser.add_argument("--no-d3rlpy", action="store_true", help="time our side alone")
     args = parser.parse_args()
+    peer = not args.no_d3rlpy and importlib.util.find_spec("d3rlpy") is not None
+    if not peer and not args.no_d3rlpy:
+        print(
+            "d3rlpy is not installed (pip install d3rlpy==2.8.1, or the benchmarks extra): "
+            "timing our side alone, no ratio to d3rlpy",
+            file=sys.stderr,
+        )
     torch.set_num_threads(1)
     torch.manual_seed(0)
     np.random.seed(0)  # noqa: NPY002 - d3rlpy's sampler draws from NumPy's global state
-    data = point_mass_like(N, LENGTH)
+    data = point_mass_like(args.transitions, LENGTH)
     cells = tuple(args.num_cells)
     learners = {
-        "d3rlpy": D3rlpy(data, cells, False),
+        **({"d3rlpy": D3rlpy(data, cells, False)} if peer else {}),
         "ours": Ours(data, cells, False),
         "ours, TorchRL SoftUpdate": Ours(data, cells, False, torchrl_soft_update=True),
         "ours fast": Ours(data, cells, False, fast=True),
     }
     if args.compiled:
         learners |= {
-            "d3rlpy compiled": D3rlpy(data, cells, True),
+            **({"d3rlpy compiled": D3rlpy(data, cells, True)} if peer else {}),
             "ours compiled": Ours(data, cells, True),
             "ours fast compiled": Ours(data, cells, True, fast=True),
         }
@@ -174,15 +180,15 @@ def main() -> None:
         start = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            seconds(learner.update, args.warmup)
-            seconds(learner.full, args.warmup)
+            seconds_per_call(learner.update, args.warmup)
+            seconds_per_call(learner.full, args.warmup)
         warm[name] = time.perf_counter() - start
-    times = {(name, kind): [] for name in learners for kind in ("update", "full")}
-    for _ in range(args.repeats):
-        for name, learner in learners.items():
-            for kind in ("update", "full"):
-                times[name, kind].append(seconds(getattr(learner, kind), args.steps))
-    med = {key: statistics.median(t) * 1e3 for key, t in times.items()}
+    timers = {
+        (name, kind): functools.partial(seconds_per_call, getattr(learner, kind), args.steps)
+        for name, learner in learners.items()
+        for kind in ("update", "full")
+    }
+    med = {key: statistics.median(t) * 1e3 for key, t in interleaved(timers, args.repeats).items()}
     print(
         f"torch {torch.__version__}, 1 thread, networks {cells}, batch {BATCH}, medians of "
         f"{args.repeats} interleaved repeats of {args.steps} steps"
@@ -193,7 +199,7 @@ def main() -> None:
             f"{med[name, 'full']:7.2f} ms (warm-up {warm[name]:.1f} s)"
         )
     for name in learners:
-        if name.startswith("ours"):
+        if name.startswith("ours") and peer:
             peer = "d3rlpy compiled" if "compiled" in name else "d3rlpy"
             print(
                 f"{name} / {peer} rate: update {med[peer, 'update'] / med[name, 'update']:.2f}x"

@@ -12,17 +12,22 @@ Writes ``bounds.json`` (every run's bounds per logged step, its loss terms, the 
 and ``bounds.png`` (bounds over iterations, Fig. 3a/3b style) to ``--out``.
 
     python benchmarks/studies/bound_fitting.py [--num-trajectories 100] [--seed 0] [--threads 1]
-        [--cache-dir DIR] [--out outputs/bound_fitting] [--noisy]
+        [--dynamics-steps 3000] [--bound-steps 1500] [--cache-dir DIR] [--out outputs/bound_fitting]
+        [--noisy]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import output_folder
 
 from torchrl_edas import BoundLearner, DynamicsModel, symmetry_report
 from torchrl_edas.experiments.tasks import noisy_point_mass_dataset, point_mass_dataset
@@ -32,17 +37,23 @@ KEYS = ["position", "velocity"]
 
 
 def fit_steps_1_and_2(
-    data, *, seed: int, objectives: list[str], scale_key: str | None = None
+    data,
+    *,
+    seed: int,
+    objectives: list[str],
+    scale_key: str | None = None,
+    dynamics_steps: int = 3000,
+    bound_steps: int = 1500,
 ) -> dict:
     """Step 1 once, then step 2 for each objective; timings in seconds."""
     start = time.perf_counter()
     model = DynamicsModel(state_keys=KEYS, scale_key=scale_key)
-    metrics = model.fit(data, seed=seed)
+    metrics = model.fit(data, steps=dynamics_steps, seed=seed)
     runs = {"dynamics": {**metrics, "seconds": time.perf_counter() - start}}
     for objective in objectives:
         start = time.perf_counter()
         learner = BoundLearner(state_keys=KEYS, objective=objective, scale_key=scale_key)
-        bounds = learner.fit(data, model, seed=seed)
+        bounds = learner.fit(data, model, steps=bound_steps, seed=seed)
         runs[objective] = {
             "seconds": time.perf_counter() - start,
             "bounds": bounds,
@@ -103,18 +114,20 @@ def main() -> None:
     parser.add_argument("--num-trajectories", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--dynamics-steps", type=int, default=3000, help="step 1's updates")
+    parser.add_argument("--bound-steps", type=int, default=1500, help="step 2's updates")
     parser.add_argument("--cache-dir", default=None)
     parser.add_argument("--out", default="outputs/bound_fitting")
     parser.add_argument("--noisy", action="store_true", help="also the noisy Point Mass")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.out)
+    budget = {"dynamics_steps": args.dynamics_steps, "bound_steps": args.bound_steps}
 
     start = time.perf_counter()
     data = point_mass_dataset(args.num_trajectories, seed=args.seed, cache_dir=args.cache_dir)
     collect_s = time.perf_counter() - start
-    runs = fit_steps_1_and_2(data, seed=args.seed, objectives=["equivariance", "entropy"])
+    runs = fit_steps_1_and_2(data, seed=args.seed, objectives=["equivariance", "entropy"], **budget)
     fit_s = runs["dynamics"]["seconds"] + runs["equivariance"]["seconds"]
     result = {
         "command": vars(args),
@@ -150,7 +163,11 @@ def main() -> None:
         # A model of the mean only, then one that also predicts its noise (scale_key).
         for scale_key in (None, "next_scale"):
             runs = fit_steps_1_and_2(
-                noisy, seed=args.seed, objectives=["relative", "equivariance"], scale_key=scale_key
+                noisy,
+                seed=args.seed,
+                objectives=["relative", "equivariance"],
+                scale_key=scale_key,
+                **budget,
             )
             model = "noise-aware model" if scale_key else "mean model"
             result["noisy"][model] = {"dynamics": runs["dynamics"]}

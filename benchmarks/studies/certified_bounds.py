@@ -1,8 +1,8 @@
 """Learned against certified bounds on Reacher and Point Mass, seed by seed (issue: "bounds you
 can trust").
 
-For each task and seed: the example's dataset (100 trajectories), step 1's dynamics model and
-step 2's bounds (Eq. 2), an ensemble of ``--ensemble`` dynamics models (step 1's and more
+For each task and seed: the example's dataset (``--num-trajectories``, 100), step 1's dynamics
+model and step 2's bounds (Eq. 2), an ensemble of ``--ensemble`` dynamics models (step 1's and more
 fitted like it) and the certificate of :func:`torchrl_edas.certify_bounds` on held-out data
 (``--held-out`` fresh trajectories of seed ``1000 + seed``). Prints each dimension's learned and
 certified width against the data's range, the claims (Reacher: wrist below 2% of its range,
@@ -11,7 +11,8 @@ collapse) and writes ``certified_bounds.json`` and ``.png`` to ``--out``. Stages
 ``--cache`` (a re-run reuses them).
 
     python benchmarks/studies/certified_bounds.py [--tasks reacher point_mass] [--seeds 0 1 2]
-        [--ensemble 4] [--held-out 20] [--threads 1] [--cache runs/certified_bounds]
+        [--ensemble 4] [--held-out 20] [--num-trajectories 100] [--dynamics-steps 3000]
+        [--bound-steps 1500] [--threads 1] [--cache runs/certified_bounds]
         [--out benchmarks/results]
 """
 
@@ -20,19 +21,33 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
 import torch
 from matplotlib.figure import Figure
 
-from torchrl_edas.experiments.pipeline import certify_learned, learn_bounds
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import CERTIFIED_TASKS, output_folder
+
+from torchrl_edas import BoundLearner, DynamicsModel
+from torchrl_edas.experiments.pipeline import (
+    calibrated_check,
+    certify,
+    fit_bounds,
+    fit_dynamics,
+    fit_ensemble,
+)
 from torchrl_edas.experiments.plots import save_figure
+from torchrl_edas.experiments.recipes import RECIPES
+from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.experiments.stages import Stages
-from torchrl_edas.experiments.sweep import STATE_KEYS, SWEEP_TASKS
 from torchrl_edas.experiments.tasks import PointMassTask
 
-TASKS = ("reacher", "point_mass")  # built as the sweep and the examples build them
+STATE_KEYS = ["position", "velocity"]  # the certified tasks' (Point Mass, Reacher)
+
+TASKS = CERTIFIED_TASKS
 # The shoulder is an angle: translated past pi it is the state it is (ReacherTask.periodic).
 
 
@@ -42,6 +57,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--ensemble", type=int, default=4)
     parser.add_argument("--held-out", type=int, default=20, help="held-out trajectories")
+    parser.add_argument("--num-trajectories", type=int, default=100, help="the dataset's")
     parser.add_argument("--dynamics-steps", type=int, default=3000)
     parser.add_argument("--bound-steps", type=int, default=1500)
     parser.add_argument("--threads", type=int, default=1)
@@ -53,19 +69,26 @@ def main() -> None:
     for task in args.tasks:
         for seed in args.seeds:
             start = time.perf_counter()
-            data = SWEEP_TASKS[task].dataset(100, seed=seed, cache_dir=Path(args.cache) / "data")
-            held = SWEEP_TASKS[task].dataset(args.held_out, seed=1000 + seed)
+            recipe = RECIPES[task]
+            data = recipe.dataset(
+                args.num_trajectories, seed=seed, cache_dir=Path(args.cache) / "data"
+            )
+            held = recipe.held_out(args.held_out, Seeds(seed))
             stages = Stages(Path(args.cache) / f"{task}-{seed}", {"seed": seed})
-            fit = learn_bounds(
-                stages, data, state_keys=STATE_KEYS, dynamics_steps=args.dynamics_steps,
-                bound_steps=args.bound_steps, ablation=None, seed=seed, progress=False,
-            )  # fmt: skip
-            cert = certify_learned(
-                stages, held, fit["bounds"], fit["model"], data, ensemble=args.ensemble,
-                dynamics_steps=args.dynamics_steps, periods=SWEEP_TASKS[task].periods, seed=seed,
-                progress=False,
-            )  # fmt: skip
-            learned, certified = fit["bounds"], cert["bounds"]
+            fit = {"seed": seed, "progress": False}
+            model = fit_dynamics(
+                stages, DynamicsModel(state_keys=STATE_KEYS), data, steps=args.dynamics_steps, **fit
+            )
+            learner = BoundLearner(state_keys=STATE_KEYS)
+            learned = fit_bounds(stages, learner, data, model, steps=args.bound_steps, **fit).bounds
+            models = fit_ensemble(
+                stages, model, data, size=args.ensemble, steps=args.dynamics_steps, **fit
+            )
+            check = calibrated_check(
+                models, held, data, state_keys=STATE_KEYS, periods=recipe.periods
+            )
+            certificate = certify(stages, learned, held, check, seed=seed)
+            certified = certificate.bounds
             states = torch.cat([data[k] for k in STATE_KEYS], -1)
             span = (states.amax(0) - states.amin(0)).tolist()
             widths = [(h - lo) for lo, h in zip(*learned.flat(), strict=True)]
@@ -85,8 +108,7 @@ def main() -> None:
                 )
             claims[f"{task}-{seed}"] = _claims(task, certified, span)
             print(f"\n{task} seed {seed} ({time.perf_counter() - start:.0f} s)")
-            lines = cert["certificate"]
-            print(_report(lines))
+            print(_report(certificate.to_dict()))
     print(f"\n{'task':<11}{'seed':>5}  {'dim':<12}{'span':>8}{'learned':>10}{'':>8}"
           f"{'certified':>11}{'':>8}")  # fmt: skip
     for r in rows:
@@ -99,8 +121,7 @@ def main() -> None:
     for run, checks in claims.items():
         for name, ok in checks.items():
             print(f"{run:<14} {name:<44} {'holds' if ok else 'FAILS'}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.out)
     numbers = {"settings": vars(args), "rows": rows, "claims": claims}
     (out / "certified_bounds.json").write_text(json.dumps(numbers, indent=2))
     save_figure(_figure(rows), out / "certified_bounds", numbers)

@@ -12,33 +12,40 @@ trajectories, prints:
 - ``ensemble``: the share whose error grows by more than the ensemble's disagreement does
   (what :func:`torchrl_edas.certify_bounds` tests).
 
-    python benchmarks/studies/certify_statistics.py [--seed 0] [--held-out 100]
-        [--cache runs/certified_bounds]
+    python benchmarks/studies/certify_statistics.py [--tasks reacher point_mass] [--seed 0]
+        [--held-out 100] [--widths 9] [--cache runs/certified_bounds]
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import torch
 
-from torchrl_edas import TranslationBounds, ValidityCheck, uniform_offsets
-from torchrl_edas.experiments.stages import load_stage
-from torchrl_edas.experiments.sweep import STATE_KEYS, SWEEP_TASKS
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import CERTIFIED_TASKS
 
-TASKS = ("reacher", "point_mass")  # built as the sweep and the examples build them
+from torchrl_edas import TranslationBounds, ValidityCheck, uniform_offsets
+from torchrl_edas.experiments.recipes import RECIPES
+from torchrl_edas.experiments.seeds import Seeds
+from torchrl_edas.experiments.stages import load_stage
+
+STATE_KEYS = ["position", "velocity"]  # the certified tasks' (Point Mass, Reacher)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--tasks", nargs="+", choices=CERTIFIED_TASKS, default=CERTIFIED_TASKS)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--held-out", type=int, default=100)
+    parser.add_argument("--widths", type=int, default=9, help="scales 1, 1/2, ... of each")
     parser.add_argument("--cache", default="runs/certified_bounds")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    for task in TASKS:
-        build = SWEEP_TASKS[task].dataset
+    for task in args.tasks:
+        recipe = RECIPES[task]
         folder = Path(args.cache) / f"{task}-{args.seed}"
         if not (folder / "stages" / "ensemble").exists():
             raise SystemExit(
@@ -46,8 +53,8 @@ def main() -> None:
             )
         ensemble = load_stage(folder, "ensemble", kind="torch")
         bounds = TranslationBounds(**load_stage(folder, "bounds")["bounds"])
-        held = build(args.held_out, seed=1000 + args.seed)
-        periods = SWEEP_TASKS[task].periods
+        held = recipe.held_out(args.held_out, Seeds(args.seed))
+        periods = recipe.periods
         checks = {
             "one": ValidityCheck(ensemble.models[:1], state_keys=STATE_KEYS, periods=periods),
             "all": ValidityCheck(ensemble.models, state_keys=STATE_KEYS, periods=periods),
@@ -63,7 +70,7 @@ def main() -> None:
         print(f"\n{task}, seed {args.seed}, {n} held-out transitions")
         print(f"{'dim':<12}{'width':>10}{'mean':>10}{'1 model':>10}{'ensemble':>10}")
         for d, name in enumerate(names):
-            for k in range(9):
+            for k in range(args.widths):
                 scale = torch.zeros_like(low)
                 scale[d] = 2.0**-k
                 offsets = uniform_offsets(low * scale, high * scale, n, gen)

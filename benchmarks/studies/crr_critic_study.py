@@ -21,6 +21,8 @@ records, on a fixed batch of the data, what the exp / binary weights are made of
   (where the simulated A is not exactly 0) say whether the critic's advantage carries it.
 
     python benchmarks/studies/crr_critic_study.py [--steps 3000] [--configs bc exp binary ...]
+        [--probe-every 500] [--cells 256] [--simulate 512] [--num-trajectories 100]
+        [--eval-goals 50] [--breakdown] [--out crr_critic_study]
 
 Writes ``crr_critic_study.json`` and ``crr_critic_study.png`` to ``--out``, and CSV logs.
 """
@@ -29,22 +31,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import matplotlib
 import torch
 from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import step_mdp
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import HardUpdate, SoftUpdate
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
 from torchrl_edas import CRRLoss
-from torchrl_edas.experiments.evaluation import Evaluator
+from torchrl_edas.experiments.evaluation import GoalEnvEvaluator
 from torchrl_edas.experiments.tasks import (
     GoalEnv,
     PointMassTask,
@@ -54,6 +55,9 @@ from torchrl_edas.experiments.tasks import (
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import actor_and_qvalue, crr_update, output_folder
 
 OBS_KEYS = ["position", "velocity", "goal"]
 # name -> (CRRLoss keywords, discount, target updater)
@@ -70,13 +74,8 @@ CONFIGS = {
 
 
 def networks(cells: int):
-    trunk = TensorDictModule(MLP(6, 4, num_cells=[cells, cells]), OBS_KEYS, ["params"])
-    split = TensorDictModule(NormalParamExtractor(), ["params"], ["loc", "scale"])
-    actor = ProbabilisticActor(
-        TensorDictSequential(trunk, split), in_keys=["loc", "scale"], distribution_class=TanhNormal
-    )
-    qvalue = ValueOperator(MLP(8, 1, num_cells=[cells, cells]), in_keys=[*OBS_KEYS, "action"])
-    return actor, qvalue
+    """The actor and critic: two hidden layers of ``cells`` on position, velocity and goal."""
+    return actor_and_qvalue(OBS_KEYS, 6, 2, [cells, cells])
 
 
 def mc_return(data: TensorDict, gamma: float, steps: int) -> torch.Tensor:
@@ -242,11 +241,7 @@ def run(name, data, returns, probe, evaluator, args, logger) -> dict:
     history = []
     start = time.perf_counter()
     for step in tqdm(range(1, args.steps + 1), desc=name, mininterval=10):
-        out = loss(rb.sample())
-        optim.zero_grad()
-        (out["loss_actor"] + out["loss_qvalue"]).backward()
-        optim.step()
-        updater.step()
+        crr_update(loss, optim, updater, rb.sample())
         if step % args.probe_every == 0 or step == args.steps:
             diag = {"step": step, **diagnostics(loss, probe, returns[name])}
             history.append(diag)
@@ -300,23 +295,24 @@ def main() -> None:
         "--breakdown", action="store_true", help="also break A down by kind of state"
     )
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--num-trajectories", type=int, default=100)
+    parser.add_argument("--eval-goals", type=int, default=50, help="train-goal episodes")
     parser.add_argument("--cache-dir", default=None, help="where point_mass_dataset caches")
     parser.add_argument("--out", default="crr_critic_study")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.out)
 
     task = PointMassTask()
-    trajectories = 100
+    trajectories = args.num_trajectories
     # float64, as dm_control gives it: CRRLoss casts to the networks' dtype on entry.
     data = point_mass_dataset(trajectories, cache_dir=args.cache_dir)
     steps = len(data) // trajectories  # stored trajectory after trajectory
     probe_idx = torch.randperm(len(data), generator=torch.Generator().manual_seed(1))[:2048]
     probe = data[probe_idx]
     returns = {name: mc_return(data, CONFIGS[name][1], steps)[probe_idx] for name in args.configs}
-    goals = task.sample_goals(50, split="train")
-    evaluator = Evaluator(task, goals, steps=300, seed=args.seed)
+    goals = task.sample_goals(args.eval_goals, split="train")
+    evaluator = GoalEnvEvaluator(task, goals, steps=300, seed=args.seed)
     logger = CSVLogger(exp_name="crr_critic_study", log_dir=str(out))
     results = {}
     for name in args.configs:

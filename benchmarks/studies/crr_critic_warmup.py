@@ -7,6 +7,7 @@ more updates with each weighting. Prints and writes, for the warm-up and each we
 train-goal success, the critic's diagnostics and its advantage against the simulated one.
 
     python benchmarks/studies/crr_critic_warmup.py [--warmup 15000] [--switch 3000] [--out DIR]
+        [--num-trajectories 100] [--simulate 512] [--eval-goals 50]
 """
 
 from __future__ import annotations
@@ -14,16 +15,20 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import sys
 import time
 from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import crr_update, output_folder
 from crr_critic_study import critic_vs_simulation, diagnostics, mc_return, networks
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import SoftUpdate
 
 from torchrl_edas import CRRLoss
-from torchrl_edas.experiments.evaluation import Evaluator
+from torchrl_edas.experiments.evaluation import GoalEnvEvaluator
 from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
 
 WEIGHTINGS = {
@@ -36,30 +41,30 @@ WEIGHTINGS = {
 
 def train(loss, optim, updater, rb, steps: int) -> None:
     for _ in range(steps):
-        out = loss(rb.sample())
-        optim.zero_grad()
-        (out["loss_actor"] + out["loss_qvalue"]).backward()
-        optim.step()
-        updater.step()
+        crr_update(loss, optim, updater, rb.sample())
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--warmup", type=int, default=15000)
     parser.add_argument("--switch", type=int, default=3000)
+    parser.add_argument("--num-trajectories", type=int, default=100)
+    parser.add_argument("--simulate", type=int, default=512, help="probe states simulated")
+    parser.add_argument("--eval-goals", type=int, default=50, help="train-goal episodes")
     parser.add_argument("--cache-dir", default=None)
     parser.add_argument("--out", default="crr_critic_warmup")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.out)
 
     task = PointMassTask()
-    data = point_mass_dataset(100, cache_dir=args.cache_dir)
+    data = point_mass_dataset(args.num_trajectories, cache_dir=args.cache_dir)
     returns = mc_return(data, 0.99, 300)
     idx = torch.randperm(len(data), generator=torch.Generator().manual_seed(1))[:2048]
     probe = data[idx]
-    evaluator = Evaluator(task, task.sample_goals(50, split="train"), steps=300, seed=0)
+    evaluator = GoalEnvEvaluator(
+        task, task.sample_goals(args.eval_goals, split="train"), steps=300, seed=0
+    )
     torch.manual_seed(0)
     loss = CRRLoss(*networks(128), beta=1e6)
     loss.make_value_estimator(gamma=0.99)
@@ -78,7 +83,7 @@ def main() -> None:
 
     def measure(current: CRRLoss, tag: str) -> None:
         diag = diagnostics(current, probe, returns[idx].float())
-        versus = critic_vs_simulation(current, task, probe[:512], 0.99)
+        versus = critic_vs_simulation(current, task, probe[: args.simulate], 0.99)
         with current.actor_network_params.to_module(current.actor_network):
             success = evaluator(current.actor_network)["success_rate"]
         results[tag] = {"success_rate": success, **diag, **versus}

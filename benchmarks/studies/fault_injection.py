@@ -35,7 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the repository
 SCRIPT = ROOT / "examples" / "crr_point_mass.py"
 ARGS = ["--quick", "--no-progress", "--workers", "1", "--logger", ""]
 

@@ -8,25 +8,30 @@ criterion: x width at most half the y width) and writes ``noisy_bounds_sweep.jso
 ``noisy_bounds_sweep.png`` to ``--out``.
 
     python benchmarks/studies/noisy_bounds_sweep.py [--seeds 0 1 2] [--lambda-e 3e-3]
-        [--trajectory-steps 300] [--num-trajectories 100] [--threads 1] [--out benchmarks/results]
+        [--trajectory-steps 300] [--num-trajectories 100] [--dynamics-steps 3000]
+        [--bound-steps 1500] [--threads 1] [--out benchmarks/results]
 
-The defaults are the example's data. 300 steps leave 80% of the transitions still at (0, 0),
-on the noise boundary; ``--trajectory-steps 100`` shows what shorter trajectories do to the
-bounds, ``--settle-steps K`` what ending each trajectory K steps after it reaches the goal
-does. Each seed's data are summarized first: when the trajectories first come within 0.02 of
-the goal, and the share of transitions within 0.05 of x = 0.
-``--data-only`` stops after that summary.
+The defaults are the example's data. At 300 steps most transitions are at rest at (0, 0), on
+the noise boundary (the shares measured: docs/results.md, Noisy Point Mass);
+``--trajectory-steps 100`` shows what shorter trajectories do to the bounds,
+``--settle-steps K`` what ending each trajectory K steps after it reaches the goal does. Each
+seed's data are summarized first: when the trajectories first come within 0.02 of the goal,
+and the share of transitions within 0.05 of x = 0. ``--data-only`` stops after that summary.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import sys
 import time
 from pathlib import Path
 
 import torch
 from matplotlib.figure import Figure
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import output_folder
 
 from torchrl_edas import BoundLearner, DynamicsModel
 from torchrl_edas.experiments.plots import save_figure
@@ -43,12 +48,13 @@ def main() -> None:
     parser.add_argument("--num-trajectories", type=int, default=100)
     parser.add_argument("--settle-steps", type=int, default=None)
     parser.add_argument("--data-only", action="store_true", help="only summarize the data")
+    parser.add_argument("--dynamics-steps", type=int, default=3000, help="step 1's updates")
+    parser.add_argument("--bound-steps", type=int, default=1500, help="step 2's updates")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.out)
     rows = []
     print(f"{'seed':>4} {'tolerance':>9} {'contain 0':>9} {'lambda_e':>8}  x interval        "
           f"y interval        x/y")  # fmt: skip
@@ -63,7 +69,7 @@ def main() -> None:
         if args.data_only:
             continue
         model = DynamicsModel(state_keys=KEYS, scale_key="next_scale")
-        model.fit(data, seed=seed, progress=False)
+        model.fit(data, steps=args.dynamics_steps, seed=seed, progress=False)
         for tolerance, contain, lambda_e in itertools.product(
             ("shared", "per_dim"), (True, False), args.lambda_e
         ):
@@ -76,7 +82,7 @@ def main() -> None:
                 contain_identity=contain,
                 lambda_e=lambda_e,
             )
-            bounds = learner.fit(data, model, seed=seed, progress=False)
+            bounds = learner.fit(data, model, steps=args.bound_steps, seed=seed, progress=False)
             (x_lo, y_lo), (x_hi, y_hi) = (b.tolist() for b in bounds["position"])
             x, y = x_hi - x_lo, y_hi - y_lo
             rows.append(

@@ -18,9 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import output_folder
 
 from torchrl_edas.experiments.evaluation import split_evaluators
 from torchrl_edas.experiments.tasks import PointMassTask, ReacherTask
@@ -85,9 +89,9 @@ def main() -> None:
                 f"95% [{row['ci95'][0]:+.3f}, {row['ci95'][1]:+.3f}], better on "
                 f"{row['better_share']:.0%}, worse on {row['worse_share']:.0%} of {len(diff)}"
             )
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"paired_gain_{args.example}.json").write_text(json.dumps(rows, indent=2))
+    (output_folder(args.out) / f"paired_gain_{args.example}.json").write_text(
+        json.dumps(rows, indent=2)
+    )
 
 
 if __name__ == "__main__":

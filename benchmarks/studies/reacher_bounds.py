@@ -5,21 +5,26 @@ The paper (Fig. 4) translates only the shoulder angle. For each seed, dynamics b
 ``lambda_e``, fits a DynamicsModel and BoundLearner (Eq. 2 by default; ``--objective
 relative`` for Eq. 4, with ``--tolerance``) on the 100-trajectory dataset and prints each
 angle's width against its range in the data and the wrist against the shoulder. Writes
-``<stem>.json`` and ``<stem>.png`` to ``--out``.
+``<stem>.json`` (each row with its bounds) and ``<stem>.png`` to ``--out``.
 
     python benchmarks/studies/reacher_bounds.py [--seeds 0] [--dynamics-steps 3000 10000]
         [--lambda-e 3e-3] [--objective equivariance] [--tolerance shared] [--threads 1]
-        [--out benchmarks/results] [--stem reacher_bounds]
+        [--num-trajectories 100] [--bound-steps 1500] [--out benchmarks/results]
+        [--stem reacher_bounds]
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
 import torch
 from matplotlib.figure import Figure
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import output_folder
 
 from torchrl_edas import BoundLearner, DynamicsModel
 from torchrl_edas.experiments.plots import save_figure
@@ -36,15 +41,16 @@ def main() -> None:
     parser.add_argument("--objective", choices=["equivariance", "relative"], default="equivariance")
     parser.add_argument("--tolerance", choices=["shared", "per_dim"], default="shared")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--num-trajectories", type=int, default=100)
+    parser.add_argument("--bound-steps", type=int, default=1500, help="step 2's updates")
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--stem", default="reacher_bounds", help="output file name, no suffix")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.out)
     rows = []
     for seed in args.seeds:
-        data = reacher_dataset(100, seed=seed, progress=False)
+        data = reacher_dataset(args.num_trajectories, seed=seed, progress=False)
         span = (data["position"].amax(0) - data["position"].amin(0)).tolist()
         for steps in args.dynamics_steps:
             start = time.perf_counter()
@@ -58,7 +64,7 @@ def main() -> None:
                     lambda_e=lambda_e,
                     tolerance=args.tolerance,
                 )
-                bounds = learner.fit(data, model, seed=seed, progress=False)
+                bounds = learner.fit(data, model, steps=args.bound_steps, seed=seed, progress=False)
                 shoulder, wrist = bounds.width["position"].tolist()
                 row = {
                     "seed": seed,
@@ -74,6 +80,7 @@ def main() -> None:
                         bounds.width["velocity"]
                         / (data["velocity"].amax(0) - data["velocity"].amin(0))
                     ).tolist(),
+                    "bounds": bounds.to_dict(),
                     "seconds": time.perf_counter() - start,
                 }
                 rows.append(row)
