@@ -82,6 +82,7 @@ def test_actor_without_distribution_raises():
 def test_forward_outputs_and_gradients():
     loss = _loss()
     data = _batch()
+    torch.manual_seed(1)
     out = loss(data)
     assert set(out.keys()) == set(loss.out_keys)
     assert all(v.shape == () and torch.isfinite(v) for v in out.values())
@@ -91,7 +92,12 @@ def test_forward_outputs_and_gradients():
         grads = [p.grad for p in params.values(True, True)]
         assert all(g is not None and torch.isfinite(g).all() for g in grads)
         assert any(g.abs().sum() > 0 for g in grads)
-    assert data["td_error"].shape == (16,) and (data["td_error"] >= 0).all()
+    # The priority is each element's worst critic's |Q - y| (the same target action draw).
+    torch.manual_seed(1)
+    _, critic = loss.qvalue_loss(data)
+    errors = critic["td_error"]
+    assert errors.shape == (2, 16) and (errors[0] != errors[1]).all()
+    torch.testing.assert_close(data["td_error"], errors.amax(0), rtol=0, atol=0)
 
 
 def test_the_callers_batch_gains_only_the_priority_key():
