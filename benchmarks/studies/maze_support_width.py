@@ -6,7 +6,7 @@ setting of ``support_next`` and ``support_goals`` (``--support-next``, ``--suppo
 whether the translated next state, and the translated goal, must lie in the grid too), the
 run's ensemble is recalibrated with that grid and 20 batches of 256 are translated by the box
 its ``edas_valid`` filters (``--redraws``), each translated transition replayed in the
-simulator (``translation_validity``); also the share of translated goals that lie in a free
+simulator (``replay_translations``); also the share of translated goals that lie in a free
 cell. Writes ``benchmarks/results/maze_support_width.json`` (``--name`` changes the file's
 name).
 
@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_comm
 from _common import maze_run, write_rows
 
 from torchrl_edas import EquivariantAugment, ValidityCheck
-from torchrl_edas.experiments.tasks import translation_validity
+from torchrl_edas.experiments.tasks import replay_translations
 from torchrl_edas.experiments.training import offline_buffer
 from torchrl_edas.utils import make_generator
 
@@ -64,23 +64,17 @@ def main() -> None:
                 generator=make_generator(seed=0),
             )  # fmt: skip
             rb = offline_buffer(data, batch_size=256, generator=make_generator(seed=0))
-            valid, moved, goals = [], [], []
-            for _ in range(args.batches):
-                raw = rb.sample()
-                batch = augment(raw.clone())
-                offset = batch["edas", "offset", "observation"]
-                translated = (offset != 0).any(-1)
-                valid.append(translation_validity(task, raw[translated], offset[translated]))
-                moved.append(translated)
-                goals.append(task.in_free_cell(batch["desired_goal"][translated].double()))
+            replay = replay_translations(task, rb.sample, augment, args.batches)
+            rates = replay.rates()
+            goals = task.in_free_cell(replay.augmented["desired_goal"].double())
             row = {
                 "run": path,
                 "support_width": width,
                 "support_next": support_next,
                 "support_goals": support_goals,
-                "valid": torch.cat(valid).double().mean().item(),
-                "translated": torch.cat(moved).double().mean().item(),
-                "goals_free": torch.cat(goals).double().mean().item(),
+                "valid": rates["valid"],
+                "translated": rates["translated"],
+                "goals_free": goals.double().mean().item(),
             }
             rows.append(row)
             print(f"{path:<24} width {width:<5} next {support_next:<3} goals {support_goals:<3} "

@@ -29,6 +29,7 @@ from torchrl_edas import TranslationBounds, uniform_offsets
 from torchrl_edas.experiments.tasks import (
     MazeTask,
     maze_dataset,
+    translation_admissible,
     translation_error,
     translation_validity,
 )
@@ -76,16 +77,13 @@ def measure(task, data, low, high, *, atol: float, seed: int) -> dict:
     error = translation_error(task, data, offsets)
     seconds = time.perf_counter() - start
     valid = translation_validity(task, data, offsets, atol=atol)
-    admissible = [
-        task.in_free_cell(data[key][:, :2] + offsets[:, :2])
-        for key in ("observation", ("next", "observation"))
-    ]
+    admissible = translation_admissible(task, data, offsets)
     return {
         "low": low.tolist(),
         "high": high.tolist(),
         "valid": valid.double().mean().item(),
         "reproduced": (error <= atol).double().mean().item(),
-        "admissible": (admissible[0] & admissible[1]).double().mean().item(),
+        "admissible": admissible.double().mean().item(),
         "median_error": error.median().item(),
         "transitions": n,
         "check_seconds": seconds,

@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 import torch
 
+from torchrl_edas import EquivariantAugment, TranslationBounds
+from torchrl_edas.experiments.evaluation import evaluate_splits
 from torchrl_edas.experiments.plots import plot_maze
 from torchrl_edas.experiments.tasks import (
     MazeEvaluator,
@@ -18,14 +20,13 @@ from torchrl_edas.experiments.tasks import (
     maze_expert_policy,
     maze_split_evaluators,
     ogbench_task_evaluator,
+    replay_translations,
     translation_error,
     translation_validity,
 )
-from torchrl_edas.experiments.tasks.maze import (
-    GYMNASIUM_SUCCESS_RADIUS,
-    _collect,
-    _Physics,
-)
+from torchrl_edas.experiments.tasks.maze import GYMNASIUM_SUCCESS_RADIUS
+from torchrl_edas.experiments.tasks.maze.data import _collect
+from torchrl_edas.experiments.tasks.maze.physics import MazePhysics
 from torchrl_edas.utils import make_generator
 
 OGBENCH = "pointmaze-medium-navigate-v0"
@@ -195,7 +196,7 @@ def test_physics_steps_bit_for_bit_as_the_env(tasks, env_id):
         observation = env.reset(seed=0)[0]["observation"]
     else:
         observation = env.reset(options={"task_id": 1})[0]
-    physics = _Physics(task, 1)
+    physics = MazePhysics(task, 1)
     physics.set_state(observation[None])
     rng = np.random.default_rng(0)
     speeds = []
@@ -378,6 +379,41 @@ def test_ground_truth_refuses_bad_shapes(tasks, umaze_data):
     assert translation_validity(task, umaze_data[:0], torch.zeros(0, 4)).shape == (0,)
 
 
+def _replay(task, data, low, high, batches=3):
+    """replay_translations over batches of 50 drawn from ``data``, translated by a box."""
+    generator = make_generator(seed=0)
+    bounds = TranslationBounds({"observation": (low, high)})
+    goals = {"desired_goal": ("observation", [0, 1]), "achieved_goal": ("observation", [0, 1])}
+    augment = EquivariantAugment(bounds, goal_keys=goals, generator=make_generator(seed=1))
+
+    def sample():
+        return data[torch.randint(len(data), (50,), generator=generator)]
+
+    return replay_translations(task, sample, augment, batches)
+
+
+def test_replay_translations_replays_exactly_the_translated_transitions(tasks, umaze_data):
+    task = tasks["PointMaze_UMaze-v3"]
+    still = _replay(task, umaze_data, [0.0] * 4, [0.0] * 4)
+    assert still.translated.shape == (150,) and not still.translated.any()
+    assert still.rates()["checked"] == 0 and len(still.augmented) == 0
+    # Velocity offsets are never valid (the ground truth's own test above): all replayed.
+    velocity = _replay(task, umaze_data, [0.0, 0.0, 0.05, 0.05], [0.0, 0.0, 0.1, 0.1])
+    assert velocity.translated.all() and velocity.rates()["checked"] == 150
+    assert velocity.rates()["valid"] < 0.01
+    # Positions only, a half-cell box: some translations hit a wall, some do not; the
+    # augmented rows are the translated ones, each with the offset it was replayed with.
+    half = _replay(task, umaze_data, [-0.5, -0.5, 0.0, 0.0], [0.5, 0.5, 0.0, 0.0])
+    assert 0.0 < half.rates()["valid"] < 1.0
+    offset = half.augmented["edas", "offset", "observation"]
+    assert len(half.valid) == len(half.augmented) == int(half.translated.sum())
+    assert (offset[:, :2] != 0).all(-1).all() and (offset[:, 2:] == 0).all()
+    again = _replay(task, umaze_data, [-0.5, -0.5, 0.0, 0.0], [0.5, 0.5, 0.0, 0.0])
+    assert torch.equal(again.valid, half.valid)  # seeded sample and augmentation
+    with pytest.raises(ValueError, match="batches must be a positive integer"):
+        _replay(task, umaze_data, [0.0] * 4, [0.0] * 4, batches=0)
+
+
 # ----- evaluation ------------------------------------------------------------------------
 
 
@@ -399,6 +435,46 @@ def test_evaluator_gives_the_expert_full_marks(tasks):
     result = evaluator(still)
     assert result["success_rate"] == 0.0 and result["normalized_return"] == 0.0
     evaluator.close()
+
+
+def test_success_is_any_step_and_the_last_step_has_its_own_name(tasks):
+    """The expert reaches the goal, then the ball is driven away: success at some step, not
+    at the last one; the headline success is the first (success_definition "any")."""
+    task = tasks["PointMaze_Open-v3"]
+    goals = task.sample_goals(3, split="test", generator=make_generator(seed=0))
+    starts = task.sample_starts(3, region="train", generator=make_generator(seed=1))
+    evaluator = MazeEvaluator(task, goals, starts, steps=250, num_envs=3)
+    expert, calls = maze_expert_policy(task), []
+
+    def reach_then_leave(td):
+        calls.append(None)
+        td = expert(td)
+        if len(calls) > 150:  # away from the test cells, toward the top-left corner
+            td.set("action", torch.tensor([-1.0, 1.0]).expand_as(td["action"]).clone())
+        return td
+
+    result = evaluator(reach_then_leave)
+    episodes = result["episodes"]
+    assert episodes["success_any"].all() and not episodes["success_final"].any()
+    assert torch.equal(episodes["success"], episodes["success_any"])
+    assert evaluator.success_definition == "any"
+    assert (result["success_rate"], result["success_final_rate"]) == (1.0, 0.0)
+    evaluator.close()
+
+
+def test_evaluate_splits_bins_maze_episodes_by_start_distance(tasks):
+    task = tasks["PointMaze_UMaze-v3"]
+    evaluators = maze_split_evaluators(task, episodes=6, steps=200, num_envs=6)
+    out = evaluate_splits(maze_expert_policy(task), evaluators, distance_bins=[2.0])
+    for split, evaluator in evaluators.items():
+        distance = (evaluator.starts[:, :2] - evaluator.goals).norm(dim=-1)
+        near = int((distance < 2.0).sum())
+        assert 0 < near < 6  # both bins hold episodes
+        groups = out[split]["by_start_distance"]
+        assert groups["bins"] == ["[0, 2)", "[2, inf)"]
+        assert groups["count"] == [near, 6 - near]
+        assert groups["success"] == [1.0, 1.0] and out[split]["success"] == 1.0
+        evaluator.close()
 
 
 def test_evaluator_refuses_bad_inputs_and_unreachable_goals(tasks):

@@ -1,15 +1,20 @@
-"""Evaluation of goal-conditioned policies: the evaluator, the train/test splits, their metrics.
+"""Evaluation of goal-conditioned policies: the protocol, the evaluators, the splits, their metrics.
 
-An :class:`Evaluator` runs a policy on fixed (start, goal) pairs; :func:`split_evaluators`
-builds the train and test splits the examples report; :func:`evaluate_splits` runs a policy
-on each and gathers success and normalized return, optionally by start-goal distance.
+:class:`Evaluator` is what every task's evaluator is: :class:`GoalEnvEvaluator` for the
+dm_control tasks (here) and :class:`~torchrl_edas.experiments.tasks.MazeEvaluator` for the
+Point Mazes (``tasks.maze``). :func:`split_evaluators` builds the train and test splits the
+dm_control examples report; :func:`evaluate_splits` runs a policy on each split of any
+evaluators and gathers success and normalized return, optionally by start-goal distance.
+
+This module imports the tasks, never the other way: the tasks' evaluators satisfy the
+protocol by their shape, and share :func:`summarize_episodes` from ``tasks.episodes``.
 """
 
 from __future__ import annotations
 
 import itertools
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -17,16 +22,78 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_edas.experiments.tasks.base import GoalTask
 from torchrl_edas.experiments.tasks.env import GoalEnv
+from torchrl_edas.experiments.tasks.episodes import SUCCESS_DEFINITIONS, summarize_episodes
 from torchrl_edas.experiments.tasks.scripted import scripted_policy
 from torchrl_edas.utils import make_generator
 
-__all__ = ["Evaluator", "evaluate", "evaluate_splits", "split_evaluators", "summarize_episodes"]
+__all__ = [
+    "SUCCESS_DEFINITIONS",
+    "Evaluator",
+    "GoalEnvEvaluator",
+    "evaluate",
+    "evaluate_splits",
+    "split_evaluators",
+    "summarize_episodes",
+]
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
 
-class Evaluator:
-    """Runs policies on fixed (start, goal) pairs in one batched env built once.
+@runtime_checkable
+class Evaluator(Protocol):
+    """What every task's evaluator is: fixed episodes (a start and a goal each), a policy in.
+
+    Satisfied by :class:`GoalEnvEvaluator` (dm_control tasks) and
+    :class:`~torchrl_edas.experiments.tasks.MazeEvaluator` (Point Mazes); ``isinstance(e,
+    Evaluator)`` checks the members below. Calling one runs a policy (a TensorDictModule,
+    or any ``td -> td`` writing the action) on its ``B`` episodes, deterministically and
+    without gradients, and returns :func:`summarize_episodes`' dict: ``success_rate``,
+    ``success_final_rate``, ``success_any_rate``, ``normalized_return`` and the per-episode
+    ``episodes`` TensorDict ``[B]``.
+
+    Success, two definitions with two names (per episode, then averaged):
+
+    - ``success_final``: the last state is within the task's success radius of the goal;
+    - ``success_any``: some state of the episode is.
+
+    ``success`` (and ``success_rate``) is the evaluator's headline, one of the two, named
+    by its ``success_definition``: ``"final"`` for :class:`GoalEnvEvaluator` (reach the goal
+    and stay there), ``"any"`` for ``MazeEvaluator`` (as Gymnasium-Robotics' and OGBench's
+    mazes count it). The normalized return is ``min(1, R / R_ref)``, ``R_ref`` the return
+    of the task's reference controller on the same episode.
+
+    Attributes:
+        initial: TensorDict ``[B]``, each episode's start state and goal, in the keys the
+            policy reads.
+        reference_return: ``[B]``, the reference controller's returns.
+        start_distance: float64 ``[B]``, each episode's distance from start to goal, in the
+            task's distance units.
+        success_definition: ``"final"`` or ``"any"`` (a key of :data:`SUCCESS_DEFINITIONS`).
+
+    Examples:
+        >>> from torchrl_edas.experiments.tasks import PointMassTask
+        >>> task = PointMassTask()
+        >>> evaluator = GoalEnvEvaluator(task, task.sample_goals(2), steps=200)
+        >>> isinstance(evaluator, Evaluator), evaluator.success_definition
+        (True, 'final')
+    """
+
+    initial: TensorDictBase
+    reference_return: torch.Tensor
+    success_definition: str
+
+    @property
+    def start_distance(self) -> torch.Tensor: ...
+
+    def __call__(self, policy: Policy) -> dict: ...
+
+    def close(self) -> None: ...
+
+
+class GoalEnvEvaluator:
+    """Runs policies on fixed (start, goal) pairs of a dm_control task in one batched env.
+
+    An :class:`Evaluator` (the protocol).
 
     One episode per goal, all in parallel in a :class:`GoalEnv` of ``batch_size =
     len(goals)``, each reset to its start and goal before it runs (so no dm_control time
@@ -35,7 +102,9 @@ class Evaluator:
 
     Metrics, per episode then averaged:
 
-    - success: the last state is within ``task.success_radius`` of the goal;
+    - success (``success_definition = "final"``): ``success_final``, the last state is
+      within ``task.success_radius`` of the goal (reach the goal and stay there);
+      ``success_any``, some state is, is reported too;
     - normalized return: ``min(1, R / R_ref)``, where ``R`` is the episode's return (sum of
       the task's 0/1 rewards) and ``R_ref`` the return of the noise-free scripted PD
       controller (``task.scripted_action``) from the same start to the same goal over the
@@ -60,7 +129,7 @@ class Evaluator:
         >>> from torchrl_edas.experiments.tasks import PointMassTask, scripted_policy
         >>> task = PointMassTask()
         >>> goals = task.sample_goals(4, split="test", generator=torch.Generator().manual_seed(0))
-        >>> evaluator = Evaluator(task, goals, steps=200)
+        >>> evaluator = GoalEnvEvaluator(task, goals, steps=200)
         >>> result = evaluator(scripted_policy(task))
         >>> result["success_rate"], result["normalized_return"]
         (1.0, 1.0)
@@ -103,6 +172,15 @@ class Evaluator:
                 f"(e.g. {goals[unreachable[0]].tolist()}) within {steps} steps"
             )
 
+    success_definition = "final"
+    """The headline success: at the goal at the last step."""
+
+    @property
+    def start_distance(self) -> torch.Tensor:
+        """float64 ``[B]``: each episode's distance from its start position to its goal."""
+        start = self.initial.to(torch.float64)
+        return self.task.distance(start[self.env.position_key], start[self.env.goal_key])
+
     def _policy_keys(self) -> dict:
         env = self.env
         return {
@@ -125,7 +203,8 @@ class Evaluator:
         last = rollout[:, -1]["next"]
         return {
             "return": rollout["next", self.env.reward_key].sum(dim=(1, 2)).to(torch.float64),
-            "success": last[self.env.success_key].squeeze(-1),
+            "success_final": last[self.env.success_key].squeeze(-1),
+            "success_any": rollout["next", self.env.success_key].any(dim=1).squeeze(-1),
             "final_distance": self.task.distance(
                 last[self.env.position_key].to(torch.float64),
                 last[self.env.goal_key].to(torch.float64),
@@ -136,39 +215,22 @@ class Evaluator:
         """Runs ``policy`` (a TensorDictModule, or any ``td -> td`` writing the action).
 
         Returns:
-            ``{"success_rate": float, "normalized_return": float, "episodes": TensorDict}``,
-            ``episodes`` holding per-episode ``success``, ``return``, ``reference_return``,
-            ``normalized_return`` and ``final_distance`` (batch ``[B]``).
+            :func:`summarize_episodes`' result: ``success_rate`` (here
+            ``success_final_rate``), ``success_final_rate``, ``success_any_rate``,
+            ``normalized_return`` and ``episodes`` (batch ``[B]``: ``success``,
+            ``success_final``, ``success_any``, ``return``, ``reference_return``,
+            ``normalized_return``, ``final_distance``).
         """
-        return summarize_episodes(self._run(policy), self.reference_return)
+        run = self._run(policy)
+        return summarize_episodes(run, self.reference_return, success=self.success_definition)
 
-
-def summarize_episodes(run: Mapping[str, torch.Tensor], reference_return: torch.Tensor) -> dict:
-    """An evaluator's result from its episodes (``run``: per-episode ``return``, ``success``,
-    ``final_distance``) and the scripted controller's returns on the same episodes.
-
-    The normalized return is ``return / reference_return``, capped at 1.
-
-    Examples:
-        >>> run = {"return": torch.tensor([1.0, 3.0]), "success": torch.tensor([True, False])}
-        >>> out = summarize_episodes(run, torch.tensor([2.0, 2.0]))
-        >>> out["success_rate"], out["normalized_return"]
-        (0.5, 0.75)
-    """
-    normalized = (run["return"] / reference_return).clamp(max=1.0)
-    episodes = TensorDict(
-        {**run, "reference_return": reference_return, "normalized_return": normalized},
-        batch_size=[len(normalized)],
-    )
-    return {
-        "success_rate": run["success"].double().mean().item(),
-        "normalized_return": normalized.mean().item(),
-        "episodes": episodes,
-    }
+    def close(self) -> None:
+        """Closes the env."""
+        self.env.close()
 
 
 def evaluate(policy: Policy, task: GoalTask, goals: torch.Tensor, **kwargs) -> dict:
-    """One-off :class:`Evaluator` call; build an ``Evaluator`` once to evaluate repeatedly.
+    """One-off :class:`GoalEnvEvaluator` call; build one once to evaluate repeatedly.
 
     Examples:
         >>> import torch
@@ -177,7 +239,7 @@ def evaluate(policy: Policy, task: GoalTask, goals: torch.Tensor, **kwargs) -> d
         >>> evaluate(scripted_policy(task), task, task.sample_goals(3), steps=200)["success_rate"]
         1.0
     """
-    return Evaluator(task, goals, **kwargs)(policy)
+    return GoalEnvEvaluator(task, goals, **kwargs)(policy)
 
 
 def split_evaluators(
@@ -187,8 +249,9 @@ def split_evaluators(
     steps: int,
     seed: int = 0,
     test_starts: str = "uniform",
-) -> dict[str, Evaluator]:
-    """``{"train": Evaluator, "test": Evaluator}``: ``episodes`` seeded goals of each split.
+) -> dict[str, GoalEnvEvaluator]:
+    """``{"train": GoalEnvEvaluator, "test": GoalEnvEvaluator}``: ``episodes`` seeded goals
+    of each split.
 
     Train episodes start from ``task.sample_starts``. With ``test_starts="uniform"`` so do
     the test episodes, wherever their goals are; on Point Mass that makes them longer (the
@@ -235,8 +298,9 @@ def split_evaluators(
         for i, split in enumerate(("train", "test"))
     }
     starts = task.sample_starts(episodes, generator=make_generator(seed=seed + 10))
-    out = {"train": Evaluator(task, goals["train"], starts=starts, steps=steps, seed=seed + 10)}
-    uniform = Evaluator(task, goals["test"], steps=steps, seed=seed + 11)
+    train = GoalEnvEvaluator(task, goals["train"], starts=starts, steps=steps, seed=seed + 10)
+    out = {"train": train}
+    uniform = GoalEnvEvaluator(task, goals["test"], steps=steps, seed=seed + 11)
     if test_starts == "uniform":
         return {**out, "test": uniform}
     displacement = starts[0] - goals["train"]
@@ -250,23 +314,28 @@ def split_evaluators(
             f"{goals['test'][still][0].tolist()}, train displacement "
             f"{displacement[still][0].tolist()})"
         )
-    test = Evaluator(task, goals["test"], starts=(position, starts[1]), steps=steps, seed=seed + 11)
+    test = GoalEnvEvaluator(
+        task, goals["test"], starts=(position, starts[1]), steps=steps, seed=seed + 11
+    )
     return {**out, "test": test, "test_uniform": uniform}
 
 
 def evaluate_splits(
-    policy, evaluators: Mapping[str, Callable], *, distance_bins: Sequence[float] = ()
+    policy, evaluators: Mapping[str, Evaluator], *, distance_bins: Sequence[float] = ()
 ) -> dict[str, dict[str, Any]]:
-    """``{split: {"success", "normalized_return"}}`` of ``policy`` under each evaluator.
+    """``{split: {"success", "success_final", "success_any", "normalized_return"}}`` of
+    ``policy`` under each evaluator.
 
-    With ``distance_bins`` (edges, in the task's distance units) each split also gets
-    ``"by_start_distance"``: the episodes grouped by the distance from their start to their
-    goal, with each group's count, success and normalized return, so train and test goals
-    can be compared at equal distances.
+    ``success`` is each evaluator's headline success, ``success_final`` and ``success_any``
+    the two definitions by name (:class:`Evaluator`). With ``distance_bins`` (edges, in the
+    task's distance units) each split also gets ``"by_start_distance"``: the episodes
+    grouped by the distance from their start to their goal (``evaluator.start_distance``),
+    with each group's count, success and normalized return, so train and test goals can be
+    compared at equal distances.
 
     Args:
         policy: a TensorDictModule writing the action.
-        evaluators: ``{split: Evaluator}`` (see :class:`Evaluator`).
+        evaluators: ``{split: Evaluator}``, any task's (see :class:`Evaluator`).
 
     Keyword Args:
         distance_bins: inner bin edges, increasing.
@@ -275,9 +344,9 @@ def evaluate_splits(
         >>> import torch
         >>> from torchrl_edas.experiments.tasks import PointMassTask, scripted_policy
         >>> task = PointMassTask()
-        >>> evaluators = {"train": Evaluator(task, task.sample_goals(2), steps=200)}
-        >>> evaluate_splits(scripted_policy(task), evaluators)
-        {'train': {'success': 1.0, 'normalized_return': 1.0}}
+        >>> evaluators = {"train": GoalEnvEvaluator(task, task.sample_goals(2), steps=200)}
+        >>> evaluate_splits(scripted_policy(task), evaluators)["train"]
+        {'success': 1.0, 'success_final': 1.0, 'success_any': 1.0, 'normalized_return': 1.0}
         >>> out = evaluate_splits(scripted_policy(task), evaluators, distance_bins=[0.2])
         >>> out["train"]["by_start_distance"]["bins"]
         ['[0, 0.2)', '[0.2, inf)']
@@ -290,14 +359,12 @@ def evaluate_splits(
         result = evaluator(policy)
         out[split] = {
             "success": result["success_rate"],
+            "success_final": result["success_final_rate"],
+            "success_any": result["success_any_rate"],
             "normalized_return": result["normalized_return"],
         }
         if len(edges) > 2:
-            episodes, start = result["episodes"], evaluator.initial
-            position, goal = evaluator.env.position_key, evaluator.env.goal_key
-            distance = evaluator.task.distance(
-                start[position].to(torch.float64), start[goal].to(torch.float64)
-            )
+            episodes, distance = result["episodes"], evaluator.start_distance
             groups = [(distance >= lo) & (distance < hi) for lo, hi in itertools.pairwise(edges)]
             out[split]["by_start_distance"] = {
                 "bins": [f"[{lo:g}, {hi:g})" for lo, hi in itertools.pairwise(edges)],

@@ -1,5 +1,8 @@
-"""Goal-conditioned dm_control tasks, Point Mazes and their datasets (evaluation: ``..evaluation``,
-for the mazes ``.maze``)."""
+"""Goal-conditioned dm_control tasks, Point Mazes (the ``.maze`` package) and their datasets.
+
+Evaluation: ``..evaluation`` (the ``Evaluator`` protocol, the dm_control tasks' evaluator),
+and for the mazes ``.maze.evaluation`` (:class:`MazeEvaluator`, re-exported here).
+"""
 
 import os
 import sys
@@ -22,10 +25,13 @@ from torchrl_edas.experiments.tasks.env import GoalEnv
 from torchrl_edas.experiments.tasks.maze import (
     MazeEvaluator,
     MazeTask,
+    TranslationReplay,
     maze_dataset,
     maze_expert_policy,
     maze_split_evaluators,
     ogbench_task_evaluator,
+    replay_translations,
+    translation_admissible,
     translation_error,
     translation_validity,
 )
@@ -44,6 +50,7 @@ __all__ = [
     "PointMassTask",
     "ReacherTask",
     "ScriptedController",
+    "TranslationReplay",
     "collect",
     "maze_dataset",
     "maze_expert_policy",
@@ -52,7 +59,9 @@ __all__ = [
     "ogbench_task_evaluator",
     "point_mass_dataset",
     "reacher_dataset",
+    "replay_translations",
     "scripted_policy",
+    "translation_admissible",
     "translation_error",
     "translation_validity",
 ]
