@@ -36,6 +36,7 @@ from torchrl_edas.experiments.tasks import (
     maze_dataset,
     maze_split_evaluators,
     ogbench_task_evaluator,
+    replay_translations,
     translation_validity,
 )
 from torchrl_edas.experiments.training import offline_buffer
@@ -189,20 +190,8 @@ def ground_truth(task: MazeTask, data, boxes, check, cfg: Config) -> dict:
                 redraws=redraws,
                 generator=make_generator(seed=cfg.seed),
             )
-            valid, moved = [], []
-            for _ in range(cfg.validity_batches):
-                raw = rb.sample()
-                batch = augment(raw.clone())
-                offset = batch["edas", "offset", "observation"]
-                translated = (offset != 0).any(-1)
-                valid.append(translation_validity(task, raw[translated], offset[translated]))
-                moved.append(translated)
-            valid, moved = torch.cat(valid), torch.cat(moved)
-            rates[f"{box}{suffix}"] = {
-                "valid": valid.double().mean().item(),
-                "translated": moved.double().mean().item(),
-                "checked": len(valid),
-            }
+            replay = replay_translations(task, rb.sample, augment, cfg.validity_batches)
+            rates[f"{box}{suffix}"] = replay.rates()
     raw = data[torch.randint(len(data), (3000,), generator=make_generator(seed=cfg.seed))]
     offsets = boxes["learned_positions"].sample(3000, generator=make_generator(seed=cfg.seed))
     offsets = offsets["observation"].to(raw["observation"].dtype)
