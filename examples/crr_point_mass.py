@@ -23,24 +23,30 @@ by construction and hide what EDAS does. Results: docs/results.md.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
-from torchrl_edas import TranslationBounds, symmetry_report
-from torchrl_edas.experiments.config import CertifiedConfig, parse_config
-from torchrl_edas.experiments.evaluation import split_evaluators
-from torchrl_edas.experiments.example import ExampleRun
-from torchrl_edas.experiments.pipeline import Variant
+from torchrl.objectives import BCLoss
+
+from torchrl_edas import (
+    BoundLearner,
+    CRRLoss,
+    DynamicsModel,
+    EquivariantAugment,
+    symmetry_report,
+)
+from torchrl_edas.experiments.claims import point_mass_claims
+from torchrl_edas.experiments.config import CertifiedConfig, example_training, parse_config
+from torchrl_edas.experiments.example import Run
+from torchrl_edas.experiments.pipeline import Variant, calibrated_check
 from torchrl_edas.experiments.plots import (
     plot_bounds_history,
     plot_point_mass_augmentation,
     plot_returns,
 )
-from torchrl_edas.experiments.results import claim
-from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
+from torchrl_edas.experiments.recipes import RECIPES
+from torchrl_edas.experiments.training import TrainConfig
 from torchrl_edas.utils import make_generator
 
-STATE_KEYS = ["position", "velocity"]
-GOAL_KEYS = {"goal": "position"}
-OBS_KEYS = ["position", "velocity", "goal"]  # state and goal, not goal - position
 VARIANTS = ("none", "edas", "oracle", "bc_edas", "bc_none")
 
 
@@ -52,9 +58,9 @@ class Config(CertifiedConfig):
     """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
     num_trajectories: int = 100
     """Trajectories in the dataset (300 steps each, all ending at rest at (0, 0))."""
-    crr_steps: int = 1500
-    """Gradient steps of each offline policy (docs/design-notes.md, "Point Mass trains 1,500
-    CRR steps")."""
+    train: TrainConfig = dataclasses.field(default_factory=lambda: example_training(steps=1500))
+    """Step 3's training (``--train.steps``, ...): 1,500 gradient steps of each offline policy
+    (docs/design-notes.md, "Point Mass trains 1,500 CRR steps")."""
     bc_relabel_ratio: float = 0.0
     """Hindsight relabelling share of the behaviour-cloning control. 0: plain BC of the data's
     actions toward the data's (translated) goals; relabelled goals would ask BC to imitate
@@ -69,48 +75,59 @@ class Config(CertifiedConfig):
 
 
 def main(cfg: Config) -> dict:
-    run = ExampleRun(cfg, "crr_point_mass", known=VARIANTS)  # threads, seeds, cache, logger
-    task = PointMassTask()
+    run = Run(cfg, "crr_point_mass", known=VARIANTS)  # threads, seeds, cached stages, logger
+    recipe = RECIPES["point_mass"]  # keys, datasets, oracle, evaluation of the task
+    task, state_keys = recipe.task(), list(recipe.state_keys)
 
     # The offline dataset: every trajectory ends at rest at (0, 0), the only train goal.
     data = run.dataset(
-        lambda: point_mass_dataset(cfg.num_trajectories, seed=cfg.seed, progress=cfg.progress)
+        lambda: recipe.dataset(cfg.num_trajectories, seed=cfg.seed, progress=cfg.progress)
     )
 
-    # Steps 1 and 2: a dynamics model f(s, a) -> s', then the largest translations under
-    # which it stays equivariant (Eq. 2), and the entropy-only ablation (Fig. 3a).
-    edas = run.learn_bounds(data, state_keys=STATE_KEYS)
-    print(edas["bounds"])
-    # Each dimension cut to the width held-out trajectories support (--bounds learned: not).
-    checked = run.certify(
-        data, edas, lambda: point_mass_dataset(cfg.held_out, seed=1000 + cfg.seed)
+    # Step 1: a dynamics model f(s, a) -> s'.
+    model = run.fit_dynamics(DynamicsModel(state_keys=state_keys), data, steps=cfg.dynamics_steps)
+    # Step 2: the widest translations under which f stays equivariant (Eq. 2), and the
+    # entropy-only ablation (Fig. 3a).
+    learned = run.fit_bounds(
+        BoundLearner(state_keys=state_keys, lambda_e=cfg.lambda_e), data, model,
+        steps=cfg.bound_steps,
+    )  # fmt: skip
+    entropy_only = run.fit_bounds(
+        BoundLearner(state_keys=state_keys, objective="entropy", lambda_e=cfg.lambda_e),
+        data, model, steps=cfg.bound_steps, name="bounds_entropy", log=False,
+    )  # fmt: skip
+    print(learned.bounds)
+    # Each dimension cut to the width that held-out trajectories support, judged by an
+    # ensemble of dynamics models (--bounds learned: not cut).
+    held_out = recipe.held_out(cfg.held_out, run.seeds)
+    models = run.fit_ensemble(
+        model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps
     )
-    bounds = checked["use"]
+    check = calibrated_check(models, held_out, data, state_keys=state_keys)
+    certificate = run.certify(learned.bounds, held_out, check)
+    bounds = certificate.bounds if cfg.bounds == "certified" else learned.bounds
     print(f"{cfg.bounds} bounds used:", bounds)
     report = symmetry_report(bounds, data)
     print(report)
-    # The oracle knows the arena: positions shift anywhere within it, velocities never.
-    oracle = TranslationBounds(
-        {"position": ([-task.arena] * 2, [task.arena] * 2), "velocity": ([0.0] * 2, [0.0] * 2)}
-    )
 
-    # Step 3: offline goal-conditioned CRR on the same data and seed, four ways, and
-    # behaviour cloning (TorchRL's BCLoss, no critic) on the EDAS batches.
+    # Step 3: offline goal-conditioned CRR on the same data and seed, with and without the
+    # translations (and the oracle's, over the known arena), and behaviour cloning (TorchRL's
+    # BCLoss, no critic) on the same batches.
+    edas = partial(EquivariantAugment, bounds, goal_keys=recipe.goal_keys)
+    oracle = partial(EquivariantAugment, recipe.oracle, goal_keys=recipe.goal_keys)
     variants = {
-        "none": Variant(),
-        "edas": Variant(bounds=bounds),
-        "oracle": Variant(bounds=oracle),
-        "bc_edas": Variant(bounds=bounds, learner="bc", relabel_ratio=cfg.bc_relabel_ratio),
-        "bc_none": Variant(learner="bc", relabel_ratio=cfg.bc_relabel_ratio),
+        "none": Variant(CRRLoss),
+        "edas": Variant(CRRLoss, augment=edas),
+        "oracle": Variant(CRRLoss, augment=oracle),
+        "bc_edas": Variant(BCLoss, augment=edas, relabel_ratio=cfg.bc_relabel_ratio),
+        "bc_none": Variant(BCLoss, relabel_ratio=cfg.bc_relabel_ratio),
     }
-    evaluators = split_evaluators(
+    evaluators = recipe.evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed,
         test_starts=cfg.test_starts,
     )  # fmt: skip
-    returns = run.train(
-        data, variants, evaluators, in_keys=OBS_KEYS, goal_keys=GOAL_KEYS,
-        reward_fn=task.reward, distance_bins=(0.2, 0.35),
-    )  # fmt: skip
+    trained = run.train(data, variants, evaluators, recipe, reward_fn=task.reward)
+    returns = {name: t.evaluation for name, t in trained.items()}
 
     # Figures: Fig. 2 (augmentation), Fig. 3 (bounds over iterations), Fig. 5c (returns).
     out = run.output_dir
@@ -118,66 +135,22 @@ def main(cfg: Config) -> dict:
                                  generator=make_generator(seed=cfg.seed))  # fmt: skip
     plot_bounds_history(
         {
-            "equivariance objective (Eq. 2)": edas["history"],
-            "entropy only (ablation, Fig. 3a)": edas["ablation_history"],
+            "equivariance objective (Eq. 2)": learned.history,
+            "entropy only (ablation, Fig. 3a)": entropy_only.history,
         },
         out / "fig3_bounds",
     )
     plot_returns(returns, out / "fig5c_returns")
 
     return run.finish(
-        variants=returns,
+        trained=trained,
         bounds=bounds,
-        learned_bounds=edas["bounds"].to_dict(),
-        certificate=checked["certificate"],
-        entropy_only_bounds=edas["ablation_bounds"].to_dict(),
+        learned_bounds=learned.bounds.to_dict(),
+        certificate=certificate.to_dict(),
+        entropy_only_bounds=entropy_only.bounds.to_dict(),
         symmetry_report=report.splitlines(),
         claims=point_mass_claims(returns, bounds, data, task),
     )
-
-
-def point_mass_claims(variants, bounds, data, task) -> dict:
-    """The paper's claims for Point Mass, checked on this run's numbers (docs/results.md)."""
-    low, high = (b.tolist() for b in bounds["position"])
-    vel_width = (bounds.width["velocity"]).tolist()
-    vel_span = (data["velocity"].amax(0) - data["velocity"].amin(0)).tolist()
-    g = task.goal_range
-    claims = {
-        # The data's only goal is (0, 0): offsets must reach every test goal coordinate.
-        "position_bounds_cover_test_goals": claim(
-            f"position bounds reach +-{g} (the test goals' range) on both axes",
-            {"low": low, "high": high},
-            all(lo <= -g and hi >= g for lo, hi in zip(low, high)),
-        ),
-        "velocity_bounds_collapse": claim(
-            "velocity widths below 5% of the data's velocity range",
-            {"width": vel_width, "data_span": vel_span},
-            all(w < 0.05 * s for w, s in zip(vel_width, vel_span)),
-        ),
-    }
-    ret = {n: {s: v[s]["normalized_return"] for s in v} for n, v in variants.items()}
-    if "none" in ret:
-        claims["none_fails_on_test"] = claim(
-            "test normalized return without augmentation <= 0.1",
-            ret["none"]["test"],
-            ret["none"]["test"] <= 0.1,
-        )
-    if "edas" in ret:
-        claims["edas_generalizes"] = claim(
-            "EDAS test return >= 0.9 x its train return",
-            ret["edas"],
-            ret["edas"]["test"] >= 0.9 * ret["edas"]["train"],
-        )
-    if "edas" in ret and "oracle" in ret:
-        gap = ret["edas"]["test"] - ret["oracle"]["test"]
-        # One-sided: the claim is that learned bounds lose nothing against knowing the
-        # arena; EDAS above the oracle is reported in "gap", not counted as a failure.
-        claims["edas_matches_oracle"] = claim(
-            "EDAS test return at most 0.05 below the oracle's",
-            {"edas": ret["edas"]["test"], "oracle": ret["oracle"]["test"], "gap": gap},
-            gap >= -0.05,
-        )
-    return claims
 
 
 if __name__ == "__main__":

@@ -19,20 +19,26 @@ as ``crr_point_mass.py``.
 from __future__ import annotations
 
 import dataclasses
-import math
+from functools import partial
 
-from torchrl_edas import TranslationBounds, symmetry_report
-from torchrl_edas.experiments.config import CertifiedConfig, parse_config
-from torchrl_edas.experiments.evaluation import split_evaluators
-from torchrl_edas.experiments.example import ExampleRun
-from torchrl_edas.experiments.pipeline import Variant
+from torchrl.objectives import BCLoss
+
+from torchrl_edas import (
+    BoundLearner,
+    CRRLoss,
+    DynamicsModel,
+    EquivariantAugment,
+    TranslationBounds,
+    symmetry_report,
+)
+from torchrl_edas.experiments.claims import reacher_claims
+from torchrl_edas.experiments.config import CertifiedConfig, example_training, parse_config
+from torchrl_edas.experiments.example import Run
+from torchrl_edas.experiments.pipeline import Variant, calibrated_check
 from torchrl_edas.experiments.plots import plot_bounds_history, plot_returns
-from torchrl_edas.experiments.results import claim
-from torchrl_edas.experiments.tasks import ReacherTask, reacher_dataset
+from torchrl_edas.experiments.recipes import RECIPES
+from torchrl_edas.experiments.training import TrainConfig
 
-STATE_KEYS = ["position", "velocity"]  # position = (shoulder, wrist) angles
-GOAL_KEYS = {"goal": "position"}
-OBS_KEYS = ["position", "velocity", "goal"]
 VARIANTS = ("none", "edas", "oracle", "bc_none", "bc_edas")
 # On request only: EDAS with its learned shoulder bound alone, which tells the shoulder's share
 # of EDAS's test return from that of the small wrist and velocity offsets Eq. 2 lets through.
@@ -48,8 +54,11 @@ class Config(CertifiedConfig):
     """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
     num_trajectories: int = 100
     """Trajectories in the dataset (100 steps each, one train goal each)."""
-    num_cells: tuple[int, ...] = (256, 256)
-    """Hidden layers of the policy and of each critic."""
+    train: TrainConfig = dataclasses.field(
+        default_factory=lambda: example_training(num_cells=(256, 256))
+    )
+    """Step 3's training (``--train.steps``, ...): 3,000 steps of each policy, 256 x 256
+    hidden layers."""
     eval_steps: int = 100
     """Steps per evaluation episode (enough for the scripted controller to reach and hold every
     goal: docs/design-notes.md, "How long the scripted controllers take")."""
@@ -67,66 +76,74 @@ class Config(CertifiedConfig):
 def main(cfg: Config) -> dict:
     if cfg.objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {list(OBJECTIVES)}, got {cfg.objective!r}")
-    run = ExampleRun(cfg, "crr_reacher", known=VARIANTS + DIAGNOSTICS)
-    task = ReacherTask()
+    run = Run(cfg, "crr_reacher", known=VARIANTS + DIAGNOSTICS)
+    recipe = RECIPES["reacher"]  # position = (shoulder, wrist) angles
+    task, state_keys = recipe.task(), list(recipe.state_keys)
 
     data = run.dataset(
-        lambda: reacher_dataset(cfg.num_trajectories, seed=cfg.seed, progress=cfg.progress)
+        lambda: recipe.dataset(cfg.num_trajectories, seed=cfg.seed, progress=cfg.progress)
     )
 
-    # Steps 1 and 2: dynamics model, then bounds and the entropy-only ablation.
-    edas = run.learn_bounds(data, state_keys=STATE_KEYS, objective=cfg.objective)
-    print(edas["bounds"])
+    # Step 1: a dynamics model; step 2: its bounds, and the entropy-only ablation.
+    model = run.fit_dynamics(DynamicsModel(state_keys=state_keys), data, steps=cfg.dynamics_steps)
+    learned = run.fit_bounds(
+        BoundLearner(state_keys=state_keys, objective=cfg.objective, lambda_e=cfg.lambda_e),
+        data, model, steps=cfg.bound_steps,
+    )  # fmt: skip
+    entropy_only = run.fit_bounds(
+        BoundLearner(state_keys=state_keys, objective="entropy", lambda_e=cfg.lambda_e),
+        data, model, steps=cfg.bound_steps, name="bounds_entropy", log=False,
+    )  # fmt: skip
+    print(learned.bounds)
     # Each dimension cut to the width held-out trajectories support (--bounds learned: not);
     # the shoulder is an angle, which the check wraps (a turn past pi is the same state).
-    checked = run.certify(
-        data, edas, lambda: reacher_dataset(cfg.held_out, seed=1000 + cfg.seed),
-        periods={"position": [2 * math.pi, None]},
-    )  # fmt: skip
-    bounds = checked["use"]
+    held_out = recipe.held_out(cfg.held_out, run.seeds)
+    models = run.fit_ensemble(
+        model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps
+    )
+    check = calibrated_check(models, held_out, data, state_keys=state_keys, periods=recipe.periods)
+    certificate = run.certify(learned.bounds, held_out, check)
+    bounds = certificate.bounds if cfg.bounds == "certified" else learned.bounds
     print(f"{cfg.bounds} bounds used:", bounds)
     report = symmetry_report(bounds, data)
     print(report)
-    # The oracle knows the symmetry: any shoulder rotation, nothing else.
-    oracle = TranslationBounds(
-        {"position": ([-math.pi, 0.0], [math.pi, 0.0]), "velocity": ([0.0] * 2, [0.0] * 2)}
-    )
 
     # Step 3: offline goal-conditioned CRR and behaviour cloning (BCLoss, no critic), same
-    # data and seed, per variant.
-    bc = {"learner": "bc", "relabel_ratio": cfg.bc_relabel_ratio}
+    # data and seed, per variant; the oracle translates by the known shoulder rotation.
+    def augment(box: TranslationBounds) -> partial:
+        return partial(EquivariantAugment, box, goal_keys=recipe.goal_keys)
+
+    bc = {"relabel_ratio": cfg.bc_relabel_ratio}
     variants = {
-        "none": Variant(),
-        "edas": Variant(bounds=bounds),
-        "oracle": Variant(bounds=oracle),
-        "edas_shoulder": Variant(bounds=shoulder_only(bounds)),
-        "bc_none": Variant(**bc),
-        "bc_edas": Variant(bounds=bounds, **bc),
+        "none": Variant(CRRLoss),
+        "edas": Variant(CRRLoss, augment=augment(bounds)),
+        "oracle": Variant(CRRLoss, augment=augment(recipe.oracle)),
+        "edas_shoulder": Variant(CRRLoss, augment=augment(shoulder_only(bounds))),
+        "bc_none": Variant(BCLoss, **bc),
+        "bc_edas": Variant(BCLoss, augment=augment(bounds), **bc),
     }
-    evaluators = split_evaluators(
+    evaluators = recipe.evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
     )
-    returns = run.train(
-        data, variants, evaluators, in_keys=OBS_KEYS, goal_keys=GOAL_KEYS,
-        reward_fn=task.reward, distance_bins=(1.5, 3.0),
-    )  # fmt: skip
+    trained = run.train(data, variants, evaluators, recipe, reward_fn=task.reward)
+    returns = {name: t.evaluation for name, t in trained.items()}
 
     # Figures: Fig. 4 (bounds over iterations), Fig. 5d (returns).
     plot_bounds_history(
         {
-            f"{cfg.objective} objective ({OBJECTIVES[cfg.objective]})": edas["history"],
-            "entropy only (ablation)": edas["ablation_history"],
+            f"{cfg.objective} objective ({OBJECTIVES[cfg.objective]})": learned.history,
+            "entropy only (ablation)": entropy_only.history,
         },
         run.output_dir / "fig4_bounds",
     )
     plot_returns(returns, run.output_dir / "fig5d_returns")
 
     return run.finish(
-        variants=returns,
+        trained=trained,
         bounds=bounds,
-        learned_bounds=edas["bounds"].to_dict(),
-        certificate=checked["certificate"],
-        entropy_only_bounds=edas["ablation_bounds"].to_dict(),
+        learned_bounds=learned.bounds.to_dict(),
+        certificate=certificate.to_dict(),
+        entropy_only_bounds=entropy_only.bounds.to_dict(),
         symmetry_report=report.splitlines(),
         claims=reacher_claims(returns, bounds, data),
     )
@@ -139,37 +156,6 @@ def shoulder_only(bounds: TranslationBounds) -> TranslationBounds:
         td["position"][1:] = 0.0  # the wrist
         td["velocity"][:] = 0.0
     return TranslationBounds(low=low, high=high)
-
-
-def reacher_claims(variants, bounds, data) -> dict:
-    """The paper's claims for Planar Reacher, checked on this run's numbers."""
-    width = {k: bounds.width[k].tolist() for k in STATE_KEYS}
-    span = {k: (data[k].amax(0) - data[k].amin(0)).tolist() for k in STATE_KEYS}
-    narrow = [(k, i) for k in STATE_KEYS for i in range(2) if (k, i) != ("position", 0)]
-    claims = {
-        # Train goals fill a half circle: offsets of half a circle move them anywhere.
-        "shoulder_bound_wide": claim(
-            "shoulder width >= pi (train goals, a half circle, then reach every angle)",
-            width["position"][0],
-            width["position"][0] >= math.pi,
-        ),
-        "others_narrow": claim(
-            "wrist and velocity widths below 5% of the data's range",
-            {"width": width, "data_span": span},
-            all(width[k][i] < 0.05 * span[k][i] for k, i in narrow),
-        ),
-    }
-    ret = {n: {s: v[s]["normalized_return"] for s in v} for n, v in variants.items()}
-    for prefix, learner in (("", "CRR"), ("bc_", "behaviour cloning")):
-        edas, none = f"{prefix}edas", f"{prefix}none"
-        if none in ret and edas in ret:
-            gain = ret[edas]["test"] - ret[none]["test"]
-            claims[f"{edas}_above_{none}_on_test"] = claim(
-                f"{learner}: EDAS test return clearly above no augmentation's (by >= 0.2)",
-                {"edas": ret[edas]["test"], "none": ret[none]["test"], "gain": gain},
-                gain >= 0.2,
-            )
-    return claims
 
 
 if __name__ == "__main__":

@@ -28,19 +28,17 @@ suppressed x bounds allow (docs/results.md).
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
-from torchrl_edas import symmetry_report
+from torchrl_edas import BoundLearner, CRRLoss, DynamicsModel, EquivariantAugment, symmetry_report
+from torchrl_edas.experiments.claims import noisy_claims
 from torchrl_edas.experiments.config import EDASConfig, parse_config
-from torchrl_edas.experiments.evaluation import split_evaluators
-from torchrl_edas.experiments.example import ExampleRun
+from torchrl_edas.experiments.example import Run
 from torchrl_edas.experiments.pipeline import Variant
 from torchrl_edas.experiments.plots import plot_bounds_history, plot_returns
-from torchrl_edas.experiments.results import claim
-from torchrl_edas.experiments.tasks import PointMassTask, noisy_point_mass_dataset
+from torchrl_edas.experiments.recipes import RECIPES
 
-STATE_KEYS = ["position", "velocity"]
-GOAL_KEYS = {"goal": "position"}
-OBS_KEYS = ["position", "velocity", "goal"]
+RECIPE = RECIPES["noisy_point_mass"]  # keys, data, objective, evaluation of the task
 VARIANTS = ("none", "edas")
 
 
@@ -61,15 +59,12 @@ class Config(EDASConfig):
     every step."""
     noise_scale: float = 0.01
     """Half-width of the uniform noise on the next state of transitions with x > 0."""
-    lambda_e: float | None = None
-    """Tolerated excess error of translated predictions (Eq. 4), dimensionless; unset:
-    BoundLearner's default (chosen from measurements, docs/design-notes.md)."""
-    tolerance: str = "per_dim"
+    tolerance: str = RECIPE.tolerance
     """BoundLearner's tolerance: per_dim (each dimension judged alone, so the noisy x axis
     does not spend the budget of y) or shared (Eq. 4 as written)."""
-    scale_key: str = "next_scale"
+    scale_key: str = RECIPE.scale_key
     """Where the dynamics model writes its predicted noise (the relative objective's model)."""
-    test_starts: str = "matched"
+    test_starts: str = RECIPE.test_starts
     """Test episodes' starts: matched (train displacements moved to the test goals, as in
     crr_point_mass.py; the uniform starts are reported too, as test_uniform) or uniform."""
     variants: tuple[str, ...] = VARIANTS
@@ -77,85 +72,69 @@ class Config(EDASConfig):
 
 
 def main(cfg: Config) -> dict:
-    run = ExampleRun(cfg, "noisy_point_mass", known=VARIANTS)  # threads, seeds, cache, logger
-    task = PointMassTask()
+    run = Run(cfg, "noisy_point_mass", known=VARIANTS)  # threads, seeds, cached stages, logger
+    task, keys = RECIPE.task(), list(RECIPE.state_keys)
 
     data = run.dataset(
-        lambda: noisy_point_mass_dataset(
-            cfg.num_trajectories,
-            seed=cfg.seed,
-            steps=cfg.trajectory_steps,
-            settle_steps=cfg.settle_steps,
-            noise_scale=cfg.noise_scale,
+        lambda: RECIPE.dataset(
+            cfg.num_trajectories, seed=cfg.seed, steps=cfg.trajectory_steps,
+            settle_steps=cfg.settle_steps, noise_scale=cfg.noise_scale,
         )
-    )
+    )  # fmt: skip
 
-    # Steps 1 and 2 with the relative objective (Eq. 4) and a model of the noise.
-    edas = run.learn_bounds(
-        data,
-        state_keys=STATE_KEYS,
-        objective="relative",
-        scale_key=cfg.scale_key,
-        tolerance=cfg.tolerance,
-        ablation=None,
+    # Step 1: a dynamics model that also predicts its noise (the standard deviation of s').
+    model = run.fit_dynamics(
+        DynamicsModel(state_keys=keys, scale_key=cfg.scale_key), data, steps=cfg.dynamics_steps
     )
+    # Step 2 with the relative objective (Eq. 4): errors in units of that noise.
+    learned = run.fit_bounds(
+        BoundLearner(
+            state_keys=keys, objective="relative", scale_key=cfg.scale_key,
+            tolerance=cfg.tolerance, lambda_e=cfg.lambda_e,
+        ),
+        data, model, steps=cfg.bound_steps,
+    )  # fmt: skip
     # For comparison, Eq. 2 with a model of the mean on the same data.
-    mean = run.learn_bounds(
-        data, state_keys=STATE_KEYS, objective="equivariance", ablation=None, prefix="mean_",
+    mean_model = run.fit_dynamics(
+        DynamicsModel(state_keys=keys), data, steps=cfg.dynamics_steps, name="mean_dynamics",
         log=False,
     )  # fmt: skip
-    bounds = edas["bounds"]
+    mean = run.fit_bounds(
+        BoundLearner(state_keys=keys, lambda_e=cfg.lambda_e), data, mean_model,
+        steps=cfg.bound_steps, name="mean_bounds", log=False,
+    )  # fmt: skip
+    bounds = learned.bounds
     print(bounds)
     report = symmetry_report(bounds, data)
     print(report)
 
     # Step 3: offline goal-conditioned CRR with and without the learned translations.
-    variants = {"none": Variant(), "edas": Variant(bounds=bounds)}
-    evaluators = split_evaluators(
+    edas = partial(EquivariantAugment, bounds, goal_keys=RECIPE.goal_keys)
+    variants = {"none": Variant(CRRLoss), "edas": Variant(CRRLoss, augment=edas)}
+    evaluators = RECIPE.evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed,
         test_starts=cfg.test_starts,
     )  # fmt: skip
-    returns = run.train(
-        data, variants, evaluators, in_keys=OBS_KEYS, goal_keys=GOAL_KEYS,
-        reward_fn=task.reward, distance_bins=(0.2, 0.35),
-    )  # fmt: skip
+    trained = run.train(data, variants, evaluators, RECIPE, reward_fn=task.reward)
+    returns = {name: t.evaluation for name, t in trained.items()}
 
     # Figures: Fig. 6b (bounds over iterations, both objectives) and the returns.
     plot_bounds_history(
         {
-            "relative objective (Eq. 4)": edas["history"],
-            "equivariance objective (Eq. 2, model of the mean), same data": mean["history"],
+            "relative objective (Eq. 4)": learned.history,
+            "equivariance objective (Eq. 2, model of the mean), same data": mean.history,
         },
         run.output_dir / "fig6b_bounds",
     )
     plot_returns(returns, run.output_dir / "returns")
 
     return run.finish(
-        variants=returns,
+        trained=trained,
         bounds=bounds,
-        equivariance_objective_bounds=mean["bounds"].to_dict(),
+        equivariance_objective_bounds=mean.bounds.to_dict(),
         symmetry_report=report.splitlines(),
-        claims=noisy_claims(bounds, mean["bounds"]),
+        claims=noisy_claims(bounds, mean.bounds),
     )
-
-
-def noisy_claims(bounds, mean_bounds) -> dict:
-    """The paper's noisy Point Mass claim, and what Eq. 2 learns on the same data."""
-    x, y = bounds.width["position"].tolist()
-    x2, y2 = mean_bounds.width["position"].tolist()
-    return {
-        "x_suppressed": claim(
-            "relative objective: learned x width <= half the y width",
-            {"x_width": x, "y_width": y, "ratio": x / y if y > 0 else None},
-            x <= 0.5 * y,
-        ),
-        # Not a claim of the paper, a comparison: what Eq. 2 learns on the same data.
-        "equivariance_objective_widths": claim(
-            "for comparison, Eq. 2 (model of the mean), same data: x width <= half the y width",
-            {"x_width": x2, "y_width": y2},
-            x2 <= 0.5 * y2,
-        ),
-    }
 
 
 if __name__ == "__main__":

@@ -21,32 +21,37 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from functools import partial
 from typing import Any, ClassVar
 
 import torch
+from torchrl.objectives import IQLLoss
 
-from torchrl_edas import EquivariantAugment, symmetry_report
-from torchrl_edas.experiments.config import CertifiedConfig, parse_config
-from torchrl_edas.experiments.example import ExampleRun
-from torchrl_edas.experiments.pipeline import Variant, support_box
+from torchrl_edas import (
+    BoundLearner,
+    CRRLoss,
+    DynamicsModel,
+    EquivariantAugment,
+    symmetry_report,
+)
+from torchrl_edas.experiments.claims import maze_claims
+from torchrl_edas.experiments.config import CertifiedConfig, example_training, parse_config
+from torchrl_edas.experiments.example import Run
+from torchrl_edas.experiments.pipeline import Variant, calibrated_check, support_box
 from torchrl_edas.experiments.plots import plot_maze, plot_returns
-from torchrl_edas.experiments.results import claim
+from torchrl_edas.experiments.recipes import TaskRecipe, maze_recipe
 from torchrl_edas.experiments.tasks import (
     MazeTask,
-    maze_dataset,
-    maze_split_evaluators,
     ogbench_task_evaluator,
     replay_translations,
     translation_validity,
 )
-from torchrl_edas.experiments.training import offline_buffer
+from torchrl_edas.experiments.training import TrainConfig, offline_buffer
 from torchrl_edas.utils import make_generator
 
-STATE_KEYS = ["observation"]  # [x, y, vx, vy] (OGBench: [x, y])
-# Both goals live in the observation's first two coordinates and move with them.
-GOAL_KEYS = {"desired_goal": ("observation", [0, 1]), "achieved_goal": ("observation", [0, 1])}
-OBS_KEYS = ["observation", "desired_goal"]
 VARIANTS = ("none", "edas", "edas_valid", "iql_none", "iql_edas", "iql_edas_valid")
+# The recipe's goals: both live in the observation's first two coordinates ([x, y, vx, vy]).
+GOAL_KEYS = maze_recipe("PointMaze_UMaze-v3").goal_keys
 
 
 @dataclasses.dataclass
@@ -59,11 +64,9 @@ class Config(CertifiedConfig):
     """Folder for results.json, figures, logs and the cached stages (a re-run resumes)."""
     num_trajectories: int = 200
     """Trajectories in the dataset (one goal each, in the train goal cells)."""
-    ensemble: int = 3
-    """Dynamics models of the validity check: step 1's and this many minus one more."""
-    redraws: int = 6
+    redraws: int = TaskRecipe.redraws
     """Fresh offsets a translation the check rejects gets before it stays untranslated."""
-    support_width: float = 0.15
+    support_width: float = TaskRecipe.support_width
     """Cell size of the check's grid of visited positions, in standard deviations of the data's
     positions (docs/results.md, "Point Maze": 0.25 let 1% to 3% of invalid translations through
     on Medium)."""
@@ -75,8 +78,9 @@ class Config(CertifiedConfig):
     """Batches of 256 whose translated transitions the simulator checks (ground truth): 100
     give 16,000 to 24,000 translated transitions, a standard error of 0.02 to 0.07 points at
     99% valid (20 gave 0.15, and one run's 98.99%: docs/results.md, "Point Maze")."""
-    crr_steps: int = 1500
-    """Gradient steps of each offline policy (CRR and IQL; docs/results.md, "Point Maze")."""
+    train: TrainConfig = dataclasses.field(default_factory=lambda: example_training(steps=1500))
+    """Step 3's training (``--train.steps``, ...): 1,500 gradient steps of each offline policy,
+    CRR and IQL (docs/results.md, "Point Maze")."""
     eval_episodes: int = 50
     """Episodes per split (train goals, test goals), one goal each."""
     eval_steps: int | None = None
@@ -93,51 +97,64 @@ class Config(CertifiedConfig):
 
 
 def main(cfg: Config) -> dict:
-    run = ExampleRun(cfg, "point_maze", known=VARIANTS)
-    task = MazeTask(cfg.env_id)
-    data = run.dataset(lambda: maze_dataset(cfg.env_id, cfg.num_trajectories, seed=cfg.seed,
-                                            task=task, progress=cfg.progress))  # fmt: skip
+    run = Run(cfg, "point_maze", known=VARIANTS)  # threads, seeds, cached stages, logger
+    recipe = maze_recipe(cfg.env_id)  # keys, data, support, evaluation of the maze
+    task, state_keys = MazeTask(cfg.env_id), list(recipe.state_keys)
+    data = run.dataset(lambda: recipe.dataset(cfg.num_trajectories, seed=cfg.seed, task=task,
+                                              progress=cfg.progress))  # fmt: skip
 
-    # Steps 1 and 2: one box of offsets for the whole maze (Eq. 2).
-    edas = run.learn_bounds(data, state_keys=STATE_KEYS, ablation=None)
-    print(edas["bounds"])
+    # Step 1: a dynamics model; step 2: one box of offsets for the whole maze (Eq. 2).
+    model = run.fit_dynamics(DynamicsModel(state_keys=state_keys), data, steps=cfg.dynamics_steps)
+    learned = run.fit_bounds(
+        BoundLearner(state_keys=state_keys, lambda_e=cfg.lambda_e), data, model,
+        steps=cfg.bound_steps,
+    )  # fmt: skip
+    print(learned.bounds)
     # The ensemble that certifies the box per dimension and judges each translation.
     # Translated positions must stay where the data's positions have been: no model that
     # never saw the inside of a wall can say what happens there.
+    held_out = recipe.held_out(cfg.held_out, run.seeds, task=task)
+    models = run.fit_ensemble(
+        model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps
+    )
     positions = list(range(task.position_dim))
-    checked = run.certify(
-        data, edas, lambda: maze_dataset(cfg.env_id, cfg.held_out, seed=1000 + cfg.seed, task=task),
-        support_dims=positions, support_width=cfg.support_width,
+    check = calibrated_check(
+        models, held_out, data, state_keys=state_keys, support_dims=positions,
+        support_width=cfg.support_width,
         support_goals={"desired_goal": positions} if cfg.goal_support else None,
     )  # fmt: skip
-    bounds = checked["use"]
+    certificate = run.certify(learned.bounds, held_out, check)
+    bounds = certificate.bounds if cfg.bounds == "certified" else learned.bounds
     print(f"{cfg.bounds} bounds used:", bounds)
-    check = checked["check"]
     report = symmetry_report(bounds, data)
     print(report)
 
     # Ground truth: which translated transitions does the simulator itself make?
     # The box the validity check filters: Eq. 2's positions, the certified velocities (no
     # velocity offset is valid anywhere, so none is left to a per-sample check).
-    wide = support_box(edas["bounds"], checked["bounds"], range(task.position_dim))
+    wide = support_box(learned.bounds, certificate.bounds, positions)
     print("filtered box:", wide)
-    boxes = {"learned": edas["bounds"], "certified": checked["bounds"], "learned_positions": wide}
+    boxes = {"learned": learned.bounds, "certified": certificate.bounds, "learned_positions": wide}
     validity = run.stages.run(
         "validity", lambda: ground_truth(task, data, boxes, check, cfg), kind="json"
     )
     for name, row in validity["rates"].items():
         print(f"{name}: {row['valid']:.1%} physically valid, {row['translated']:.1%} translated")
 
-    crr, iql = {}, {"learner": "iql"}
+    # Step 3: CRR and IQL, without augmentation, with the certified box, and with the wide
+    # box whose every translation the check judges (up to cfg.redraws fresh draws).
+    edas = partial(EquivariantAugment, bounds, goal_keys=recipe.goal_keys)
+    valid = partial(EquivariantAugment, wide, goal_keys=recipe.goal_keys, validity=check,
+                    redraws=cfg.redraws)  # fmt: skip
     variants = {
-        "none": Variant(**crr),
-        "edas": Variant(bounds=bounds, **crr),
-        "edas_valid": Variant(bounds=wide, validity=check, redraws=cfg.redraws, **crr),
-        "iql_none": Variant(**iql),
-        "iql_edas": Variant(bounds=bounds, **iql),
-        "iql_edas_valid": Variant(bounds=wide, validity=check, redraws=cfg.redraws, **iql),
+        "none": Variant(CRRLoss),
+        "edas": Variant(CRRLoss, augment=edas),
+        "edas_valid": Variant(CRRLoss, augment=valid),
+        "iql_none": Variant(IQLLoss),
+        "iql_edas": Variant(IQLLoss, augment=edas),
+        "iql_edas_valid": Variant(IQLLoss, augment=valid),
     }
-    evaluators = maze_split_evaluators(
+    evaluators = recipe.evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
     )
     if task.backend == "ogbench":  # its own 5 evaluation tasks, success as OGBench counts it
@@ -145,25 +162,22 @@ def main(cfg: Config) -> dict:
             task, episodes_per_task=max(1, cfg.eval_episodes // 5), steps=cfg.eval_steps,
             seed=cfg.seed,
         )  # fmt: skip
-    returns = run.train(
-        data, variants, evaluators, in_keys=OBS_KEYS, goal_keys=GOAL_KEYS, reward_fn=task.reward,
-        achieved_key="achieved_goal", goal_key="desired_goal",
-    )  # fmt: skip
+    trained = run.train(data, variants, evaluators, recipe, reward_fn=task.reward)
+    returns = {name: t.evaluation for name, t in trained.items()}
     for evaluator in evaluators.values():
         evaluator.close()
 
-    out = run.output_dir
     samples = validity["samples"]
-    plot_maze(task, data, out / "maze_validity",
+    plot_maze(task, data, run.output_dir / "maze_validity",
               accepted=torch.tensor(samples["accepted"]).reshape(-1, 2),
               rejected=torch.tensor(samples["rejected"]).reshape(-1, 2))  # fmt: skip
-    plot_returns(returns, out / "returns")
+    plot_returns(returns, run.output_dir / "returns")
     return run.finish(
-        variants=returns,
+        trained=trained,
         bounds=bounds,
-        learned_bounds=edas["bounds"].to_dict(),
-        certified_bounds=checked["bounds"].to_dict(),
-        certificate=checked["certificate"],
+        learned_bounds=learned.bounds.to_dict(),
+        certified_bounds=certificate.bounds.to_dict(),
+        certificate=certificate.to_dict(),
         symmetry_report=report.splitlines(),
         validity=validity["rates"],
         check_vs_truth=validity["samples"]["check_vs_truth"],
@@ -209,37 +223,6 @@ def ground_truth(task: MazeTask, data, boxes, check, cfg: Config) -> dict:
         },
     }
     return {"rates": rates, "samples": samples}
-
-
-def maze_claims(variants, rates, redraws: int) -> dict:
-    """The issue's claims for the mazes, checked on this run's numbers (docs/results.md): the
-    validity check on the box it filters (``edas_valid``'s), with ``redraws``."""
-    rates = {
-        "edas": rates["learned_positions"],
-        "edas_valid": rates[f"learned_positions_valid_redraws{redraws}"],
-    }
-    claims = {
-        "validity_99": claim(
-            "with the validity check, >= 99% of the translated transitions are physically valid",
-            rates["edas_valid"]["valid"],
-            rates["edas_valid"]["valid"] >= 0.99,
-        ),
-        "kept_half": claim(
-            "with the validity check, >= half of the translations are kept",
-            {"with": rates["edas_valid"]["translated"], "without": rates["edas"]["translated"]},
-            rates["edas_valid"]["translated"] >= 0.5 * rates["edas"]["translated"],
-        ),
-    }
-    success = {n: {s: v[s]["success"] for s in v} for n, v in variants.items()}
-    for prefix in ("", "iql_"):
-        none, valid = f"{prefix}none", f"{prefix}edas_valid"
-        if none in success and valid in success:
-            claims[f"{valid}_at_least_{none}_on_test"] = claim(
-                "test-goal success with validity at least that of no augmentation",
-                {"edas_valid": success[valid]["test"], "none": success[none]["test"]},
-                success[valid]["test"] >= success[none]["test"],
-            )
-    return claims
 
 
 if __name__ == "__main__":

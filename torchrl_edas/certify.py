@@ -75,6 +75,19 @@ class Certificate:
         )
         return "\n".join(lines)
 
+    @classmethod
+    def from_dict(cls, state: Mapping) -> Certificate:
+        """The certificate :meth:`to_dict` wrote (bounds rebuilt as ``TranslationBounds``)."""
+        missing = {f.name for f in dataclasses.fields(cls)} - set(state)
+        if missing:
+            raise ValueError(
+                f"a certificate needs the entries {sorted(missing)}, got {sorted(state)}"
+            )
+        fields = {f.name: state[f.name] for f in dataclasses.fields(cls)}
+        fields["bounds"] = TranslationBounds(**state["bounds"])
+        fields["learned"] = TranslationBounds(**state["learned"])
+        return cls(**fields)
+
     def to_dict(self) -> dict:
         """The certificate as JSON-ready lists and numbers."""
         return {

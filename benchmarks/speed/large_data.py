@@ -231,7 +231,7 @@ def child(size: int, storage: str, steps: int, scratch: str) -> dict:
     )
     phase("bounds", t)
     t = time.perf_counter()
-    config = TrainConfig(learner="crr", steps=steps, relabel_ratio=0.5)
+    config = TrainConfig(learner="crr", steps=steps, num_cells=(256, 256), relabel_ratio=0.5)
     if "ReplayBuffer" not in str(inspect.signature(train_policy).parameters["data"].annotation):
         # A baseline from before train_policy took buffers gets the storage's TensorDict.
         data = data if storage == "memory" else data.storage[: len(data)]

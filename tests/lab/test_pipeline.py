@@ -2,17 +2,31 @@
 
 from __future__ import annotations
 
+import functools
 import inspect
 
 import pytest
 import torch
 
+from torchrl_edas import CRRLoss, EquivariantAugment
 from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.dynamics import DynamicsModel
+from torchrl_edas.experiments.config import EDASConfig
 from torchrl_edas.experiments.evaluation import split_evaluators
-from torchrl_edas.experiments.pipeline import Variant, learn_bounds, train_variants
+from torchrl_edas.experiments.pipeline import (
+    FittedBounds,
+    Trained,
+    Variant,
+    calibrated_check,
+    certify,
+    fit_bounds,
+    fit_dynamics,
+    fit_ensemble,
+    train_variants,
+)
 from torchrl_edas.experiments.stages import Stages
 from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
-from torchrl_edas.experiments.training import TrainConfig
+from torchrl_edas.experiments.training import TrainConfig, load_policy
 from torchrl_edas.learner import BoundLearner
 
 KEYS = ["position", "velocity"]
@@ -23,38 +37,55 @@ def data():
     return point_mass_dataset(2, steps=30, seed=0)
 
 
-def fit(tmp_path, data, **kwargs):
-    stages = Stages(tmp_path, {})
-    return learn_bounds(
-        stages, data, state_keys=KEYS, dynamics_steps=5, bound_steps=5, progress=False, **kwargs
-    )
+def fit(stages, data, *, learner=None, model=None, name="bounds"):
+    model = model or DynamicsModel(state_keys=KEYS)
+    model = fit_dynamics(stages, model, data, steps=5, seed=0, progress=False, name=f"{name}_f")
+    learner = learner or BoundLearner(state_keys=KEYS)
+    return model, fit_bounds(stages, learner, data, model, steps=5, seed=0, progress=False,
+                             name=name)  # fmt: skip
 
 
-def test_unset_lambda_e_is_the_learners_default(tmp_path, data):
+def test_the_examples_lambda_e_is_the_learners_default():
     default = inspect.signature(BoundLearner).parameters["lambda_e"].default
-    unset = fit(tmp_path / "a", data, ablation=None)["bounds"]
-    given = fit(tmp_path / "b", data, ablation=None, lambda_e=default)["bounds"]
-    other = fit(tmp_path / "c", data, ablation=None, lambda_e=10 * default)["bounds"]
-    assert unset == given
-    assert unset != other
+    assert EDASConfig().lambda_e == default
 
 
-def test_scale_key_reaches_model_and_learner(tmp_path, data):
-    out = fit(tmp_path, data, ablation=None, scale_key="next_scale", objective="relative")
-    assert ("next_scale", "position") in out["model"].out_keys
-    plain = fit(tmp_path / "plain", data, ablation=None, objective="relative")
-    assert ("next_scale", "position") not in plain["model"].out_keys
-    assert out["bounds"] != plain["bounds"]
-
-
-def test_prefix_gives_a_second_fit_its_own_stages(tmp_path, data):
+def test_a_fitted_stage_resumes_to_the_same_typed_result(tmp_path, data):
+    """A second call loads the stage: the same bounds and history, and the learner passed in
+    is not fitted again (its weight would change what it learns)."""
     stages = Stages(tmp_path, {})
-    for prefix in ("", "mean_"):
-        learn_bounds(
-            stages, data, state_keys=KEYS, dynamics_steps=5, bound_steps=3, progress=False,
-            prefix=prefix, ablation=None,
-        )  # fmt: skip
-    assert sorted(stages.timings) == ["bounds", "dynamics", "mean_bounds", "mean_dynamics"]
+    _, first = fit(stages, data)
+    learner = BoundLearner(state_keys=KEYS, lambda_e=10.0)
+    _, again = fit(Stages(tmp_path, {}), data, learner=learner)
+    assert isinstance(again, FittedBounds) and again.bounds == first.bounds
+    assert again.history == first.history and learner.history == []
+    _, other = fit(Stages(tmp_path / "other", {}), data, learner=learner)
+    assert other.bounds != first.bounds
+
+
+def test_the_model_and_learner_passed_are_the_ones_fitted(tmp_path, data):
+    stages = Stages(tmp_path, {})
+    scaled = DynamicsModel(state_keys=KEYS, scale_key="next_scale")
+    model, out = fit(stages, data, model=scaled, name="relative",
+                     learner=BoundLearner(state_keys=KEYS, objective="relative",
+                                          scale_key="next_scale"))  # fmt: skip
+    assert ("next_scale", "position") in model.out_keys
+    plain, mean = fit(stages, data, name="mean")
+    assert ("next_scale", "position") not in plain.out_keys
+    assert out.bounds != mean.bounds
+    assert sorted(stages.timings) == ["mean", "mean_f", "relative", "relative_f"]
+
+
+def test_certify_returns_the_certificate_of_its_stage(tmp_path, data):
+    stages = Stages(tmp_path, {})
+    held_out = point_mass_dataset(1, steps=30, seed=1)
+    model, learned = fit(stages, data)
+    models = fit_ensemble(stages, model, data, size=2, steps=5, seed=0, progress=False)
+    check = calibrated_check(models, held_out, data, state_keys=KEYS)
+    certificate = certify(stages, learned.bounds, held_out, check, seed=0)
+    assert certificate.learned == learned.bounds
+    again = certify(Stages(tmp_path, {}), learned.bounds, held_out, check, seed=0)
+    assert again.to_dict() == certificate.to_dict() and len(models) == 2
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -99,9 +130,10 @@ def test_variants_in_worker_processes_match_one_after_another(tmp_path, data):
     bounds = TranslationBounds(
         {"position": ([-0.1, -0.1], [0.1, 0.1]), "velocity": ([0.0] * 2,) * 2}
     )
+    edas = functools.partial(EquivariantAugment, bounds, goal_keys={"goal": "position"})
     settings = {
-        "edas": Variant(bounds=bounds),
-        "bc": Variant(bounds=bounds, learner="bc", relabel_ratio=0.0),
+        "edas": Variant(CRRLoss, augment=edas),
+        "bc": Variant("bc", augment=edas, relabel_ratio=0.0),
     }
     training = TrainConfig(steps=4, batch_size=8, num_cells=(8,), relabel_ratio=0.5)
     evaluators = split_evaluators(task, episodes=2, steps=200, seed=0)
@@ -120,7 +152,8 @@ def test_variants_in_worker_processes_match_one_after_another(tmp_path, data):
         runs[1],
         runs[2],
     )
-    assert par == seq
+    assert {n: t.evaluation for n, t in par.items()} == {n: t.evaluation for n, t in seq.items()}
+    assert all(isinstance(t, Trained) for t in (*par.values(), *seq.values()))
     for name, state in seq_policies.items():
         assert all(torch.equal(state[k], par_policies[name][k]) for k in state)
     assert list(par_stages.timings) == list(seq_stages.timings)
@@ -168,11 +201,50 @@ def test_a_failing_variant_in_a_worker_names_itself(tmp_path, data):
     """An error inside a forked worker reaches the parent with the variant's name and the
     worker's traceback, and the other workers are stopped."""
     bounds = TranslationBounds({"position": ([-0.1, -0.1], [0.1, 0.1])})
-    variants = {"fine": Variant(), "broken": Variant(bounds=bounds)}
+    broken = functools.partial(EquivariantAugment, bounds, goal_keys={"no_such_goal": "position"})
+    variants = {"fine": Variant(), "broken": Variant(augment=broken)}
     with pytest.raises(RuntimeError, match=r"(?s)variant 'broken' failed.*no_such_goal"):
         train_variants(
             Stages(tmp_path, {}), data, variants, {}, workers=2,
             training=TrainConfig(steps=2, batch_size=8, num_cells=(8,)),
-            in_keys=["position", "velocity", "goal"], goal_keys={"no_such_goal": "position"},
+            in_keys=["position", "velocity", "goal"], goal_keys={"goal": "position"},
             progress=False,
         )  # fmt: skip
+
+
+def test_each_variant_trains_on_its_own_augmentation_and_returns_its_policy(tmp_path, data):
+    """The factory gets the buffer's generator (two runs are bit-identical); a ready
+    transform is used as it is; the returned policy is the checkpoint's."""
+    task = PointMassTask()
+    bounds = TranslationBounds(
+        {"position": ([-0.5, -0.5], [0.5, 0.5]), "velocity": ([0.0] * 2,) * 2}
+    )
+    seen = []
+
+    def factory(generator):
+        seen.append(generator)
+        return EquivariantAugment(bounds, goal_keys={"goal": "position"}, generator=generator)
+
+    ready = EquivariantAugment(bounds, goal_keys={"goal": "position"})
+    training = TrainConfig(steps=3, batch_size=8, num_cells=(8,))
+    evaluators = split_evaluators(task, episodes=2, steps=200, seed=0)
+    out = {}
+    for folder in ("a", "b"):
+        out[folder] = train_variants(
+            Stages(tmp_path / folder, {}), data,
+            {"none": Variant(), "edas": Variant(augment=factory), "ready": Variant(augment=ready)},
+            evaluators, training=training, in_keys=["position", "velocity", "goal"],
+            goal_keys={"goal": "position"}, reward_fn=task.reward, progress=False,
+        )  # fmt: skip
+    assert len(seen) == 2 and all(isinstance(g, torch.Generator) for g in seen)
+    loss = {n: t.checkpoint["loss"] for n, t in out["a"].items()}
+    assert all(
+        torch.equal(v, out["b"]["edas"].checkpoint["loss"][k]) for k, v in loss["edas"].items()
+    )
+    for translated in ("edas", "ready"):
+        assert not all(torch.equal(v, loss["none"][k]) for k, v in loss[translated].items())
+    trained = out["a"]["edas"]
+    probe = data[:4].float()
+    assert torch.equal(
+        trained.policy(probe.clone())["loc"], load_policy(trained.checkpoint)(probe.clone())["loc"]
+    )

@@ -15,13 +15,16 @@ from typing import Any, ClassVar, TypeVar
 import tyro
 
 from torchrl_edas.experiments.training import TrainConfig
+from torchrl_edas.learner import BoundLearner
 
 __all__ = [
     "CertifiedConfig",
     "EDASConfig",
     "ExperimentConfig",
+    "example_training",
     "parse_config",
     "resolve_workers",
+    "with_values",
 ]
 
 C = TypeVar("C")
@@ -59,30 +62,13 @@ class EDASConfig(ExperimentConfig):
     bound_steps: int = 1500
     """Adam steps of the bound learner (step 2), also for the comparison fit."""
 
-    lambda_e: float | None = None
+    lambda_e: float = inspect.signature(BoundLearner).parameters["lambda_e"].default
     """Weight of the bound objective's entropy term (tolerance, for Eq. 4), dimensionless;
-    None: BoundLearner's default (docs/design-notes.md says how it was chosen)."""
-    crr_steps: int = 3000
-    """Gradient steps of each offline policy."""
-    batch_size: int = 256
-    """Transitions per gradient step (policy and critics)."""
-    num_cells: tuple[int, ...] = (128, 128)
-    """Hidden layers of the policy and of each critic."""
-    normalize: bool = True
-    """Standardize the networks' inputs with the dataset's statistics (goals like the
-    state they live in; docs/design-notes.md, "Standardized inputs")."""
-    beta: float = 1.0
-    """CRR temperature (the paper uses 1)."""
-    gamma: float = 0.99
-    """Discount."""
-    lr: float = 3e-4
-    """Adam learning rate of policy and critics."""
-    fast: bool = False
-    """Train with the fastest settings measured on a CPU (TrainConfig.fast: CRR's critics in
-    a loop, Adam's fused kernel), which round differently: networks equal to float32
-    rounding, not bit for bit."""
-    relabel_ratio: float = 0.5
-    """Share of sampled transitions whose goal is relabelled in hindsight (CRR variants)."""
+    the default is BoundLearner's (docs/design-notes.md says how it was chosen)."""
+    train: TrainConfig = dataclasses.field(default_factory=lambda: example_training())
+    """Step 3's training, shared by every variant (each picks its loss and relabelling):
+    ``--train.steps``, ``--train.num-cells``, ``--train.relabel-ratio``, ... (TrainConfig's
+    fields). The examples relabel half their goals in hindsight."""
     eval_episodes: int = 100
     """Episodes per split (train goals, test goals), one goal each."""
     eval_steps: int = 300
@@ -99,32 +85,12 @@ class EDASConfig(ExperimentConfig):
         "num_trajectories": 4,
         "dynamics_steps": 20,
         "bound_steps": 10,
-        "crr_steps": 5,
-        "batch_size": 32,
-        "num_cells": (16,),
+        "train.steps": 5,
+        "train.batch_size": 32,
+        "train.num_cells": (16,),
         "eval_episodes": 4,
         "eval_steps": 200,
     }
-
-    def training(self) -> TrainConfig:
-        """The offline training these settings describe, as CRR (variants pick the learner).
-
-        Examples:
-            >>> EDASConfig(crr_steps=10).training().steps
-            10
-        """
-        return TrainConfig(
-            learner="crr",
-            steps=self.crr_steps,
-            batch_size=self.batch_size,
-            num_cells=tuple(self.num_cells),
-            normalize=self.normalize,
-            beta=self.beta,
-            gamma=self.gamma,
-            lr=self.lr,
-            relabel_ratio=self.relabel_ratio,
-            fast=self.fast,
-        )
 
     def variant_workers(self) -> int:
         """``workers``, with 0 resolved to the CPU cores this process may use.
@@ -144,11 +110,55 @@ class CertifiedConfig(EDASConfig):
     """Which bounds EDAS translates by: certified (the learned ones, each dimension cut to the
     width held-out data support: torchrl_edas.certify_bounds) or learned (Eq. 2 as fitted)."""
     held_out: int = 20
-    """Held-out trajectories (seed 1000 + seed) that certify the bounds."""
-    ensemble: int = 4
-    """Dynamics models that certify the bounds: step 1's and this many minus one more."""
+    """Held-out trajectories (the seed tree's ``held_out`` child) that certify the bounds."""
+    ensemble: int | None = None
+    """Dynamics models that certify the bounds: step 1's and this many minus one more
+    (None: the task recipe's)."""
 
     QUICK: ClassVar[dict[str, Any]] = {**EDASConfig.QUICK, "held_out": 2, "ensemble": 2}
+
+
+def example_training(**changes: Any) -> TrainConfig:
+    """The examples' training: :class:`TrainConfig`'s defaults, with half the goals
+    relabelled in hindsight (``TrainConfig`` relabels none unless told, since relabelling
+    needs the task's reward), and ``changes``.
+
+    Examples:
+        >>> example_training(steps=1500).relabel_ratio, example_training().steps
+        (0.5, 3000)
+    """
+    return TrainConfig(**{"relabel_ratio": 0.5, **changes})
+
+
+def with_values(config: C, values: dict[str, Any]) -> C:
+    """``config`` with ``values`` set, a nested dataclass field named with dots.
+
+    Examples:
+        >>> with_values(EDASConfig(), {"seed": 3, "train.steps": 7}).train.steps
+        7
+        >>> with_values(EDASConfig(), {"train.nope": 1})
+        Traceback (most recent call last):
+        ...
+        ValueError: EDASConfig has no field 'train.nope'
+    """
+    nested: dict[str, dict[str, Any]] = {}
+    flat = {}
+    for name, value in values.items():
+        head, _, rest = name.partition(".")
+        if head not in {f.name for f in dataclasses.fields(config)}:
+            raise ValueError(f"{type(config).__name__} has no field {name!r}")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            flat[name] = value
+    for head, inner in nested.items():
+        try:
+            flat[head] = with_values(getattr(config, head), inner)
+        except ValueError:
+            raise ValueError(
+                f"{type(config).__name__} has no field {head + '.' + next(iter(inner))!r}"
+            ) from None
+    return dataclasses.replace(config, **flat)
 
 
 def resolve_workers(workers: int) -> int:
@@ -169,18 +179,19 @@ def resolve_workers(workers: int) -> int:
 def parse_config(cls: type[C], argv: Sequence[str] | None = None) -> C:
     """Builds ``cls`` (a dataclass) from the command line with tyro.
 
-    One ``--flag`` per field, its docstring as its help; booleans get ``--flag/--no-flag``,
-    tuples take several values, a field that may be ``None`` takes ``None``. If ``cls`` has
-    a class attribute ``QUICK`` (a dict of field values) and a boolean field ``quick``,
-    ``--quick`` applies those values to every field not given on the command line.
+    One ``--flag`` per field, its docstring as its help (a nested config's fields as
+    ``--train.steps``); booleans get ``--flag/--no-flag``, tuples take several values, a
+    field that may be ``None`` takes ``None``. If ``cls`` has a class attribute ``QUICK``
+    (field values, a nested field named with a dot: ``"train.steps"``) and a boolean field
+    ``quick``, ``--quick`` applies those values to every field not given on the command line.
 
     Examples:
-        >>> parse_config(EDASConfig, ["--quick"]).crr_steps
+        >>> parse_config(EDASConfig, ["--quick"]).train.steps
         5
-        >>> parse_config(EDASConfig, ["--quick", "--crr-steps", "7"]).crr_steps
-        7
-        >>> parse_config(EDASConfig, ["--lambda-e", "None"]).lambda_e is None
-        True
+        >>> parse_config(EDASConfig, ["--quick", "--train.steps", "7"]).train
+        TrainConfig(learner='crr', steps=7, batch_size=32, num_cells=(16,), ...)
+        >>> parse_config(EDASConfig, ["--lambda-e", "0.01"]).lambda_e
+        0.01
     """
     if not dataclasses.is_dataclass(cls):
         raise TypeError(f"{cls} is not a dataclass")
@@ -189,6 +200,6 @@ def parse_config(cls: type[C], argv: Sequence[str] | None = None) -> C:
     quick = getattr(cls, "QUICK", {})
     if getattr(cfg, "quick", False) and quick:
         # Parsed again over quick defaults, so that what the command line gives still wins.
-        default = dataclasses.replace(cls(), quick=True, **quick)
+        default = with_values(dataclasses.replace(cls(), quick=True), quick)
         cfg = tyro.cli(cls, args=argv, default=default, description=description)
     return cfg

@@ -1,9 +1,8 @@
-"""What every example script does around the algorithm, in one place.
+"""What an example script needs around the algorithm: a run's seeds, cache, logger, results.
 
-An example reads top to bottom as steps 1 to 3 and the comparison; :class:`ExampleRun` holds
-the rest: the check of the variants asked for, the start of the run (threads, seeds, cached
-stages, logger), the dataset stage, the fits of steps 1 and 2 with the run's budgets, the
-training and evaluation of the variants, and the results document.
+An example builds the library's classes in its own lines, step by step; :class:`Run`
+caches each step as a stage (:mod:`~torchrl_edas.experiments.pipeline`) with the run's
+seed, logger and progress bars, and writes ``results.json`` at the end.
 """
 
 from __future__ import annotations
@@ -14,24 +13,26 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
 from torchrl_edas.bounds import TranslationBounds
-from torchrl_edas.experiments.config import CertifiedConfig, EDASConfig
-from torchrl_edas.experiments.pipeline import (
-    Variant,
-    certify_learned,
-    learn_bounds,
-    train_variants,
-)
+from torchrl_edas.certify import Certificate
+from torchrl_edas.dynamics import DynamicsModel
+from torchrl_edas.experiments import pipeline
+from torchrl_edas.experiments.config import EDASConfig
+from torchrl_edas.experiments.pipeline import FittedBounds, Trained, Variant
+from torchrl_edas.experiments.recipes import TaskRecipe
 from torchrl_edas.experiments.results import results_document, write_results
+from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.experiments.stages import start_run
+from torchrl_edas.learner import BoundLearner
+from torchrl_edas.validity import ValidityCheck
 
-__all__ = ["ExampleRun"]
+__all__ = ["Run"]
 
 
-class ExampleRun:
-    """One run of an example: its config, cached stages, logger and results document.
+class Run:
+    """One run of an example: its config, named seeds, cached stages, logger and results.
 
     Args:
         cfg: the example's settings; ``cfg.variants`` must name variants among ``known``.
@@ -45,10 +46,10 @@ class ExampleRun:
         >>> @dataclasses.dataclass
         ... class Config(EDASConfig):
         ...     variants: tuple[str, ...] = ("none",)
-        >>> run = ExampleRun(Config(output_dir=tempfile.mkdtemp()), "demo", known=("none",))
-        >>> run.stages.seed, type(run.logger).__name__
-        (0, 'CSVLogger')
-        >>> ExampleRun(Config(variants=("nope",)), "demo", known=("none",))
+        >>> run = Run(Config(output_dir=tempfile.mkdtemp()), "demo", known=("none",))
+        >>> run.seeds, type(run.logger).__name__
+        (Seeds(0), 'CSVLogger')
+        >>> Run(Config(variants=("nope",)), "demo", known=("none",))
         Traceback (most recent call last):
         ...
         ValueError: unknown variants ['nope']; choose from ('none',)
@@ -59,127 +60,104 @@ class ExampleRun:
             raise ValueError(f"unknown variants {sorted(unknown)}; choose from {tuple(known)}")
         self.cfg = cfg
         self.output_dir = Path(cfg.output_dir)
+        self.seeds = Seeds(cfg.seed)
         self.stages, self.logger = start_run(cfg, name)
         self._start = time.perf_counter()
 
-    def dataset(self, build: Callable[[], TensorDictBase]) -> TensorDict:
-        """The offline dataset, built once (stage ``dataset``, memory-mapped)."""
-        return self.stages.run("dataset", build, kind="tensordict")
+    def _fit_args(self, log: bool) -> dict:
+        logger = self.logger if log else None
+        return {"seed": self.cfg.seed, "logger": logger, "progress": self.cfg.progress}
 
-    def learn_bounds(
+    def dataset(self, build: Callable[[], TensorDictBase], name: str = "dataset") -> TensorDict:
+        """The TensorDict ``build()`` makes, built once (a memory-mapped stage)."""
+        return self.stages.run(name, build, kind="tensordict")
+
+    def fit_dynamics(
         self,
+        model: DynamicsModel,
         data: TensorDictBase,
         *,
-        state_keys: Sequence[NestedKey],
-        objective: str = "equivariance",
-        scale_key: str | None = None,
-        tolerance: str = "shared",
-        ablation: str | None = "entropy",
-        prefix: str = "",
+        steps: int,
+        name: str = "dynamics",
         log: bool = True,
-    ) -> dict[str, Any]:
-        """Steps 1 and 2 with the run's budgets, seed and ``lambda_e``
-        (:func:`~torchrl_edas.experiments.pipeline.learn_bounds`); ``log=False`` keeps the
-        fit out of the logger (a comparison fit)."""
-        cfg = self.cfg
-        return learn_bounds(
-            self.stages,
-            data,
-            state_keys=state_keys,
-            dynamics_steps=cfg.dynamics_steps,
-            bound_steps=cfg.bound_steps,
-            objective=objective,
-            lambda_e=cfg.lambda_e,
-            scale_key=scale_key,
-            tolerance=tolerance,
-            ablation=ablation,
-            prefix=prefix,
-            seed=cfg.seed,
-            logger=self.logger if log else None,
-            progress=cfg.progress,
+    ) -> DynamicsModel:
+        """Step 1 (:func:`~torchrl_edas.experiments.pipeline.fit_dynamics`); ``log=False``
+        keeps a comparison fit out of the logger."""
+        return pipeline.fit_dynamics(
+            self.stages, model, data, steps=steps, name=name, **self._fit_args(log)
         )
+
+    def fit_bounds(
+        self,
+        learner: BoundLearner,
+        data: TensorDictBase,
+        model: DynamicsModel,
+        *,
+        steps: int,
+        name: str = "bounds",
+        log: bool = True,
+    ) -> FittedBounds:
+        """Step 2 (:func:`~torchrl_edas.experiments.pipeline.fit_bounds`); ``log=False``
+        keeps a comparison fit out of the logger."""
+        return pipeline.fit_bounds(
+            self.stages, learner, data, model, steps=steps, name=name, **self._fit_args(log)
+        )
+
+    def fit_ensemble(
+        self, model: DynamicsModel, data: TensorDictBase, *, size: int, steps: int
+    ) -> list[DynamicsModel]:
+        """The certifying ensemble (:func:`~torchrl_edas.experiments.pipeline.fit_ensemble`)."""
+        args = self._fit_args(False)
+        return pipeline.fit_ensemble(
+            self.stages, model, data, size=size, steps=steps, seed=args["seed"],
+            progress=args["progress"],
+        )  # fmt: skip
 
     def certify(
-        self,
-        data: TensorDictBase,
-        fit: Mapping[str, Any],
-        held_out: Callable[[], TensorDictBase],
-        *,
-        periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
-        support_dims: Sequence[int] | None = None,
-        support_width: float = 0.25,
-        support_goals: Mapping[NestedKey, Sequence[int]] | None = None,
-    ) -> dict[str, Any]:
-        """The learned bounds of ``fit`` (:meth:`learn_bounds`' result) certified on the
-        transitions ``held_out()`` builds, with an ensemble of ``cfg.ensemble`` dynamics models
-        (:func:`~torchrl_edas.experiments.pipeline.certify_learned`); ``"use"`` holds the
-        bounds ``cfg.bounds`` chooses (``cfg``: a :class:`CertifiedConfig`)."""
-        cfg = self.cfg
-        if not isinstance(cfg, CertifiedConfig):
-            raise TypeError(f"certify needs a CertifiedConfig, got {type(cfg).__name__}")
-        if cfg.bounds not in ("certified", "learned"):
-            raise ValueError(f"bounds must be 'certified' or 'learned', got {cfg.bounds!r}")
-        out = certify_learned(
-            self.stages,
-            held_out(),
-            fit["bounds"],
-            fit["model"],
-            data,
-            ensemble=cfg.ensemble,
-            dynamics_steps=cfg.dynamics_steps,
-            periods=periods,
-            support_dims=support_dims,
-            support_width=support_width,
-            support_goals=support_goals,
-            seed=cfg.seed,
-            progress=cfg.progress,
-        )
-        return {**out, "use": out["bounds"] if cfg.bounds == "certified" else fit["bounds"]}
+        self, bounds: TranslationBounds, held_out: TensorDictBase, check: ValidityCheck
+    ) -> Certificate:
+        """``certify_bounds`` as a stage (:func:`~torchrl_edas.experiments.pipeline.certify`)."""
+        return pipeline.certify(self.stages, bounds, held_out, check, seed=self.cfg.seed)
 
     def train(
         self,
         data: TensorDictBase,
         variants: Mapping[str, Variant],
         evaluators: Mapping[str, Callable],
+        recipe: TaskRecipe,
         *,
-        in_keys: Sequence[NestedKey],
-        goal_keys: Mapping[NestedKey, NestedKey],
         reward_fn: Callable,
-        distance_bins: Sequence[float] = (),
-        **keys: NestedKey,
-    ) -> dict[str, dict[str, dict[str, float]]]:
-        """Step 3 for the variants ``cfg.variants`` names, in that order, then evaluation
-        (``keys``: the relabelling's ``achieved_key`` and ``goal_key``)."""
+    ) -> dict[str, Trained]:
+        """Step 3 for the variants ``cfg.variants`` names, in that order, with the recipe's
+        keys, then evaluation (:func:`~torchrl_edas.experiments.pipeline.train_variants`)."""
         cfg = self.cfg
-        return train_variants(
+        return pipeline.train_variants(
             self.stages,
             data,
             {name: variants[name] for name in cfg.variants},
             evaluators,
-            training=cfg.training(),
-            in_keys=in_keys,
-            goal_keys=goal_keys,
+            training=cfg.train,
+            in_keys=list(recipe.obs_keys),
+            goal_keys=dict(recipe.goal_keys),
             reward_fn=reward_fn,
+            achieved_key=recipe.achieved_key,
+            goal_key=recipe.goal_key,
             seed=cfg.seed,
             train_seed=cfg.train_seed,
             logger=self.logger,
-            distance_bins=distance_bins,
+            distance_bins=recipe.distance_bins,
             workers=cfg.variant_workers(),
-            **keys,
             progress=cfg.progress,
         )
 
     def finish(
-        self,
-        *,
-        variants: dict[str, dict[str, dict[str, float]]],
-        bounds: TranslationBounds,
-        **extra: Any,
+        self, *, trained: Mapping[str, Trained], bounds: TranslationBounds, **extra: Any
     ) -> dict:
         """Writes ``results.json`` (:func:`~torchrl_edas.experiments.results.results_document`
-        plus ``extra``), prints the table and the claims, and returns the document."""
+        of the variants' evaluations, plus ``extra``), prints the table and the claims, and
+        returns the document."""
         results = results_document(
-            variants=variants,
+            variants={name: t.evaluation for name, t in trained.items()},
             bounds=bounds.to_dict(),
             timings={**self.stages.timings, "total": time.perf_counter() - self._start},
             config=dataclasses.asdict(self.cfg),

@@ -18,23 +18,21 @@ this process (``engine="serial"``, no Ray needed). Ray is an optional extra
 (``pip install "torchrl_edas[sweep]"``); the aggregates are
 :mod:`torchrl_edas.experiments.aggregate`'s.
 
-The parts: :mod:`.recipes` (:class:`SweepTask`, :data:`SWEEP_TASKS`), :mod:`.config`
-(:class:`SweepConfig`, :class:`Cell`, :func:`grid`), :mod:`.cells` (:func:`run_shared`,
-:func:`run_cell`) and :mod:`.engines` (:func:`run_sweep`, :func:`ray_init`).
+Each task is built from its :class:`~torchrl_edas.experiments.recipes.TaskRecipe`
+(:data:`~torchrl_edas.experiments.recipes.RECIPES`), as the examples build it. The parts:
+:mod:`.config` (:class:`SweepConfig`, :class:`Cell`, :func:`grid`, :data:`VARIANTS`),
+:mod:`.cells` (:func:`run_shared`, :func:`run_cell`) and :mod:`.engines`
+(:func:`run_sweep`, :func:`ray_init`).
 """
 
 from torchrl_edas.experiments.sweep.cells import run_cell, run_shared
-from torchrl_edas.experiments.sweep.config import Cell, SweepConfig, grid
+from torchrl_edas.experiments.sweep.config import VARIANTS, Cell, SweepConfig, grid
 from torchrl_edas.experiments.sweep.engines import ray_init, run_sweep
-from torchrl_edas.experiments.sweep.recipes import STATE_KEYS, SWEEP_TASKS, VARIANTS, SweepTask
 
 __all__ = [
-    "STATE_KEYS",
-    "SWEEP_TASKS",
     "VARIANTS",
     "Cell",
     "SweepConfig",
-    "SweepTask",
     "grid",
     "ray_init",
     "run_cell",

@@ -4,6 +4,7 @@ cell's training and evaluation (:func:`run_cell`), each in the process that call
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -11,17 +12,22 @@ import time
 import torch
 from torchrl.record.loggers import get_logger
 
+from torchrl_edas.augment import EquivariantAugment
 from torchrl_edas.bounds import TranslationBounds
-from torchrl_edas.experiments.evaluation import split_evaluators
+from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.experiments.files import write_json
 from torchrl_edas.experiments.pipeline import (
     Variant,
     calibrated_check,
-    certify_learned,
-    learn_bounds,
+    certify,
+    fit_bounds,
+    fit_dynamics,
+    fit_ensemble,
     support_box,
     train_variants,
 )
+from torchrl_edas.experiments.recipes import RECIPES, TaskRecipe
+from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.experiments.stages import (
     Stages,
     field_defaults,
@@ -29,14 +35,17 @@ from torchrl_edas.experiments.stages import (
     seed_everything,
 )
 from torchrl_edas.experiments.sweep.config import (
+    _IMITATION,
+    RESULT,
     Cell,
     SweepConfig,
     _cell_config,
     _settings,
     _shared_folder,
 )
-from torchrl_edas.experiments.sweep.recipes import _IMITATION, RESULT, SWEEP_TASKS
 from torchrl_edas.experiments.training import TrainConfig
+from torchrl_edas.learner import BoundLearner
+from torchrl_edas.validity import ValidityCheck
 
 __all__ = ["run_cell", "run_shared"]
 
@@ -46,12 +55,16 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
     where the task certifies), computed or loaded; returns the seconds spent computing them
     (0 when every one was loaded).
 
-    They live in ``Cell.shared``'s folder; the bounds EDAS cells translate by are its stage
-    ``edas_bounds``.
+    The same steps as an example's, from the task's recipe
+    (:class:`~torchrl_edas.experiments.recipes.TaskRecipe`): ``fit_dynamics``,
+    ``fit_bounds``, and where the task certifies ``fit_ensemble`` and ``certify``
+    (:mod:`~torchrl_edas.experiments.pipeline`). They live in ``Cell.shared``'s folder; the
+    bounds EDAS cells translate by are its stage ``edas_bounds``.
     """
     torch.set_num_threads(cfg.num_threads)
     seed_everything(seed)
-    spec = SWEEP_TASKS[task]
+    recipe = RECIPES[task]
+    keys = list(recipe.state_keys)
     folder = _shared_folder(cfg.output_dir, task, seed)
     stages = Stages(
         folder,
@@ -60,42 +73,41 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
         defaults=field_defaults(cfg),
     )
     data = stages.run(
-        "dataset", lambda: spec.dataset(cfg.num_trajectories, seed=seed), kind="tensordict"
+        "dataset", lambda: recipe.dataset(cfg.num_trajectories, seed=seed), kind="tensordict"
     )
-    fit = learn_bounds(
-        stages,
-        data,
-        state_keys=list(spec.state_keys),
-        dynamics_steps=cfg.dynamics_steps,
-        bound_steps=cfg.bound_steps,
-        objective=spec.objective,
-        scale_key=spec.scale_key,
-        tolerance=spec.tolerance,
-        ablation=None,
-        seed=seed,
-        progress=False,
-    )
-    learned = bounds = fit["bounds"]
+    fit = {"seed": seed, "progress": False}
+    model = fit_dynamics(
+        stages, DynamicsModel(state_keys=keys, scale_key=recipe.scale_key), data,
+        steps=cfg.dynamics_steps, **fit,
+    )  # fmt: skip
+    learner = BoundLearner(
+        state_keys=keys, objective=recipe.objective, scale_key=recipe.scale_key,
+        tolerance=recipe.tolerance,
+    )  # fmt: skip
+    learned = bounds = fit_bounds(stages, learner, data, model, steps=cfg.bound_steps, **fit).bounds
     stages.run("learned_bounds", bounds.to_dict)
-    if spec.certify:
-        bounds = certify_learned(
-            stages,
-            spec.dataset(cfg.held_out, seed=1000 + seed),
-            bounds,
-            fit["model"],
-            data,
-            ensemble=cfg.ensemble,
-            dynamics_steps=cfg.dynamics_steps,
-            periods=spec.periods,
-            support_dims=spec.support_dims,
-            support_width=spec.support_width,
-            seed=seed,
-            progress=False,
-        )["bounds"]
+    if recipe.certify:
+        held_out = recipe.held_out(cfg.held_out, Seeds(seed))
+        models = fit_ensemble(
+            stages, model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps,
+            **fit,
+        )  # fmt: skip
+        bounds = certify(
+            stages, bounds, held_out, _check(recipe, models, held_out, data), seed=seed
+        )
+        bounds = bounds.bounds
     stages.run("edas_bounds", bounds.to_dict)
-    if spec.support_dims is not None:
-        stages.run("valid_bounds", support_box(learned, bounds, spec.support_dims).to_dict)
+    if recipe.support_dims is not None:
+        stages.run("valid_bounds", support_box(learned, bounds, recipe.support_dims).to_dict)
     return sum(t for name, t in stages.timings.items() if name not in stages.resumed)
+
+
+def _check(recipe: TaskRecipe, models, held_out, data) -> ValidityCheck:
+    """The recipe's validity check around ``models``, calibrated on ``held_out``."""
+    return calibrated_check(
+        models, held_out, data, state_keys=list(recipe.state_keys), periods=recipe.periods,
+        support_dims=recipe.support_dims, support_width=recipe.support_width,
+    )  # fmt: skip
 
 
 def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
@@ -112,57 +124,36 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
     start = time.perf_counter()
     torch.set_num_threads(cfg.num_threads)
     seed_everything(cell.seed)
-    spec = SWEEP_TASKS[cell.task]
+    recipe = RECIPES[cell.task]
     shared = cell.shared(cfg.output_dir)
     data = load_stage(shared, "dataset", kind="tensordict")
     stage = {"edas": "edas_bounds", "edas_learned": "learned_bounds", "edas_valid": "valid_bounds"}
-    bounds = spec.oracle if cell.variant == "oracle" else None
+    bounds = recipe.oracle if cell.variant == "oracle" else None
     if cell.variant in stage:
         bounds = TranslationBounds(**load_stage(shared, stage[cell.variant]))
-    check = None
-    if cell.variant == "edas_valid":
-        # The shared ensemble, calibrated as the shared stages calibrated it to certify.
-        check = calibrated_check(
-            load_stage(shared, "ensemble", kind="torch").models,
-            spec.dataset(cfg.held_out, seed=1000 + cell.seed),
-            data,
-            state_keys=list(spec.state_keys),
-            periods=spec.periods,
-            support_dims=spec.support_dims,
-            support_width=spec.support_width,
-        )
+    augment = None
+    if bounds is not None:
+        # edas_valid: the shared ensemble, calibrated as the shared stages calibrated it.
+        check = None
+        if cell.variant == "edas_valid":
+            models = load_stage(shared, "ensemble", kind="torch").models
+            check = _check(recipe, models, recipe.held_out(cfg.held_out, Seeds(cell.seed)), data)
+        augment = functools.partial(
+            EquivariantAugment, bounds, goal_keys=dict(recipe.goal_keys), p=cfg.augment_p,
+            validity=check, redraws=recipe.redraws if check is not None else 1,
+        )  # fmt: skip
     ratio = 0.0 if cell.learner in _IMITATION else cfg.relabel_ratio
     config = _cell_config(cfg, cell)
     stages = Stages(folder, config, seed=cell.seed, defaults=field_defaults(cfg))
-    task = spec.task()
-    if spec.evaluators is None:
-        evaluators = split_evaluators(
-            task,
-            episodes=cfg.eval_episodes,
-            steps=spec.eval_steps,
-            seed=cell.seed,
-            test_starts=spec.test_starts,
-        )
-    else:
-        evaluators = spec.evaluators(
-            task, episodes=cfg.eval_episodes, steps=spec.eval_steps, seed=cell.seed
-        )
+    task = recipe.task()
+    evaluators = recipe.evaluators(task, episodes=cfg.eval_episodes, seed=cell.seed)
     logger = get_logger(
         cfg.logger, logger_name=str(folder / "logs"), experiment_name=cell.name.replace("/", "_")
     ) if cfg.logger else None  # fmt: skip
     returns = train_variants(
         stages,
         data,
-        {
-            cell.variant: Variant(
-                bounds=bounds,
-                learner=cell.learner,
-                relabel_ratio=ratio,
-                augment_p=cfg.augment_p,
-                validity=check,
-                redraws=spec.redraws if check is not None else 1,
-            )
-        },
+        {cell.variant: Variant(cell.learner, augment=augment, relabel_ratio=ratio)},
         evaluators,
         training=TrainConfig(
             steps=cfg.steps,
@@ -171,16 +162,16 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
             num_cells=tuple(cfg.num_cells),
             fast=cfg.fast,
         ),
-        in_keys=list(spec.obs_keys),
-        goal_keys=dict(spec.goal_keys),
+        in_keys=list(recipe.obs_keys),
+        goal_keys=dict(recipe.goal_keys),
         reward_fn=task.reward,
-        achieved_key=spec.achieved_key,
-        goal_key=spec.goal_key,
+        achieved_key=recipe.achieved_key,
+        goal_key=recipe.goal_key,
         seed=cell.seed,
         logger=logger,
-        distance_bins=spec.distance_bins,
+        distance_bins=recipe.distance_bins,
         progress=False,
-    )[cell.variant]
+    )[cell.variant].evaluation
     for evaluator in evaluators.values():
         if hasattr(evaluator, "close"):  # a maze's vector of envs
             evaluator.close()

@@ -9,11 +9,17 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from torchrl_edas.experiments.config import ExperimentConfig
+from torchrl_edas.experiments.recipes import RECIPES
 from torchrl_edas.experiments.stages import config_differences, field_defaults
-from torchrl_edas.experiments.sweep.recipes import RESULT, SWEEP_TASKS, VARIANTS
 from torchrl_edas.experiments.training import LEARNERS
 
-__all__ = ["Cell", "SweepConfig", "grid"]
+VARIANTS = ("none", "edas", "edas_learned", "edas_valid", "oracle")
+# Learners whose policy imitates the data's actions toward the data's goals: relabelled goals
+# would ask them to imitate moving at the goal itself (the examples' bc_relabel_ratio).
+_IMITATION = ("bc", "bc_mse")
+RESULT = "result.json"
+
+__all__ = ["VARIANTS", "Cell", "SweepConfig", "grid"]
 
 
 @dataclasses.dataclass
@@ -52,9 +58,9 @@ class SweepConfig(ExperimentConfig):
     bound_steps: int = 1500
     """Adam steps of the bound learner (step 2)."""
     held_out: int = 20
-    """Held-out trajectories (seed 1000 + seed) that certify the bounds."""
-    ensemble: int = 4
-    """Dynamics models that certify the bounds."""
+    """Held-out trajectories (the seed tree's ``held_out`` child) that certify the bounds."""
+    ensemble: int | None = None
+    """Dynamics models that certify the bounds (None: each task recipe's)."""
     steps: int = 1500
     """Gradient steps of each policy (Point Mass's example budget, for every task: Reacher's
     example trains 3,000 steps at 256 x 256)."""
@@ -117,7 +123,7 @@ class SweepConfig(ExperimentConfig):
             ValueError: unknown learners ['ppo']; choose from ('crr', 'bc', ...)
         """
         for name, given, known in (
-            ("tasks", self.tasks, tuple(SWEEP_TASKS)),
+            ("tasks", self.tasks, tuple(RECIPES)),
             ("variants", self.variants, VARIANTS),
             ("learners", self.learners, LEARNERS),
         ):
@@ -183,9 +189,9 @@ def grid(cfg: SweepConfig) -> list[Cell]:
         for seed in cfg.seeds
         for learner in cfg.learners
         for variant in cfg.variants
-        if variant != "oracle" or SWEEP_TASKS[task].oracle is not None
-        if variant != "edas_learned" or SWEEP_TASKS[task].certify
-        if variant != "edas_valid" or SWEEP_TASKS[task].support_dims is not None
+        if variant != "oracle" or RECIPES[task].oracle is not None
+        if variant != "edas_learned" or RECIPES[task].certify
+        if variant != "edas_valid" or RECIPES[task].support_dims is not None
     ]
 
 

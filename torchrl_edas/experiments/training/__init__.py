@@ -20,6 +20,7 @@ from torchrl_edas.experiments.training.learners import (
     DETERMINISTIC,
     LEARNERS,
     TrainConfig,
+    learner_name,
     make_loss,
 )
 from torchrl_edas.experiments.training.loop import (
@@ -37,6 +38,7 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "adam",
+    "learner_name",
     "load_policy",
     "make_loss",
     "offline_buffer",

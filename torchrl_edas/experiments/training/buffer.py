@@ -3,19 +3,16 @@ relabelled goals move with the state they came from."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 
 import torch
 from tensordict import NestedKey, TensorDictBase
 from torchrl.data import ReplayBuffer, TensorDictReplayBuffer, TensorStorage
-from torchrl.envs.transforms import DTypeCastTransform
+from torchrl.envs.transforms import DTypeCastTransform, Transform
 
-from torchrl_edas.augment import EquivariantAugment
-from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.data import stored
 from torchrl_edas.relabel import HindsightRelabel
 from torchrl_edas.utils import make_generator
-from torchrl_edas.validity import ValidityCheck
 
 __all__ = ["offline_buffer"]
 
@@ -25,17 +22,13 @@ def offline_buffer(
     *,
     batch_size: int,
     dtype: torch.dtype | None = None,
-    bounds: TranslationBounds | None = None,
-    goal_keys: Mapping[NestedKey, NestedKey] | None = None,
+    augment: Transform | Callable[..., Transform] | None = None,
     reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
     relabel_ratio: float = 0.0,
     achieved_key: NestedKey = "position",
     goal_key: NestedKey = "goal",
     generator: torch.Generator | None = None,
     sampler_generator: torch.Generator | None = None,
-    validity: ValidityCheck | None = None,
-    redraws: int = 1,
-    augment_p: float = 1.0,
 ) -> TensorDictReplayBuffer:
     """A replay buffer over ``data``: hindsight relabelling, then EDAS translation.
 
@@ -53,27 +46,26 @@ def offline_buffer(
         dtype: cast each sample's floating-point entries to it first (TorchRL's
             ``DTypeCastTransform``), before relabelling and translation; ``None`` keeps the
             data's own.
-        bounds: translate every sample by an offset drawn from these bounds
-            (:class:`EquivariantAugment`); ``None``: no augmentation.
-        goal_keys: ``{goal_key: state_key}`` for the augmentation.
+        augment: the augmentation, passed whole and applied after relabelling: a
+            replay-buffer transform (an :class:`~torchrl_edas.EquivariantAugment`), or a
+            factory of one that the buffer calls with ``generator=generator``, so that
+            sampling, relabelling and translation draw from one seeded stream (e.g.
+            ``partial(EquivariantAugment, bounds, goal_keys=...)``); ``None``: none.
         reward_fn: the task's reward, needed when ``relabel_ratio > 0``.
         relabel_ratio: the share of samples whose goal is relabelled (``"future"``).
         achieved_key, goal_key: the relabelling's entries.
         generator: seeds sampling, relabelling and translation.
         sampler_generator: draws the sampled indices (default: one seeded from
             ``generator``).
-        validity: keep only the translations this :class:`~torchrl_edas.ValidityCheck`
-            accepts (see :class:`EquivariantAugment`), after ``redraws`` fresh draws.
-        augment_p: the share of samples translated (``EquivariantAugment``'s ``p``); the
-            others pass through as stored, as in training on original + augmented data.
 
     Examples:
-        >>> import torch
-        >>> from torchrl_edas import TranslationBounds
+        >>> import functools, torch
+        >>> from torchrl_edas import EquivariantAugment, TranslationBounds
         >>> from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
         >>> data = point_mass_dataset(2, steps=20)
-        >>> rb = offline_buffer(data, batch_size=8, bounds=TranslationBounds(
-        ...     {"position": ([-0.2, -0.2], [0.2, 0.2])}), goal_keys={"goal": "position"},
+        >>> bounds = TranslationBounds({"position": ([-0.2, -0.2], [0.2, 0.2])})
+        >>> rb = offline_buffer(data, batch_size=8, augment=functools.partial(
+        ...     EquivariantAugment, bounds, goal_keys={"goal": "position"}),
         ...     reward_fn=PointMassTask().reward, relabel_ratio=0.5,
         ...     generator=torch.Generator().manual_seed(0))
         >>> [type(t).__name__ for t in rb.transform]
@@ -103,17 +95,12 @@ def offline_buffer(
                 generator=generator,
             )
         )
-    if bounds is not None:
-        rb.append_transform(
-            EquivariantAugment(
-                bounds,
-                goal_keys=goal_keys,
-                p=augment_p,
-                generator=generator,
-                validity=validity,
-                redraws=redraws,
-            )
-        )
-    elif validity is not None:
-        raise ValueError("validity judges translations: it needs bounds to draw them from")
+    if augment is not None:
+        if not isinstance(augment, Transform):
+            augment = augment(generator=generator)
+            if not isinstance(augment, Transform):
+                raise TypeError(
+                    f"augment's factory must return a Transform, got {type(augment).__name__}"
+                )
+        rb.append_transform(augment)
     return rb

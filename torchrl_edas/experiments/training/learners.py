@@ -24,11 +24,35 @@ from torchrl_edas.networks import (
 )
 from torchrl_edas.objectives import CRRLoss
 
-__all__ = ["DETERMINISTIC", "LEARNERS", "TrainConfig", "make_loss"]
+__all__ = ["DETERMINISTIC", "LEARNERS", "TrainConfig", "learner_name", "make_loss"]
 
 LEARNERS = ("crr", "bc", "bc_mse", "iql", "td3bc", "cql")
 # Learners whose policy is a deterministic actor (the others: a TanhNormal, its mode at test).
 DETERMINISTIC = ("bc_mse", "td3bc")
+# The loss class of each learner whose class names it alone (bc_mse is BCLoss too, by name).
+_LOSSES = {CRRLoss: "crr", BCLoss: "bc", IQLLoss: "iql", TD3BCLoss: "td3bc", CQLLoss: "cql"}
+
+
+def learner_name(learner: str | type) -> str:
+    """The name in :data:`LEARNERS` of ``learner``: a name, or the loss class it trains.
+
+    Examples:
+        >>> learner_name(CRRLoss), learner_name("bc_mse")
+        ('crr', 'bc_mse')
+        >>> learner_name(LossModule)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: learner must be one of ('crr', ...), got LossModule
+    """
+    if isinstance(learner, str) and learner in LEARNERS:
+        return learner
+    if isinstance(learner, type) and learner in _LOSSES:
+        return _LOSSES[learner]
+    classes = ", ".join(c.__name__ for c in _LOSSES)
+    got = learner.__name__ if isinstance(learner, type) else repr(learner)
+    raise ValueError(
+        f"learner must be one of {LEARNERS} or the loss class of one ({classes}), got {got}"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,7 +66,7 @@ class TrainConfig:
     """Gradient steps."""
     batch_size: int = 256
     """Transitions per gradient step."""
-    num_cells: tuple[int, ...] = (256, 256)
+    num_cells: tuple[int, ...] = (128, 128)
     """Hidden layers of the policy and of each critic."""
     normalize: bool = True
     """Standardize the networks' inputs with the dataset's statistics (goals like the state

@@ -8,15 +8,16 @@ import dataclasses
 import functools
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import ReplayBuffer
+from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
 
-from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.data import stored
 from torchrl_edas.experiments.training.buffer import offline_buffer
 from torchrl_edas.experiments.training.checkpoints import (
@@ -29,7 +30,6 @@ from torchrl_edas.experiments.training.learners import TrainConfig, make_loss
 from torchrl_edas.experiments.training.loop import adam, soft_update, train_offline
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.utils import key_str, make_generator
-from torchrl_edas.validity import ValidityCheck
 
 __all__ = ["TrainResult", "train_policy"]
 
@@ -58,12 +58,9 @@ def train_policy(
     config: TrainConfig | None = None,
     *,
     in_keys: Sequence[NestedKey],
-    bounds: TranslationBounds | None = None,
-    goal_keys: Mapping[NestedKey, NestedKey] | None = None,
+    augment: Transform | Callable[..., Transform] | None = None,
+    goal_keys: Mapping[NestedKey, Any] | None = None,
     reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
-    validity: ValidityCheck | None = None,
-    redraws: int = 1,
-    augment_p: float = 1.0,
     achieved_key: NestedKey = "position",
     goal_key: NestedKey = "goal",
     generator: torch.Generator | None = None,
@@ -83,16 +80,18 @@ def train_policy(
     :func:`make_loss` builds the learner ``config.learner`` (or ``loss``, a ready TorchRL
     ``LossModule`` with an ``actor_network``, is trained instead), :func:`offline_buffer` the
     batches (hindsight relabelling of ``goal_key`` from ``achieved_key`` when
-    ``config.relabel_ratio > 0``, then translation by ``bounds`` when given, keeping only
-    what ``validity`` accepts after ``redraws`` fresh draws when given; a share ``augment_p``
-    of the samples), :func:`train_offline`
-    runs the loop. ``data`` is a TensorDict ``[N]`` or a TorchRL replay buffer (its storage,
-    read in place: a ``LazyMemmapStorage`` trains without being loaded). Every learner but
-    CRR gets each batch cast to its networks' dtype before relabelling (``CRRLoss`` casts each
-    batch itself, so relabelling and translation run in the data's own precision).
+    ``config.relabel_ratio > 0``, then ``augment``, the augmentation passed whole: an
+    :class:`~torchrl_edas.EquivariantAugment` or a factory of one, see
+    :func:`offline_buffer`), :func:`train_offline` runs the loop; ``goal_keys`` tells the
+    networks which state each goal is standardized like. ``data`` is a TensorDict ``[N]`` or
+    a TorchRL replay buffer (its storage, read in place: a ``LazyMemmapStorage`` trains
+    without being loaded). Every learner but CRR gets each batch cast to its networks' dtype
+    before relabelling (``CRRLoss`` casts each batch itself, so relabelling and translation
+    run in the data's own precision).
     Initialization draws from torch's global generator: seed it first; sampling, relabelling
     and translation draw from ``generator`` (a fresh one, seeded from the global generator,
-    if not given).
+    if not given; an ``augment`` passed as a ready transform draws from its own, which a
+    checkpoint does not hold: pass a factory to resume a run bit for bit).
 
     **Checkpoints.** With ``checkpoint`` (a path), every ``checkpoint_every`` steps and at
     the end the run is saved there (atomically, a dict of tensors, lists and strings that
@@ -133,17 +132,13 @@ def train_policy(
         data,
         batch_size=config.batch_size,
         dtype=dtype,
-        bounds=bounds,
-        goal_keys=goal_keys,
+        augment=augment,
         reward_fn=reward_fn,
         relabel_ratio=config.relabel_ratio,
         achieved_key=achieved_key,
         goal_key=goal_key,
         generator=generator,
         sampler_generator=sampler,
-        validity=validity,
-        redraws=redraws,
-        augment_p=augment_p,
     )
     optimizer = adam(loss, config.lr, fused=config.fast)
     updater = soft_update(loss, config.tau)  # before the targets load: it copies into them
