@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import re
@@ -50,6 +51,14 @@ def test_augment_overhead_prints_every_configuration():
                                             ("4096", "64")]  # fmt: skip
     # none, identity, draw, arith, naive, edas times, then 4 ratios to identity and 2 to refs.
     assert all(len(r) == 2 + 6 + 4 + 2 and all(float(x) > 0 for x in r[2:]) for r in rows)
+    for r in rows:  # each ratio is that of the printed times (rounded to 0.1 us)
+        t = dict(zip(["none", "identity", "draw", "arith", "naive", "edas"], map(float, r[2:8])))
+        pairs = [(n, "identity") for n in ("draw", "arith", "naive", "edas")]
+        pairs += [("edas", "naive"), ("edas", "arith")]
+        for (num, den), ratio in zip(pairs, map(float, r[8:]), strict=True):
+            assert ratio == pytest.approx(
+                t[num] / t[den], rel=0.05 / t[den] + 0.05 / t[num], abs=2e-3
+            )
     assert "augment(copies=2) holds" in out and "(2.0x the dataset)" in out
 
 
@@ -62,19 +71,38 @@ def test_crr_throughput_times_every_loss_and_its_plain_reference():
     expected = {(n, "eager") for n in [*names, "plain CRR", "plain TD3BC"]}
     expected |= {(n, "loop") for n in names}
     assert set(rates) == expected and all(r > 0 for r in rates.values())
+    ratio = re.compile(r"^  CRRLoss (eager|loop): (.*)$")
+    for m in filter(None, map(ratio.match, out.splitlines())):  # of the printed rates
+        for value, other in re.findall(r"([\d.]+)x (\S.*?)(?:,|$)", m[2]):
+            rounding = 0.05 / rates[other, m[1]] + 0.05 / rates["CRRLoss", m[1]]
+            assert float(value) == pytest.approx(
+                rates["CRRLoss", m[1]] / rates[other, m[1]], rel=rounding, abs=6e-3
+            ), m[0]
     assert "CRRLoss / plain CRR eager: eager" in out
     assert "TD3BCLoss / plain TD3BC eager: eager" in out
 
 
-@pytest.mark.slow
 def test_reacher_bounds_reports_the_wrist_against_its_range_and_the_shoulder(tmp_path):
-    script("benchmarks/studies/reacher_bounds.py", "--dynamics-steps", "20", "--lambda-e", "1e-3",
-           "--objective", "relative", "--out", str(tmp_path), "--stem", "rb")  # fmt: skip
+    """The ratios are those of the bounds the script learned and of the data's own ranges,
+    recomputed here from the dataset (the wrist is angle 1, the shoulder angle 0)."""
+    from torchrl_edas import TranslationBounds
+    from torchrl_edas.experiments.tasks import reacher_dataset
+
+    script("benchmarks/studies/reacher_bounds.py", "--num-trajectories", "3", "--dynamics-steps",
+           "20", "--bound-steps", "20", "--lambda-e", "1e-3", "--objective", "relative",
+           "--out", str(tmp_path), "--stem", "rb")  # fmt: skip
     report = json.loads((tmp_path / "rb.json").read_text())
     assert report["command"]["objective"] == "relative" and (tmp_path / "rb.png").exists()
     (row,) = report["rows"]
-    assert row["wrist_over_range"] == pytest.approx(row["wrist_width"] / row["angle_ranges"][1])
-    assert row["wrist_over_shoulder"] == pytest.approx(row["wrist_width"] / row["shoulder_width"])
+    data = reacher_dataset(3, seed=0)
+    span = (data["position"].amax(0) - data["position"].amin(0)).tolist()
+    assert row["angle_ranges"] == pytest.approx(span)
+    shoulder, wrist = TranslationBounds(**row["bounds"]).width["position"].tolist()
+    assert row["wrist_over_range"] == pytest.approx(wrist / span[1])
+    assert row["wrist_over_shoulder"] == pytest.approx(wrist / shoulder)
+    speed = (data["velocity"].amax(0) - data["velocity"].amin(0)).tolist()
+    widths = TranslationBounds(**row["bounds"]).width["velocity"].tolist()
+    assert row["velocity_over_range"] == pytest.approx([w / r for w, r in zip(widths, speed)])
 
 
 def test_augment_share_prints_the_share_of_a_full_step():
@@ -103,3 +131,183 @@ def test_large_data_measures_every_storage_against_the_datas_size(tmp_path):
         assert min(peaks) >= run["baseline_kib"] * 0.9 and run["vmhwm_kib"] >= max(peaks)
     assert set(runs[0]["phases"]) == {"data", "dynamics", "bounds", "train"}
     assert set(runs[2]["phases"]) == {"cell"}
+
+
+def test_goal_env_speed_rolls_both_envs_to_the_goal_and_prints_their_ratios():
+    out = script("benchmarks/speed/goal_env_speed.py", "--envs", "2", "--steps", "300").stdout
+    row = re.compile(r"^(.+?) +build +([\d.]+) s  rollout +([\d.]+) s  success ([\d.]+)$")
+    rows = {m[1]: [float(x) for x in m.groups()[1:]] for m in map(row.match, out.splitlines()) if m}
+    assert list(rows) == ["GoalEnv (batched)", "SerialEnv x DMControlEnv"], out
+    (b_ours, r_ours, s_ours), (b_dmc, r_dmc, s_dmc) = rows.values()
+    assert s_ours == s_dmc == 1.0  # the noise-free controller reaches every goal in both
+    ratios = re.search(r"build ([\d.]+)x, rollout ([\d.]+)x, total ([\d.]+)x", out)
+    for printed, num, den in zip(map(float, ratios.groups()), (b_dmc, r_dmc, b_dmc + r_dmc),
+                                 (b_ours, r_ours, b_ours + r_ours)):  # fmt: skip
+        assert printed == pytest.approx(num / den, rel=0.01 / den + 0.01 / num, abs=0.06)
+
+
+def test_vs_d3rlpy_times_its_own_side_and_names_the_missing_peer():
+    proc = script("benchmarks/speed/vs_d3rlpy.py", "--repeats", "1", "--steps", "1", "--warmup",
+                  "1", "--transitions", "600", "--num-cells", "8")  # fmt: skip
+    names = re.findall(r"^ *(.+?): update +[\d.]+ ms, full step +[\d.]+ ms", proc.stdout, re.M)
+    ours = ["ours", "ours, TorchRL SoftUpdate", "ours fast"]
+    if importlib.util.find_spec("d3rlpy") is None:
+        assert names == ours and "d3rlpy is not installed" in proc.stderr
+        assert " / d3rlpy" not in proc.stdout
+    else:
+        assert names == ["d3rlpy", *ours] and proc.stdout.count(" / d3rlpy rate") == 3
+
+
+@pytest.mark.slow
+def test_vs_d3rlpy_against_d3rlpy():
+    pytest.importorskip("d3rlpy", reason="d3rlpy is a benchmark extra: pip install d3rlpy==2.8.1")
+    out = script("benchmarks/speed/vs_d3rlpy.py", "--repeats", "1", "--steps", "2", "--warmup",
+                 "1", "--transitions", "600", "--num-cells", "8").stdout  # fmt: skip
+    rates = re.findall(r"/ d3rlpy rate: update ([\d.]+)x, full step ([\d.]+)x", out)
+    assert len(rates) == 3 and all(float(x) > 0 for pair in rates for x in pair)
+
+
+def test_bound_fitting_writes_the_fits_it_prints(tmp_path):
+    args = ["--num-trajectories", "3", "--dynamics-steps", "10", "--bound-steps", "10"]
+    out = script("benchmarks/studies/bound_fitting.py", *args, "--out", str(tmp_path)).stdout
+    from torchrl_edas import TranslationBounds
+
+    result = json.loads((tmp_path / "bounds.json").read_text())
+    assert result["transitions"] == 900 and (tmp_path / "bounds.png").stat().st_size > 0
+    for name in ("equivariance", "entropy"):
+        bounds = TranslationBounds(**result[name]["bounds"])
+        assert str(bounds) in out  # the printed bounds are the written ones
+        low, high = bounds["position"]
+        check = result[name]["check"]
+        assert check["position_low"] == pytest.approx(low.tolist())
+        cover = bool((low <= -0.28).all() and (high >= 0.28).all())
+        assert check["positions_cover_arena"] is cover
+        assert len(result[name]["history"]["step"]) == len(result[name]["history"]["loss"]) > 0
+
+
+def test_noisy_bounds_sweep_fits_every_variant_of_the_relative_objective(tmp_path):
+    script("benchmarks/studies/noisy_bounds_sweep.py", "--seeds", "0", "--num-trajectories", "3",
+           "--dynamics-steps", "10", "--bound-steps", "10", "--out", str(tmp_path))  # fmt: skip
+    rows = json.loads((tmp_path / "noisy_bounds_sweep.json").read_text())["rows"]
+    variants = [(r["tolerance"], r["contain_identity"]) for r in rows]
+    assert variants == [("shared", True), ("shared", False), ("per_dim", True), ("per_dim", False)]
+    for r in rows:
+        assert r["x_over_y"] == pytest.approx((r["x"][1] - r["x"][0]) / (r["y"][1] - r["y"][0]))
+        if r["contain_identity"]:
+            assert r["x"][0] <= 0 <= r["x"][1] and r["y"][0] <= 0 <= r["y"][1]
+
+
+@pytest.mark.slow  # a minute on tiny input, most of it imports
+def test_certified_bounds_then_certify_statistics_read_the_same_stages(tmp_path):
+    cache = tmp_path / "cache"
+    script("benchmarks/studies/certified_bounds.py", "--tasks", "point_mass", "--seeds", "0",
+           "--num-trajectories", "3", "--held-out", "2", "--ensemble", "2", "--dynamics-steps",
+           "10", "--bound-steps", "10", "--cache", str(cache), "--out", str(tmp_path))  # fmt: skip
+    numbers = json.loads((tmp_path / "certified_bounds.json").read_text())
+    rows = numbers["rows"]
+    assert [r["dim"] for r in rows] == ["position[0]", "position[1]", "velocity[0]", "velocity[1]"]
+    for r in rows:  # a certificate only narrows the learned interval
+        assert r["certified"] <= r["learned"] + 1e-9
+        assert r["learned_share"] == pytest.approx(r["learned"] / r["data_span"])
+    claims = {"positions reach the test goals (+-0.25)", "velocities below 5% of their range"}
+    assert set(numbers["claims"]["point_mass-0"]) == claims
+    out = script("benchmarks/studies/certify_statistics.py", "--tasks", "point_mass",
+                 "--held-out", "2", "--widths", "2", "--cache", str(cache)).stdout  # fmt: skip
+    widths = re.findall(r"^(\S+\[\d\]) +([\d.e+-]+) ", out, re.M)
+    assert [name for name, _ in widths] == [r["dim"] for r in rows for _ in range(2)]
+    for (_, width), learned in zip(widths, [r["learned"] for r in rows for _ in range(2)]):
+        assert float(width) in (
+            pytest.approx(learned, rel=2e-3),
+            pytest.approx(learned / 2, rel=2e-3),
+        )
+    missing = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks/studies/certify_statistics.py"), "--tasks",
+         "reacher", "--cache", str(cache)], capture_output=True, text=True, cwd=ROOT, timeout=300,
+    )  # fmt: skip
+    assert (
+        missing.returncode != 0 and "run benchmarks/studies/certified_bounds.py" in missing.stderr
+    )
+
+
+@pytest.mark.slow  # a minute on tiny input, most of it imports
+def test_crr_critic_study_records_each_probe_and_the_simulated_advantage(tmp_path):
+    script("benchmarks/studies/crr_critic_study.py", "--configs", "exp", "binary", "--steps", "2",
+           "--probe-every", "1", "--cells", "8", "--simulate", "4", "--num-trajectories", "2",
+           "--eval-goals", "2", "--out", str(tmp_path))  # fmt: skip
+    results = json.loads((tmp_path / "crr_critic_study.json").read_text())
+    assert list(results) == ["exp", "binary"] and (tmp_path / "crr_critic_study.png").exists()
+    for name, res in results.items():
+        assert [h["step"] for h in res["history"]] == [1, 2]
+        assert res["config"]["loss"] == ({"weight_type": "binary"} if name == "binary" else {})
+    # binary weights are 0 or 1: their effective sample size is their mean
+    last = results["binary"]["history"][-1]
+    assert last["ess"] == pytest.approx(last["weight_mean"], rel=1e-4)
+
+
+@pytest.mark.slow
+def test_crr_critic_warmup_branches_every_weighting_from_the_warm_up(tmp_path):
+    out = script("benchmarks/studies/crr_critic_warmup.py", "--warmup", "2", "--switch", "1",
+                 "--num-trajectories", "2", "--simulate", "4", "--eval-goals", "2", "--out",
+                 str(tmp_path)).stdout  # fmt: skip
+    results = json.loads((tmp_path / "crr_critic_warmup.json").read_text())
+    assert set(results) == {"warmup_steps", "switch_steps", "bc_warmup", "exp", "exp_norm",
+                            "binary", "exp_beta0.1"} and "bc_warmup {" in out  # fmt: skip
+    assert results["binary"]["ess"] == pytest.approx(results["binary"]["weight_mean"], rel=1e-4)
+
+
+@pytest.mark.slow
+def test_fault_injection_resumes_every_kill_and_names_every_damaged_file(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks/studies/fault_injection.py"), "--kills", "0",
+         "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=1800, cwd=ROOT,
+        env={**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    report = json.loads((tmp_path / "fault_injection.json").read_text())
+    assert report["all_hold"] and all(
+        r["final results equal the reference"] for r in report["rows"]
+    )
+    assert any(r["fault"] == "truncated to half" for r in report["rows"])
+    assert {m["input"] for m in report["mistakes"]} and (tmp_path / "fault_injection.md").exists()
+
+
+@pytest.fixture(scope="module")
+def maze_run(tmp_path_factory):
+    """A quick run of examples/point_maze.py (UMaze), for the scripts that read one."""
+    run = tmp_path_factory.mktemp("maze")
+    script("examples/point_maze.py", "--quick", "--no-progress", "--env-id", "PointMaze_UMaze-v3",
+           "--output-dir", str(run))  # fmt: skip
+    return run
+
+
+@pytest.mark.slow
+def test_validity_share_times_every_redraw_count_on_a_maze_run(maze_run):
+    out = script("benchmarks/speed/validity_share.py", "--run", str(maze_run), "--repeats", "1",
+                 "--calls", "2", "--steps", "2", "--batch", "32").stdout  # fmt: skip
+    for redraws in (0, 1, 3):
+        assert re.search(rf"edas\+validity, {redraws} redraws +[\d.]+ us, [\d.]+% of the", out)
+    assert re.search(r"edas - identity: -?[\d.]+ us = -?[\d.]+% of a full step", out), out
+
+
+@pytest.mark.slow
+def test_maze_studies_read_a_maze_run(maze_run, tmp_path):
+    script("benchmarks/studies/maze_success_precision.py", "--runs", str(maze_run), "--episodes",
+           "4", "--variants", "none", "edas_valid", "--out", str(tmp_path))  # fmt: skip
+    rows = json.loads((tmp_path / "maze_success_precision.json").read_text())["rows"]
+    assert {r["variant"] for r in rows} == {"none", "edas_valid"}
+    script("benchmarks/studies/maze_support_width.py", "--runs", str(maze_run), "--widths", "0.15",
+           "--batches", "1", "--out", str(tmp_path))  # fmt: skip
+    (row,) = json.loads((tmp_path / "maze_support_width.json").read_text())["rows"]
+    assert row["valid"] >= 0 and row["run"] == str(maze_run)
+
+
+def test_every_benchmark_script_is_run_by_a_test():
+    """A script added to benchmarks/speed or benchmarks/studies needs a test that runs it."""
+    tests = "".join(p.read_text() for p in (ROOT / "tests").rglob("test_*.py"))
+    scripts = sorted((ROOT / "benchmarks").glob("s*/*.py"))
+    assert (
+        scripts
+        and [str(s.relative_to(ROOT)) for s in scripts if str(s.relative_to(ROOT)) not in tests]
+        == []
+    )
