@@ -193,9 +193,10 @@ def replay_translations(
         >>> from torchrl_edas import EquivariantAugment, TranslationBounds
         >>> task = MazeTask("PointMaze_Open-v3")
         >>> from torchrl_edas.experiments.tasks import maze_dataset
-        >>> data = maze_dataset("PointMaze_Open-v3", 1, steps=20)
+        >>> data = maze_dataset("PointMaze_Open-v3", 2, steps=10)
+        >>> batch = data[torch.tensor([0, 10, 1, 11, 2, 12, 3, 13])]  # both trajectories
         >>> bounds = TranslationBounds({"observation": ([0.0] * 4, [0.0] * 4)})
-        >>> replay = replay_translations(task, lambda: data[:8], EquivariantAugment(
+        >>> replay = replay_translations(task, lambda: batch, EquivariantAugment(
         ...     bounds, goal_keys={"desired_goal": ("observation", [0, 1])}), batches=2)
         >>> replay.rates()  # zero offsets: nothing is translated, nothing replayed
         {'valid': nan, 'translated': 0.0, 'checked': 0}
