@@ -37,11 +37,14 @@ __all__ = [
     "check_manifest",
     "load_stage",
     "seed_everything",
+    "stage_folder",
+    "stage_seconds",
     "start_run",
     "write_manifest",
 ]
 
 MANIFEST = "manifest.json"
+STAGES = "stages"  # the folder of a run's stages, one folder each
 
 T = TypeVar("T")
 
@@ -243,7 +246,7 @@ class Stages:
         defaults: Mapping[str, Any] | None = None,
     ) -> None:
         self.output_dir = Path(output_dir)
-        self.root = self.output_dir / "stages"
+        self.root = self.output_dir / STAGES
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = _lock(self.output_dir / ".lock")
         # What a killed run was writing (atomic_folder's temporary folders): this process
@@ -300,20 +303,20 @@ class Stages:
         """
         if kind not in self.KINDS:
             raise ValueError(f"kind must be one of {self.KINDS}, got {kind!r}")
-        path = self.root / name
+        path = stage_folder(self.output_dir, name)
         if path.exists():
-            problem = check_manifest(path)
-            if problem is None:
-                try:
-                    result = _load(path, kind)
-                    seconds = json.loads((path / "seconds.json").read_text())
-                except Exception as err:
-                    problem = f"it does not load ({type(err).__name__}: {err})"
-                else:
-                    print(f"stage {name!r}: loaded from {path}", flush=True)
-                    self.resumed.append(name)
-                    self.timings[name] = seconds
-                    return result
+            try:
+                result = _read(path, name, kind)
+                seconds = json.loads((path / "seconds.json").read_text())
+            except _Damaged as err:
+                problem = err.problem
+            except Exception as err:
+                problem = f"it does not load ({type(err).__name__}: {err})"
+            else:
+                print(f"stage {name!r}: loaded from {path}", flush=True)
+                self.resumed.append(name)
+                self.timings[name] = seconds
+                return result
             print(
                 f"stage {name!r} at {path} is damaged: {problem}; computing it again",
                 file=sys.stderr,
@@ -354,12 +357,62 @@ def load_stage(output_dir: str | Path, name: str, *, kind: str = "json") -> Any:
     """
     if kind not in Stages.KINDS:
         raise ValueError(f"kind must be one of {Stages.KINDS}, got {kind!r}")
-    path = Path(output_dir) / "stages" / name
+    return _read(stage_folder(output_dir, name), name, kind)
+
+
+def stage_folder(output_dir: str | Path, name: str) -> Path:
+    """The folder of stage ``name`` of a :class:`Stages` of ``output_dir``:
+    ``output_dir/stages/<name>``, holding its result (``result.json``, ``result.pt``, or the
+    memory-mapped folder ``result`` of a TensorDict, by kind), ``seconds.json`` and the
+    manifest. Read a stage with :func:`load_stage`; this names where it lives (to measure
+    its files, say).
+
+    Examples:
+        >>> stage_folder("runs/crr", "dataset").as_posix()
+        'runs/crr/stages/dataset'
+    """
+    return Path(output_dir) / STAGES / name
+
+
+def stage_seconds(output_dir: str | Path) -> dict[str, float]:
+    """``{name: seconds}``: the compute time every stage of ``output_dir`` recorded when it
+    was computed (in whichever run), in the file system's order of the stages' folders; a
+    folder with no stages gives ``{}``.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> _ = Stages(folder, {}).run("answer", lambda: 42)
+        >>> list(stage_seconds(folder))
+        ['answer']
+    """
+    return {
+        p.parent.name: json.loads(p.read_text())
+        for p in (Path(output_dir) / STAGES).glob("*/seconds.json")
+    }
+
+
+class _Damaged(ValueError):
+    """A stage whose files are not the ones its manifest recorded."""
+
+    def __init__(self, name: str, path: Path, problem: str) -> None:
+        super().__init__(f"stage {name!r} at {path} is damaged: {problem}")
+        self.problem = problem
+
+
+def _read(path: Path, name: str, kind: str) -> Any:
+    """The one reading of a finished stage, :func:`load_stage`'s and a resuming
+    :meth:`Stages.run`'s: its manifest verified, then its result loaded.
+
+    Raises:
+        FileNotFoundError: no stage at ``path``.
+        _Damaged: a file differs from the manifest (a ValueError naming the file).
+    """
     if not path.is_dir():
         raise FileNotFoundError(f"stage {name!r} has not finished in {path}")
     problem = check_manifest(path)
     if problem is not None:
-        raise ValueError(f"stage {name!r} at {path} is damaged: {problem}")
+        raise _Damaged(name, path, problem)
     return _load(path, kind)
 
 

@@ -15,6 +15,7 @@ from tqdm.auto import tqdm
 
 from torchrl_edas.experiments.config import resolve_workers
 from torchrl_edas.experiments.files import write_json
+from torchrl_edas.experiments.stages import stage_seconds
 from torchrl_edas.experiments.sweep.cells import run_cell, run_shared
 from torchrl_edas.experiments.sweep.config import Cell, SweepConfig, _check_done, grid
 
@@ -81,11 +82,7 @@ def _stage_seconds(root: Path, cells: list[Cell]) -> float:
     stage recorded it when computed (in whichever run): what one process would take for the
     whole grid."""
     folders = {c.folder(root) for c in cells} | {c.shared(root) for c in cells}
-    return sum(
-        json.loads(p.read_text())
-        for folder in folders
-        for p in (folder / "stages").glob("*/seconds.json")
-    )
+    return sum(seconds for folder in folders for seconds in stage_seconds(folder).values())
 
 
 def _serial(cfg: SweepConfig, todo: list[Cell]) -> tuple[dict, dict, dict]:
