@@ -116,9 +116,9 @@ def test_rerun_resumes_from_cached_stages(tmp_path, quick_runs):
 def test_changed_config_is_refused_in_the_same_folder(tmp_path, quick_runs):
     shutil.copytree(quick_runs("crr_point_mass.py")[0], tmp_path, dirs_exist_ok=True)
     script = str(ROOT / "examples" / "crr_point_mass.py")
-    cmd = [sys.executable, script, "--output-dir", str(tmp_path), *QUICK, "--crr-steps", "7"]
+    cmd = [sys.executable, script, "--output-dir", str(tmp_path), *QUICK, "--train.steps", "7"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert proc.returncode != 0 and "crr_steps" in proc.stderr
+    assert proc.returncode != 0 and "fields ['train'] differ" in proc.stderr
 
 
 def test_reacher_learns_its_bounds_with_either_objective(tmp_path):
@@ -181,11 +181,17 @@ def test_help_comes_from_the_config_docstrings(capsys, monkeypatch):
 def test_quick_applies_only_to_what_the_command_line_leaves_unset():
     from torchrl_edas.experiments.config import EDASConfig, parse_config
 
-    quick = parse_config(EDASConfig, ["--quick", "--crr-steps", "7", "--num-cells", "4", "4"])
-    assert quick.crr_steps == 7 and quick.num_cells == (4, 4)
+    args = ["--quick", "--train.steps", "7", "--train.num-cells", "4", "4"]
+    quick = parse_config(EDASConfig, args)
+    assert quick.train.steps == 7 and quick.train.num_cells == (4, 4)
+    assert (
+        quick.train.batch_size
+        == EDASConfig.QUICK["train.batch_size"]
+        != EDASConfig().train.batch_size
+    )
     assert quick.dynamics_steps == EDASConfig.QUICK["dynamics_steps"]
     assert parse_config(EDASConfig, []).dynamics_steps == EDASConfig().dynamics_steps
-    assert parse_config(EDASConfig, ["--lambda-e", "None"]).lambda_e is None
+    assert parse_config(EDASConfig, []).train == EDASConfig().train
     assert parse_config(EDASConfig, ["--lambda-e", "0.01"]).lambda_e == 0.01
 
 

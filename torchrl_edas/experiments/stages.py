@@ -29,6 +29,7 @@ from tensordict import TensorDict
 from torchrl.record.loggers import Logger, get_logger
 
 from torchrl_edas.experiments.files import write_json
+from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.utils import make_generator
 
 __all__ = [
@@ -275,9 +276,9 @@ class Stages:
             _unlock(self._lock)
 
     def seed_of(self, key: str) -> int:
-        """The seed of stages with ``seed_key=key``: a hash of the run's seed and ``key``."""
-        digest = hashlib.sha256(f"{self.seed}/{key}".encode()).hexdigest()
-        return int(digest[:15], 16)
+        """The seed of stages with ``seed_key=key``: the run's seed tree's child ``key``
+        (:class:`~torchrl_edas.experiments.seeds.Seeds`)."""
+        return Seeds(self.seed).child(key)
 
     def run(
         self,
