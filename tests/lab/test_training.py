@@ -10,6 +10,7 @@ import warnings
 
 import pytest
 import torch
+from _synthetic import point_batch, position_bounds, walled
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
@@ -22,32 +23,7 @@ KEYS_MOVED = ["position", "goal", ("next", "position")]
 
 
 def batch(n: int = 64, seed: int = 0) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    position = 0.3 * torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.15
-    velocity = 0.05 * torch.randn(n, 2, generator=g, dtype=torch.float64)
-    action = torch.rand(n, 2, generator=g) * 2 - 1
-    goal = torch.zeros(n, 2, dtype=torch.float64)
-    reward = -(position - goal).norm(dim=-1, keepdim=True)
-    false = torch.zeros(n, 1, dtype=torch.bool)
-    return TensorDict(
-        {
-            "position": position,
-            "velocity": velocity,
-            "goal": goal,
-            "action": action,
-            "collector": {"traj_ids": torch.arange(n) // 16},
-            "step_count": (torch.arange(n) % 16)[:, None],
-            "next": {
-                "position": position + 0.01 * action.double(),
-                "velocity": velocity,
-                "goal": goal,
-                "reward": reward,
-                "done": false,
-                "terminated": false,
-            },
-        },
-        [n],
-    )
+    return point_batch(n, seed, transitions=True)
 
 
 def test_behaviour_cloning_trains_the_actor_alone_on_float64_data():
@@ -138,9 +114,7 @@ def test_relabelling_without_a_reward_function_is_refused():
 
 
 GOALS = {"goal": "position"}
-BOUNDS = TranslationBounds(
-    {"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
-)
+BOUNDS = position_bounds([-0.3, -0.3], [0.3, 0.3])
 
 
 def _reward(achieved, goal):
@@ -291,3 +265,16 @@ def test_the_buffer_gets_every_augmentation_setting_it_is_given():
     assert augment.redraws == 4 and augment.p == 0.25
     moved = (rb.sample()["edas", "offset", "position"] != 0).any(-1).float().mean().item()
     assert moved == pytest.approx(0.25, abs=0.03)
+
+
+def test_offline_buffer_takes_the_validity_check(wall_check):
+    """(From the library's validity tests: the lab's buffer takes the library's check.)"""
+    from torchrl_edas.experiments.training import offline_buffer
+
+    data = walled(500, 9)
+    bounds = TranslationBounds({"position": ([-0.5, -0.5], [0.5, 0.5])})
+    rb = offline_buffer(data, batch_size=32, bounds=bounds, goal_keys={}, validity=wall_check)
+    assert rb.transform[0].validity is wall_check
+    assert rb.sample()["edas", "valid"].shape == (32, 1)
+    with pytest.raises(ValueError, match="validity judges translations: it needs bounds"):
+        offline_buffer(data, batch_size=32, validity=wall_check)

@@ -1,13 +1,24 @@
-"""A synthetic system for the physics tests of steps 1 and 2: a damped 2-D double integrator.
+"""The synthetic data of the tests, in one place (library-level: torch, tensordict and the
+library only, so that the layer test can run them where the lab is not installed).
 
-``p' = p + dt * v``, ``v' = v + dt * (a - c * v)``: translating the position is a symmetry of
-the dynamics, translating the velocity is not (the position update and the damping depend on it).
+- :func:`double_integrator`: a damped 2-D double integrator for the physics of steps 1 and 2:
+  ``p' = p + dt * v``, ``v' = v + dt * (a - c * v)``; translating the position is a symmetry
+  of the dynamics, translating the velocity is not (the position update and the damping
+  depend on it).
+- :func:`walled`: a 2-D mass that a wall stops, where translations are valid only in places;
+  :func:`wall_models` and the ``wall_check`` fixture judge them.
+- :func:`point_batch`: a goal-reaching point near the origin, the lab's layout (float64).
+- :func:`position_bounds`: translations of the positions in a box, velocities fixed.
 """
 
+import pytest
 import torch
 from tensordict import TensorDict
 
+from torchrl_edas import DynamicsModel, TranslationBounds, ValidityCheck
+
 DT, DAMPING = 0.1, 0.5
+WALL = 1.0
 
 
 def double_integrator(
@@ -53,4 +64,80 @@ def double_integrator(
             "next": {"position": p_next * scale, "velocity": v_next * scale},
         },
         batch_size=[n],
+    )
+
+
+def walled(n: int, seed: int) -> TensorDict:
+    """A 2-D mass moving by ``0.1 * a`` per step that a wall at ``x = 1`` stops: translations
+    along y are valid anywhere, along x only where the step stays clear of the wall."""
+    g = torch.Generator().manual_seed(seed)
+    p = torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1
+    a = torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1
+    return TensorDict(
+        {"position": p, "action": a, "next": {"position": wall_step(p, a)}}, batch_size=[n]
+    )
+
+
+def wall_step(p: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    """:func:`walled`'s physics: the next position."""
+    nxt = p + 0.1 * a
+    return torch.stack([nxt[:, 0].clamp(max=WALL), nxt[:, 1]], -1)
+
+
+def wall_models(data: TensorDict, keys, seeds, steps: int = 1500) -> list[DynamicsModel]:
+    """One :class:`DynamicsModel` (64, 64) fitted on ``data`` per seed."""
+    models = []
+    for seed in seeds:
+        model = DynamicsModel(state_keys=keys, num_cells=(64, 64))
+        model.fit(data, steps=steps, seed=seed, progress=False)
+        models.append(model)
+    return models
+
+
+@pytest.fixture(scope="module")
+def wall_check() -> ValidityCheck:
+    """Two models of :func:`walled`, calibrated on held-out transitions (a few seconds)."""
+    models = wall_models(walled(4000, 0), ["position"], seeds=(0, 1))
+    return ValidityCheck(models, state_keys=["position"]).calibrate(walled(2000, 1))
+
+
+def point_batch(n: int = 64, seed: int = 0, *, transitions: bool = False) -> TensorDict:
+    """A goal-reaching point in float64: positions uniform within 0.15 of the origin, small
+    velocities, the goal at the origin, actions uniform in [-1, 1] (float32). With
+    ``transitions``, also the lab's layout of a dataset: trajectories of 16 steps
+    (``("collector", "traj_ids")``, ``"step_count"``), ``next`` (the position moved by
+    ``0.01 * action``), the reward (minus the distance to the goal), done and terminated."""
+    g = torch.Generator().manual_seed(seed)
+    position = 0.3 * torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.15
+    velocity = 0.05 * torch.randn(n, 2, generator=g, dtype=torch.float64)
+    action = torch.rand(n, 2, generator=g) * 2 - 1
+    goal = torch.zeros(n, 2, dtype=torch.float64)
+    data = TensorDict(
+        {"position": position, "velocity": velocity, "goal": goal, "action": action}, [n]
+    )
+    if transitions:
+        false = torch.zeros(n, 1, dtype=torch.bool)
+        data["collector", "traj_ids"] = torch.arange(n) // 16
+        data["step_count"] = (torch.arange(n) % 16)[:, None]
+        data["next"] = TensorDict(
+            {
+                "position": position + 0.01 * action.double(),
+                "velocity": velocity,
+                "goal": goal,
+                "reward": -(position - goal).norm(dim=-1, keepdim=True),
+                "done": false,
+                "terminated": false,
+            },
+            [n],
+        )
+    return data
+
+
+def position_bounds(low, high, *, dtype=torch.float32) -> TranslationBounds:
+    """Positions translated within ``[low, high]``, velocities not at all (both 2-D)."""
+    return TranslationBounds(
+        {
+            "position": (torch.tensor(low, dtype=dtype), torch.tensor(high, dtype=dtype)),
+            "velocity": (torch.zeros(2, dtype=dtype), torch.zeros(2, dtype=dtype)),
+        }
     )

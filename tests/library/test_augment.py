@@ -1,5 +1,6 @@
 import pytest
 import torch
+from _synthetic import position_bounds
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
@@ -45,15 +46,7 @@ def make_data(n=60, traj_len=10, dtype=torch.float32, seed=0):
 
 
 def pm_bounds(dtype=torch.float32):
-    return TranslationBounds(
-        {
-            "position": (
-                torch.tensor([-0.3, -0.5], dtype=dtype),
-                torch.tensor([0.3, 0.2], dtype=dtype),
-            ),
-            "velocity": (torch.zeros(2, dtype=dtype), torch.zeros(2, dtype=dtype)),
-        }
-    )
+    return position_bounds([-0.3, -0.5], [0.3, 0.2], dtype=dtype)
 
 
 def transform(**kwargs):
@@ -602,3 +595,55 @@ def test_nested_state_and_goal_keys_move_together():
     del data["next", "agent"]
     with pytest.raises(KeyError, match=r"'next\.agent\.pos' not found"):
         t(data)
+
+
+@settings(max_examples=30, deadline=None)
+@given(data=st.data(), n=st.integers(1, 20), dim=st.integers(1, 5), seed=st.integers(0, 999))
+def test_a_goal_of_some_coordinates_keeps_its_offset_to_them(data, n, dim, seed):
+    """A goal sharing coordinates ``dims`` of a flat state moves by the offset of exactly
+    those coordinates: ``goal - state[..., dims]`` is unchanged, for any dims and bounds."""
+    dims = data.draw(st.lists(st.integers(0, dim - 1), min_size=1, max_size=dim, unique=True))
+    low = torch.tensor(data.draw(st.lists(st.floats(-2, 0), min_size=dim, max_size=dim)))
+    high = low + torch.tensor(data.draw(st.lists(st.floats(0, 2), min_size=dim, max_size=dim)))
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, dim, generator=g)
+    before = TensorDict(
+        {"obs": obs, "goal": torch.randn(n, len(dims), generator=g), ("next", "obs"): obs + 1},
+        [n],
+    )
+    t = EquivariantAugment(
+        TranslationBounds({"obs": (low, high)}),
+        goal_keys={"goal": ("obs", dims)},
+        generator=torch.Generator().manual_seed(seed),
+    )
+    after = t(before.clone())
+    offset = after["edas", "offset", "obs"]
+    torch.testing.assert_close(after["goal"], before["goal"] + offset[:, dims])
+    torch.testing.assert_close(
+        after["goal"] - after["obs"][:, dims], before["goal"] - before["obs"][:, dims]
+    )
+    torch.testing.assert_close(after["next", "obs"] - after["obs"], before["next", "obs"] - obs)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    n=st.integers(1, 30),
+    lows=st.lists(st.floats(-3, 0), min_size=4, max_size=4),
+    widths=st.lists(st.floats(0, 3), min_size=4, max_size=4),
+    seed=st.integers(0, 999),
+)
+def test_recorded_offsets_replay_a_batch_through_a_state_dict_round_trip(n, lows, widths, seed):
+    """A transform loaded from another's state dict has its bounds, and the offsets a batch
+    records translate the untranslated batch to the same numbers, bit for bit."""
+    low, high = torch.tensor(lows), torch.tensor(lows) + torch.tensor(widths)
+    bounds = TranslationBounds({"position": (low[:2], high[:2]), "velocity": (low[2:], high[2:])})
+    before = make_data(n, traj_len=5, seed=seed)
+    original = EquivariantAugment(
+        bounds, goal_keys={"goal": "position"}, generator=torch.Generator().manual_seed(seed)
+    )
+    after = original(before.clone())
+    loaded = EquivariantAugment(pm_bounds(), goal_keys={"goal": "position"})
+    loaded.load_state_dict(original.state_dict())
+    assert loaded.bounds == original.bounds == bounds
+    replayed = loaded(before.clone(), offsets=after["edas", "offset"])
+    assert (replayed == after).all()

@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+from _synthetic import position_bounds
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
@@ -10,15 +11,7 @@ from torchrl_edas import TranslationBounds, uniform_offsets
 
 
 def pm_bounds(dtype=torch.float32):
-    return TranslationBounds(
-        {
-            "position": (
-                torch.tensor([-0.3, -0.2], dtype=dtype),
-                torch.tensor([0.3, 0.4], dtype=dtype),
-            ),
-            "velocity": (torch.zeros(2, dtype=dtype), torch.zeros(2, dtype=dtype)),
-        }
-    )
+    return position_bounds([-0.3, -0.2], [0.3, 0.4], dtype=dtype)
 
 
 def test_from_tensordicts_equals_from_mapping():
@@ -228,3 +221,35 @@ def test_bounds_are_copied_not_aliased():
 def test_validation_names_the_key_and_dimension(kwargs, error, match):
     with pytest.raises(error, match=match):
         TranslationBounds(**kwargs)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    shapes=st.lists(st.lists(st.integers(1, 3), min_size=1, max_size=2), min_size=1, max_size=3),
+    float64=st.booleans(),
+    seed=st.integers(0, 999),
+)
+def test_save_load_and_flat_round_trips_are_exact_for_any_keys_and_shapes(shapes, float64, seed):
+    """``load(save(b))`` and ``from_flat(*b.flat())`` give ``b`` back: the same keys, shapes
+    and dtype, bit for bit; ``to_dict()`` through JSON, the same numbers."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    dtype = torch.float64 if float64 else torch.float32
+    g = torch.Generator().manual_seed(seed)
+    keys = ["a", ("n", "b"), ("n", "m", "c")][: len(shapes)]
+    low = {k: -torch.rand(*s, generator=g, dtype=dtype) for k, s in zip(keys, shapes)}
+    high = {k: torch.rand(*s, generator=g, dtype=dtype) for k, s in zip(keys, shapes)}
+    b = TranslationBounds(low=low, high=high)
+    with tempfile.TemporaryDirectory() as folder:
+        b.save(Path(folder) / "b.pt")
+        loaded = TranslationBounds.load(Path(folder) / "b.pt")
+    assert loaded == b and loaded.dtype == dtype
+    assert TranslationBounds.from_flat(*b.flat(), keys=b.keys, shapes=b.shapes) == b
+    # JSON holds the numbers to float32 at least; nested keys come back joined by "."
+    # ("n.b"), so the flat vectors are compared.
+    document = TranslationBounds(**json.loads(json.dumps(b.to_dict())))
+    assert document.keys == [".".join(k) if isinstance(k, tuple) else k for k in keys]
+    for ours, theirs in zip(document.flat(), b.flat(), strict=True):
+        torch.testing.assert_close(ours.to(dtype), theirs, rtol=1e-7, atol=0)

@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from _double_integrator import double_integrator
+from _synthetic import double_integrator
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer

@@ -1,12 +1,12 @@
 """BoundLearner (step 2): the physics it finds on a known system, its terms, seeding, errors.
 
-The system (``_double_integrator``) is a damped 2-D double integrator: positions are
+The system (``_synthetic.double_integrator``) is a damped 2-D double integrator: positions are
 translation-equivariant, velocities are not. States span [-1, 1] in every dimension.
 """
 
 import pytest
 import torch
-from _double_integrator import DAMPING, DT, double_integrator
+from _synthetic import DAMPING, DT, double_integrator
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict

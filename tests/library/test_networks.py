@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _synthetic import point_batch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
@@ -19,16 +20,7 @@ from torchrl_edas.networks import (
 
 
 def batch(n: int = 64, seed: int = 0) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    return TensorDict(
-        {
-            "position": 0.3 * torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.15,
-            "velocity": 0.05 * torch.randn(n, 2, generator=g, dtype=torch.float64),
-            "goal": torch.zeros(n, 2, dtype=torch.float64),
-            "action": torch.rand(n, 2, generator=g) * 2 - 1,
-        },
-        [n],
-    )
+    return point_batch(n, seed)
 
 
 def test_goal_takes_its_states_statistics():

@@ -11,6 +11,7 @@ import warnings
 
 import pytest
 import torch
+from _synthetic import position_bounds
 from tensordict import TensorDict
 from torchrl.data import (
     LazyTensorStorage,
@@ -47,9 +48,7 @@ def data(n: int = 200, traj_len: int = 20, dtype=torch.float32) -> TensorDict:
 
 
 def pm_bounds() -> TranslationBounds:
-    return TranslationBounds(
-        {"position": ([-0.3, -0.3], [0.3, 0.3]), "velocity": ([0.0, 0.0], [0.0, 0.0])}
-    )
+    return position_bounds([-0.3, -0.3], [0.3, 0.3])
 
 
 def buffer(transform, **kwargs) -> TensorDictReplayBuffer:

@@ -5,7 +5,7 @@ import math
 
 import pytest
 import torch
-from _double_integrator import double_integrator
+from _synthetic import double_integrator, wall_models, wall_step, walled
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
@@ -13,46 +13,12 @@ from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_edas import (
-    DynamicsModel,
     EquivariantAugment,
     TranslationBounds,
     ValidityCheck,
     certify_bounds,
     equivariance_errors,
 )
-
-WALL = 1.0
-
-
-def walled(n: int, seed: int) -> TensorDict:
-    """A 2-D mass moving by ``0.1 * a`` per step that a wall at ``x = 1`` stops: translations
-    along y are valid anywhere, along x only where the step stays clear of the wall."""
-    g = torch.Generator().manual_seed(seed)
-    p = torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1
-    a = torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1
-    return TensorDict(
-        {"position": p, "action": a, "next": {"position": _step(p, a)}}, batch_size=[n]
-    )
-
-
-def _step(p, a):
-    nxt = p + 0.1 * a
-    return torch.stack([nxt[:, 0].clamp(max=WALL), nxt[:, 1]], -1)
-
-
-def _models(data, keys, seeds, steps=1500):
-    models = []
-    for seed in seeds:
-        model = DynamicsModel(state_keys=keys, num_cells=(64, 64))
-        model.fit(data, steps=steps, seed=seed, progress=False)
-        models.append(model)
-    return models
-
-
-@pytest.fixture(scope="module")
-def wall_check():
-    models = _models(walled(4000, 0), ["position"], seeds=(0, 1))
-    return ValidityCheck(models, state_keys=["position"]).calibrate(walled(2000, 1))
 
 
 def test_untranslated_held_out_data_is_accepted_at_the_calibrated_rate(wall_check):
@@ -69,7 +35,9 @@ def test_the_check_agrees_with_the_physics_next_to_the_wall(wall_check):
     offsets = torch.zeros(4000, 2, dtype=torch.float64)
     offsets[:, 0] = 0.95 - data["position"][:, 0]
     moved = data["position"] + offsets
-    truth = torch.isclose(_step(moved, data["action"]), data["next", "position"] + offsets).all(-1)
+    truth = torch.isclose(wall_step(moved, data["action"]), data["next", "position"] + offsets).all(
+        -1
+    )
     accepted = wall_check(data, offsets)
     hit, away = data["action"][:, 0] > 0.85, data["action"][:, 0] < 0
     assert not truth[hit].any() and truth[away].all()
@@ -262,7 +230,7 @@ def test_a_full_turn_of_a_periodic_coordinate_changes_nothing():
 
 @pytest.fixture(scope="module")
 def integrator():
-    models = _models(double_integrator(4000, seed=0), ["position", "velocity"], (0, 1), 1500)
+    models = wall_models(double_integrator(4000, seed=0), ["position", "velocity"], (0, 1), 1500)
     return models, double_integrator(3000, seed=1)
 
 
@@ -314,15 +282,3 @@ def test_certify_rejects_bad_arguments(integrator):
         certify_bounds({"position": 1}, held_out, models)
     with pytest.raises(KeyError, match="data has no entry"):
         certify_bounds(learned, held_out.exclude("action"), models)
-
-
-def test_offline_buffer_takes_the_validity_check(wall_check):
-    from torchrl_edas.experiments.training import offline_buffer
-
-    data = walled(500, 9)
-    bounds = TranslationBounds({"position": ([-0.5, -0.5], [0.5, 0.5])})
-    rb = offline_buffer(data, batch_size=32, bounds=bounds, goal_keys={}, validity=wall_check)
-    assert rb.transform[0].validity is wall_check
-    assert rb.sample()["edas", "valid"].shape == (32, 1)
-    with pytest.raises(ValueError, match="validity judges translations: it needs bounds"):
-        offline_buffer(data, batch_size=32, validity=wall_check)
