@@ -217,20 +217,22 @@ def maze_run(path: str | Path) -> dict:
 
     from torchrl_edas import TranslationBounds
     from torchrl_edas.experiments.pipeline import support_box
-    from torchrl_edas.experiments.stages import Stages
-    from torchrl_edas.experiments.tasks import MazeTask, maze_dataset
+    from torchrl_edas.experiments.recipes import maze_recipe
+    from torchrl_edas.experiments.seeds import Seeds
+    from torchrl_edas.experiments.stages import load_stage
+    from torchrl_edas.experiments.tasks import MazeTask
 
     config = json.loads((Path(path) / "config.json").read_text())
-    stages = Stages(path, config)
     task = MazeTask(config["env_id"])
-    learned = TranslationBounds(**stages.run("bounds", None)["bounds"])
-    certified = TranslationBounds(**stages.run("certified", None)["bounds"])
+    learned = TranslationBounds(**load_stage(path, "bounds")["bounds"])
+    certified = TranslationBounds(**load_stage(path, "certified")["bounds"])
+    recipe = maze_recipe(config["env_id"])
     return {
         "config": config,
         "task": task,
-        "data": stages.run("dataset", None, kind="tensordict").clone(),
-        "held_out": maze_dataset(config["env_id"], config["held_out"], seed=1000 + config["seed"]),
-        "models": list(stages.run("ensemble", None, kind="torch").models),
+        "data": load_stage(path, "dataset", kind="tensordict").clone(),
+        "held_out": recipe.held_out(config["held_out"], Seeds(config["seed"]), task=task),
+        "models": list(load_stage(path, "ensemble", kind="torch").models),
         "learned": learned,
         "certified": certified,
         "wide": support_box(learned, certified, range(task.position_dim)),

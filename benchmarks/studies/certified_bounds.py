@@ -1,14 +1,14 @@
-"""Learned against certified bounds on Reacher and Point Mass, seed by seed (issue: "bounds you
-can trust").
+"""Learned against certified bounds on Reacher and Point Mass, seed by seed (issue: "bounds you can
+trust").
 
-For each task and seed: the example's dataset (``--num-trajectories``, 100), step 1's dynamics
-model and step 2's bounds (Eq. 2), an ensemble of ``--ensemble`` dynamics models (step 1's and more
-fitted like it) and the certificate of :func:`torchrl_edas.certify_bounds` on held-out data
-(``--held-out`` fresh trajectories of seed ``1000 + seed``). Prints each dimension's learned and
-certified width against the data's range, the claims (Reacher: wrist below 2% of its range,
-shoulder wider than pi; Point Mass: positions reach the test goals at +-0.25, velocities
-collapse) and writes ``certified_bounds.json`` and ``.png`` to ``--out``. Stages are cached in
-``--cache`` (a re-run reuses them).
+For each task and seed: the example's dataset (``--num-trajectories``, 100), step 1's dynamics model
+and step 2's bounds (Eq. 2), an ensemble of ``--ensemble`` dynamics models (step 1's and more fitted
+like it) and the certificate of :func:`torchrl_edas.certify_bounds` on held-out data (``--held-out``
+fresh trajectories, the seed tree's ``held_out`` child). Prints each dimension's learned and
+certified width against the data's range, the claims (Reacher: wrist below 2% of its range, shoulder
+wider than pi; Point Mass: positions reach the test goals at +-0.25, velocities collapse) and writes
+``certified_bounds.json`` and ``.png`` to ``--out``. Stages are cached in ``--cache`` (a re-run
+reuses them).
 
     python benchmarks/studies/certified_bounds.py [--tasks reacher point_mass] [--seeds 0 1 2]
         [--ensemble 4] [--held-out 20] [--num-trajectories 100] [--dynamics-steps 3000]

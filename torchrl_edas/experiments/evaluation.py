@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.experiments.tasks.base import GoalTask
 from torchrl_edas.experiments.tasks.env import GoalEnv
 from torchrl_edas.experiments.tasks.episodes import SUCCESS_DEFINITIONS, summarize_episodes
@@ -293,14 +294,18 @@ def split_evaluators(
         raise ValueError(f"test_starts must be 'uniform' or 'matched', got {test_starts!r}")
     if test_starts == "matched" and not hasattr(task, "start_range"):
         raise ValueError(f"test_starts='matched' needs task.start_range; {task} has none")
+    seeds = Seeds(seed)
     goals = {
-        split: task.sample_goals(episodes, split=split, generator=make_generator(seed=seed + i))
-        for i, split in enumerate(("train", "test"))
+        split: task.sample_goals(
+            episodes, split=split, generator=seeds.generator(f"eval/goals/{split}")
+        )
+        for split in ("train", "test")
     }
-    starts = task.sample_starts(episodes, generator=make_generator(seed=seed + 10))
-    train = GoalEnvEvaluator(task, goals["train"], starts=starts, steps=steps, seed=seed + 10)
+    train_seed, test_seed = seeds.child("eval/train"), seeds.child("eval/test")
+    starts = task.sample_starts(episodes, generator=make_generator(seed=train_seed))
+    train = GoalEnvEvaluator(task, goals["train"], starts=starts, steps=steps, seed=train_seed)
     out = {"train": train}
-    uniform = GoalEnvEvaluator(task, goals["test"], steps=steps, seed=seed + 11)
+    uniform = GoalEnvEvaluator(task, goals["test"], steps=steps, seed=test_seed)
     if test_starts == "uniform":
         return {**out, "test": uniform}
     displacement = starts[0] - goals["train"]
@@ -315,7 +320,7 @@ def split_evaluators(
             f"{displacement[still][0].tolist()})"
         )
     test = GoalEnvEvaluator(
-        task, goals["test"], starts=(position, starts[1]), steps=steps, seed=seed + 11
+        task, goals["test"], starts=(position, starts[1]), steps=steps, seed=test_seed
     )
     return {**out, "test": test, "test_uniform": uniform}
 

@@ -5,10 +5,11 @@ split's evaluation episodes, each cached stage, each training draw) asks for its
 name, ``Seeds(seed).child("eval/test")``, so no constant is added to a seed anywhere else
 and two draws never share a seed by accident.
 
-A child's seed is a hash of the run's seed and the name, except for the five names of
-:data:`OFFSETS`: the datasets, the held-out data and the evaluation episodes of every run
-documented in docs/results.md drew from ``seed + offset``, and keeping those values keeps
-each of those runs reproducible to the last digit (docs/design-notes.md, "One seed tree").
+A child's seed is a hash of the run's seed and the name, except for the names of
+:data:`OFFSETS` (which a stage must not take as its name): the datasets, the held-out data
+and the evaluation episodes of every run documented in docs/results.md drew from
+``seed + offset``, and keeping those values keeps each of those runs reproducible to the
+last digit (docs/design-notes.md, "One seed tree").
 """
 
 from __future__ import annotations
@@ -22,8 +23,13 @@ from torchrl_edas.utils import make_generator
 __all__ = ["OFFSETS", "Seeds"]
 
 OFFSETS: dict[str, int] = {
+    "data/goals": 0,
+    "data/policy": 1,
     "data/starts": 1,
     "data/actions": 2,
+    "data/noise": 2,
+    "eval/goals/train": 0,
+    "eval/goals/test": 1,
     "eval/train": 10,
     "eval/test": 11,
     "held_out": 1000,

@@ -12,13 +12,13 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from tqdm.auto import tqdm
 
+from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.experiments.stages import atomic_folder, check_manifest, write_manifest
 from torchrl_edas.experiments.tasks.base import GoalTask
 from torchrl_edas.experiments.tasks.env import GoalEnv
 from torchrl_edas.experiments.tasks.point_mass import PointMassTask
 from torchrl_edas.experiments.tasks.reacher import ReacherTask
 from torchrl_edas.experiments.tasks.scripted import scripted_policy
-from torchrl_edas.utils import make_generator
 
 __all__ = ["collect", "noisy_point_mass_dataset", "point_mass_dataset", "reacher_dataset"]
 
@@ -75,7 +75,7 @@ def collect(
         )
     n = len(goals)
     env = GoalEnv(task, batch_size=(n,), max_steps=steps, seed=seed)
-    generator = make_generator(seed=seed + 1)
+    generator = Seeds(seed).generator("data/policy")
     policy = scripted_policy(task, noise_std=noise_std, noise_fade=noise_fade, generator=generator)
     td = env.reset(TensorDict({env.goal_key: goals}, batch_size=[n]), set_state=True)
     frames, successes = [], []
@@ -228,7 +228,7 @@ def noisy_point_mass_dataset(
     def build() -> TensorDict:
         data = point_mass_dataset(num_trajectories, seed=seed, **kwargs).clone()
         noisy = data.get(condition_key)[..., 0] > 0
-        generator = make_generator(seed=seed + 2)
+        generator = Seeds(seed).generator("data/noise")
         for key in keys:
             value = data.get(key)
             noise = torch.rand(value.shape, generator=generator, dtype=value.dtype) * 2 - 1
@@ -279,7 +279,9 @@ def reacher_dataset(
         True
     """
     task = task or ReacherTask()
-    goals = task.sample_goals(num_trajectories, split="train", generator=make_generator(seed=seed))
+    goals = task.sample_goals(
+        num_trajectories, split="train", generator=Seeds(seed).generator("data/goals")
+    )
     name = f"reacher-n{num_trajectories}-s{seed}-T{steps}-noise{noise_std}-{_task_tag(task)}"
     return _cached(
         name,

@@ -10,10 +10,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
+from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.experiments.tasks.datasets import STEP_KEY, TRAJ_KEY, _cached
 from torchrl_edas.experiments.tasks.maze.physics import MazePhysics
 from torchrl_edas.experiments.tasks.maze.task import MazeTask, maze_expert_policy
-from torchrl_edas.utils import make_generator
 
 __all__ = ["maze_dataset"]
 
@@ -128,8 +128,11 @@ def maze_dataset(
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
     if noise_std < 0:
         raise ValueError(f"noise_std must be >= 0, got {noise_std}")
-    goals = task.sample_goals(num_trajectories, split="train", generator=make_generator(seed=seed))
-    starts = task.sample_starts(num_trajectories, generator=make_generator(seed=seed + 1))
+    seeds = Seeds(seed)
+    goals = task.sample_goals(
+        num_trajectories, split="train", generator=seeds.generator("data/goals")
+    )
+    starts = task.sample_starts(num_trajectories, generator=seeds.generator("data/starts"))
     tag = hashlib.sha1(repr(task).encode()).hexdigest()[:10]
     name = f"maze-{env_id}-n{num_trajectories}-s{seed}-T{steps}-noise{noise_std}-{tag}"
     return _cached(
@@ -141,7 +144,7 @@ def maze_dataset(
             starts,
             steps=steps,
             noise_std=noise_std,
-            generator=make_generator(seed=seed + 2),
+            generator=seeds.generator("data/actions"),
             progress=progress,
         ),
     )

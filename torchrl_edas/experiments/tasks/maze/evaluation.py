@@ -16,6 +16,7 @@ from tensordict import TensorDict
 from torchrl.envs import DoubleToFloat, GymWrapper, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.experiments.tasks.episodes import summarize_episodes
 from torchrl_edas.experiments.tasks.maze.task import MazeTask, maze_expert_policy
 from torchrl_edas.utils import make_generator
@@ -263,8 +264,8 @@ def maze_split_evaluators(
         {'train': True, 'test': True}
     """
     out = {}
-    for i, split in enumerate(("train", "test")):
-        generator = make_generator(seed=seed + i)
+    for split in ("train", "test"):
+        generator = Seeds(seed).generator(f"eval/goals/{split}")
         goals = task.sample_goals(episodes, split=split, generator=generator)
         starts = _starts_away_from(task, goals, generator)
         out[split] = MazeEvaluator(task, goals, starts, steps=steps, num_envs=num_envs)
