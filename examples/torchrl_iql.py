@@ -19,7 +19,6 @@ the library's steps 1 and 2 (:class:`~torchrl_edas.DynamicsModel`,
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import Any, ClassVar
@@ -35,6 +34,7 @@ from tqdm.auto import tqdm
 from torchrl_edas import BoundLearner, DynamicsModel, EquivariantAugment, standardize_inputs
 from torchrl_edas.experiments.config import ExperimentConfig, parse_config
 from torchrl_edas.experiments.evaluation import evaluate_splits, split_evaluators
+from torchrl_edas.experiments.files import write_json
 from torchrl_edas.experiments.plots import plot_returns
 from torchrl_edas.experiments.results import format_table, versions
 from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
@@ -198,7 +198,7 @@ def main(cfg: Config) -> dict:
         "seconds": time.perf_counter() - start,
         "versions": versions(),
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    write_json(out / "results.json", results)
     return results
 
 

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from torchrl_edas.experiments.files import write_json
+
 __all__ = ["aggregate", "collect", "summary_markdown", "update_results_page", "write_summary"]
 
 SPLITS = ("test", "train")
@@ -294,7 +296,7 @@ def write_summary(output_dir: str | Path, *, reps: int = 2000, command: str = ""
         raise FileNotFoundError(f"no finished cell (result.json) below {output_dir}")
     agg = aggregate(results, reps=reps)
     markdown = summary_markdown(agg, sweep=sweep, command=command)
-    (output_dir / "summary.json").write_text(json.dumps(agg, indent=1))
+    write_json(output_dir / "summary.json", agg, indent=1)
     (output_dir / "summary.md").write_text(markdown)
     plot_iqm(agg["test"]["cells"], output_dir / "iqm")
     plot_profiles(agg["test"]["profiles"], output_dir / "profiles")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -14,6 +13,7 @@ from tensordict import NestedKey, TensorDictBase
 
 from torchrl_edas.augment import augment
 from torchrl_edas.bounds import TranslationBounds, key_str
+from torchrl_edas.experiments.files import write_json
 
 if TYPE_CHECKING:
     from torchrl_edas.experiments.tasks.maze import MazeTask
@@ -46,9 +46,7 @@ def save_figure(fig: Figure, path: str | Path, numbers: dict) -> tuple[Path, Pat
     path = Path(path).with_suffix(".png")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120, bbox_inches="tight")
-    json_path = path.with_suffix(".json")
-    json_path.write_text(json.dumps(numbers, indent=2))
-    return path, json_path
+    return path, write_json(path.with_suffix(".json"), numbers)
 
 
 def coverage(points: torch.Tensor, low: float, high: float, *, bins: int = 10) -> float:
