@@ -29,6 +29,7 @@ from torchrl_edas import (
     DynamicsModel,
     EquivariantAugment,
     TranslationBounds,
+    certify_bounds,
     symmetry_report,
 )
 from torchrl_edas.experiments.claims import reacher_claims
@@ -102,7 +103,9 @@ def main(cfg: Config) -> dict:
         model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps
     )
     check = calibrated_check(models, held_out, data, state_keys=state_keys, periods=recipe.periods)
-    certificate = run.certify(learned.bounds, held_out, check)
+    certificate = run.certify(
+        lambda: certify_bounds(learned.bounds, held_out, check, seed=cfg.seed)
+    )
     bounds = certificate.bounds if cfg.bounds == "certified" else learned.bounds
     print(f"{cfg.bounds} bounds used:", bounds)
     report = symmetry_report(bounds, data)

@@ -32,6 +32,7 @@ from torchrl_edas import (
     CRRLoss,
     DynamicsModel,
     EquivariantAugment,
+    certify_bounds,
     symmetry_report,
 )
 from torchrl_edas.experiments.claims import maze_claims
@@ -123,7 +124,9 @@ def main(cfg: Config) -> dict:
         support_width=cfg.support_width,
         support_goals={"desired_goal": positions} if cfg.goal_support else None,
     )  # fmt: skip
-    certificate = run.certify(learned.bounds, held_out, check)
+    certificate = run.certify(
+        lambda: certify_bounds(learned.bounds, held_out, check, seed=cfg.seed)
+    )
     bounds = certificate.bounds if cfg.bounds == "certified" else learned.bounds
     print(f"{cfg.bounds} bounds used:", bounds)
     report = symmetry_report(bounds, data)

@@ -23,6 +23,7 @@ git revision REV, side by side.
 from __future__ import annotations
 
 import argparse
+import functools
 import inspect
 import json
 import os
@@ -191,7 +192,7 @@ def child(size: int, storage: str, steps: int, scratch: str) -> dict:
     from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
     torch.set_num_threads(1)
-    from torchrl_edas import BoundLearner, DynamicsModel
+    from torchrl_edas import BoundLearner, DynamicsModel, EquivariantAugment
     from torchrl_edas.experiments.tasks import PointMassTask
     from torchrl_edas.experiments.training import TrainConfig, train_policy
 
@@ -235,12 +236,17 @@ def child(size: int, storage: str, steps: int, scratch: str) -> dict:
     if "ReplayBuffer" not in str(inspect.signature(train_policy).parameters["data"].annotation):
         # A baseline from before train_policy took buffers gets the storage's TensorDict.
         data = data if storage == "memory" else data.storage[: len(data)]
+    goals = {"goal": "position"}
+    if "augment" in inspect.signature(train_policy).parameters:
+        edas = {"augment": functools.partial(EquivariantAugment, bounds, goal_keys=goals)}
+    else:  # a baseline from before the transform was passed whole
+        edas = {"bounds": bounds}
     train_policy(
         data,
         config,
         in_keys=[*STATE_KEYS, "goal"],
-        bounds=bounds,
-        goal_keys={"goal": "position"},
+        **edas,
+        goal_keys=goals,
         reward_fn=PointMassTask().reward,
         generator=torch.Generator().manual_seed(0),
         progress=False,

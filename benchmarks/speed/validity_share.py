@@ -68,7 +68,7 @@ def main() -> None:
     }
 
     loss, optimizer, updater = crr_learner(
-        data, in_keys=IN_KEYS, num_cells=config["num_cells"], goal_keys=GOALS
+        data, in_keys=IN_KEYS, num_cells=config["train"]["num_cells"], goal_keys=GOALS
     )
     full = rbs["edas+validity, 1 redraws"]
 
@@ -80,7 +80,7 @@ def main() -> None:
     )
     print(
         f"{args.run}: {len(check.models)} models, torch {torch.__version__}, "
-        f"{args.threads} thread(s), batch {args.batch}, networks {tuple(config['num_cells'])}, "
+        f"{args.threads} thread(s), batch {args.batch}, networks {tuple(config['train']['num_cells'])}, "
         f"medians of {args.repeats} interleaved repeats"
     )
     for name, us in med.items():

@@ -19,6 +19,7 @@ reuses them).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -31,7 +32,7 @@ from matplotlib.figure import Figure
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
 from _common import CERTIFIED_TASKS, output_folder
 
-from torchrl_edas import BoundLearner, DynamicsModel
+from torchrl_edas import BoundLearner, DynamicsModel, certify_bounds
 from torchrl_edas.experiments.pipeline import (
     calibrated_check,
     certify,
@@ -87,7 +88,8 @@ def main() -> None:
             check = calibrated_check(
                 models, held, data, state_keys=STATE_KEYS, periods=recipe.periods
             )
-            certificate = certify(stages, learned, held, check, seed=seed)
+            certify_them = functools.partial(certify_bounds, learned, held, check, seed=seed)
+            certificate = certify(stages, certify_them)
             certified = certificate.bounds
             states = torch.cat([data[k] for k in STATE_KEYS], -1)
             span = (states.amax(0) - states.amin(0)).tolist()

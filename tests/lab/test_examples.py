@@ -233,7 +233,7 @@ def test_the_maze_example_and_its_benchmarks_run_on_any_env_id(tmp_path):
     ):
         name = script.removesuffix(".py")
         runs = [str(tmp_path)] + [str(reseeded)] * (name == "maze_success_precision")
-        command = [sys.executable, str(ROOT / "benchmarks" / script), "--runs", *runs,
+        command = [sys.executable, str(ROOT / "benchmarks" / "studies" / script), "--runs", *runs,
                    *args, "--out", str(tmp_path), "--name", name]  # fmt: skip
         proc = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
         assert proc.returncode == 0, proc.stderr[-3000:]

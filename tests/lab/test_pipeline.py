@@ -8,7 +8,7 @@ import inspect
 import pytest
 import torch
 
-from torchrl_edas import CRRLoss, EquivariantAugment
+from torchrl_edas import CRRLoss, EquivariantAugment, certify_bounds
 from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.experiments.config import EDASConfig
@@ -82,9 +82,9 @@ def test_certify_returns_the_certificate_of_its_stage(tmp_path, data):
     model, learned = fit(stages, data)
     models = fit_ensemble(stages, model, data, size=2, steps=5, seed=0, progress=False)
     check = calibrated_check(models, held_out, data, state_keys=KEYS)
-    certificate = certify(stages, learned.bounds, held_out, check, seed=0)
+    certificate = certify(stages, lambda: certify_bounds(learned.bounds, held_out, check, seed=0))
     assert certificate.learned == learned.bounds
-    again = certify(Stages(tmp_path, {}), learned.bounds, held_out, check, seed=0)
+    again = certify(Stages(tmp_path, {}), lambda: 1 / 0)  # loaded, not computed
     assert again.to_dict() == certificate.to_dict() and len(models) == 2
 
 

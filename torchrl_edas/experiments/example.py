@@ -26,7 +26,6 @@ from torchrl_edas.experiments.results import results_document, write_results
 from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.experiments.stages import start_run
 from torchrl_edas.learner import BoundLearner
-from torchrl_edas.validity import ValidityCheck
 
 __all__ = ["Run"]
 
@@ -113,11 +112,10 @@ class Run:
             progress=args["progress"],
         )  # fmt: skip
 
-    def certify(
-        self, bounds: TranslationBounds, held_out: TensorDictBase, check: ValidityCheck
-    ) -> Certificate:
-        """``certify_bounds`` as a stage (:func:`~torchrl_edas.experiments.pipeline.certify`)."""
-        return pipeline.certify(self.stages, bounds, held_out, check, seed=self.cfg.seed)
+    def certify(self, compute: Callable[[], Certificate]) -> Certificate:
+        """The certificate ``compute()`` returns (a ``certify_bounds`` call), as a stage
+        (:func:`~torchrl_edas.experiments.pipeline.certify`)."""
+        return pipeline.certify(self.stages, compute)
 
     def train(
         self,

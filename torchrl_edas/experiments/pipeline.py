@@ -25,7 +25,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.record.loggers import Logger
 
 from torchrl_edas.bounds import TranslationBounds
-from torchrl_edas.certify import Certificate, certify_bounds
+from torchrl_edas.certify import Certificate
 from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.experiments.evaluation import evaluate_splits
 from torchrl_edas.experiments.results import history_from_json, history_to_json
@@ -213,18 +213,14 @@ def calibrated_check(
 
 
 def certify(
-    stages: Stages,
-    bounds: TranslationBounds,
-    held_out: TensorDictBase,
-    check: ValidityCheck,
-    *,
-    seed: int,
-    name: str = "certified",
+    stages: Stages, compute: Callable[[], Certificate], *, name: str = "certified"
 ) -> Certificate:
-    """``certify_bounds(bounds, held_out, check)``, as stage ``name``.
+    """The :class:`~torchrl_edas.Certificate` ``compute()`` returns (a call of
+    :func:`~torchrl_edas.certify_bounds`), as stage ``name``.
 
     Examples:
         >>> import tempfile
+        >>> from torchrl_edas import certify_bounds
         >>> from torchrl_edas.experiments.tasks import point_mass_dataset
         >>> stages, data = Stages(tempfile.mkdtemp(), {}), point_mass_dataset(2, steps=30)
         >>> held_out = point_mass_dataset(1, steps=30, seed=1)
@@ -232,11 +228,11 @@ def certify(
         ...                      steps=5, seed=0, progress=False)
         >>> check = calibrated_check([model], held_out, data, state_keys=["position"])
         >>> bounds = TranslationBounds({"position": ([-0.1, -0.1], [0.1, 0.1])})
-        >>> certify(stages, bounds, held_out, check, seed=0).learned.keys
+        >>> certificate = certify(stages, lambda: certify_bounds(bounds, held_out, check, seed=0))
+        >>> certificate.learned.keys
         ['position']
     """
-    out = stages.run(name, lambda: certify_bounds(bounds, held_out, check, seed=seed).to_dict())
-    return Certificate.from_dict(out)
+    return Certificate.from_dict(stages.run(name, lambda: compute().to_dict()))
 
 
 def support_box(

@@ -14,6 +14,7 @@ from torchrl.record.loggers import get_logger
 
 from torchrl_edas.augment import EquivariantAugment
 from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.certify import certify_bounds
 from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.experiments.files import write_json
 from torchrl_edas.experiments.pipeline import (
@@ -92,10 +93,9 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
             stages, model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps,
             **fit,
         )  # fmt: skip
-        bounds = certify(
-            stages, bounds, held_out, _check(recipe, models, held_out, data), seed=seed
-        )
-        bounds = bounds.bounds
+        check = _check(recipe, models, held_out, data)
+        certificate = certify(stages, lambda: certify_bounds(learned, held_out, check, seed=seed))
+        bounds = certificate.bounds
     stages.run("edas_bounds", bounds.to_dict)
     if recipe.support_dims is not None:
         stages.run("valid_bounds", support_box(learned, bounds, recipe.support_dims).to_dict)
