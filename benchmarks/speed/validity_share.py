@@ -80,7 +80,8 @@ def main() -> None:
     )
     print(
         f"{args.run}: {len(check.models)} models, torch {torch.__version__}, "
-        f"{args.threads} thread(s), batch {args.batch}, networks {tuple(config['train']['num_cells'])}, "
+        f"{args.threads} thread(s), batch {args.batch}, "
+        f"networks {tuple(config['train']['num_cells'])}, "
         f"medians of {args.repeats} interleaved repeats"
     )
     for name, us in med.items():
