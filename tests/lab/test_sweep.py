@@ -135,9 +135,9 @@ def _translated_by(monkeypatch) -> dict[str, list]:
     opened, made = [None], {}
     init_stages, init_augment = Stages.__init__, EquivariantAugment.__init__
 
-    def stages(self, folder, *args, **kwargs):
-        opened[0] = Path(folder).name
-        init_stages(self, folder, *args, **kwargs)
+    def stages(self, *args, **kwargs):
+        init_stages(self, *args, **kwargs)
+        opened[0] = self.output_dir.name
 
     def augment(self, *args, **kwargs):
         init_augment(self, *args, **kwargs)
