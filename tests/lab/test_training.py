@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import subprocess
 import sys
@@ -15,7 +16,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 
-from torchrl_edas import TranslationBounds, export_policy
+from torchrl_edas import EquivariantAugment, TranslationBounds, export_policy
 from torchrl_edas.experiments.training import LEARNERS, TrainConfig, make_loss, train_policy
 
 KEYS = ["position", "velocity", "goal"]
@@ -74,7 +75,7 @@ def test_every_learner_trains_on_translated_float64_batches(learner, monkeypatch
         data,
         config,
         in_keys=KEYS,
-        bounds=bounds,
+        augment=functools.partial(EquivariantAugment, bounds, goal_keys={"goal": "position"}),
         goal_keys={"goal": "position"},
         generator=torch.Generator().manual_seed(0),
         progress=False,
@@ -124,7 +125,8 @@ def _reward(achieved, goal):
 def _run(config, **kwargs):
     torch.manual_seed(0)
     return train_policy(
-        batch(256), config, in_keys=KEYS, bounds=BOUNDS, goal_keys=GOALS, reward_fn=_reward,
+        batch(256), config, in_keys=KEYS, augment=functools.partial(EquivariantAugment, BOUNDS,
+        goal_keys=GOALS), goal_keys=GOALS, reward_fn=_reward,
         generator=torch.Generator().manual_seed(1), progress=False, **kwargs,
     )  # fmt: skip
 
@@ -251,20 +253,26 @@ def test_the_compiled_update_trains_the_same_networks():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
 
 
-def test_the_buffer_gets_every_augmentation_setting_it_is_given():
-    """redraws and the translated share reach EquivariantAugment (redraws was once dropped
-    on the way: the maze example's checked variants trained with one redraw, not six)."""
-    from torchrl_edas import EquivariantAugment
+def test_the_buffer_builds_the_augmentation_it_is_given_with_its_generator():
+    """The factory's settings reach the transform whole (redraws was once dropped on the way
+    when settings were relayed: the maze example's checked variants trained with one redraw,
+    not six), and the transform draws from the buffer's generator."""
     from torchrl_edas.experiments.training import offline_buffer
 
     bounds = TranslationBounds({"position": ([-1.0, -1.0], [1.0, 1.0])})
-    rb = offline_buffer(batch(), batch_size=4000, bounds=bounds,
-                        goal_keys={"goal": "position"}, redraws=4, augment_p=0.25,
-                        generator=torch.Generator().manual_seed(0))  # fmt: skip
+    factory = functools.partial(
+        EquivariantAugment, bounds, goal_keys={"goal": "position"}, redraws=4, p=0.25
+    )
+    generator = torch.Generator().manual_seed(0)
+    rb = offline_buffer(batch(), batch_size=4000, augment=factory, generator=generator)
     (augment,) = [t for t in rb.transform if isinstance(t, EquivariantAugment)]
-    assert augment.redraws == 4 and augment.p == 0.25
+    assert augment.redraws == 4 and augment.p == 0.25 and augment.generator is generator
     moved = (rb.sample()["edas", "offset", "position"] != 0).any(-1).float().mean().item()
     assert moved == pytest.approx(0.25, abs=0.03)
+    ready = EquivariantAugment(bounds, goal_keys={"goal": "position"})
+    assert offline_buffer(batch(), batch_size=8, augment=ready).transform[-1] is ready
+    with pytest.raises(TypeError, match="augment's factory must return a Transform, got"):
+        offline_buffer(batch(), batch_size=8, augment=lambda generator: bounds)
 
 
 def test_offline_buffer_takes_the_validity_check(wall_check):
@@ -273,8 +281,7 @@ def test_offline_buffer_takes_the_validity_check(wall_check):
 
     data = walled(500, 9)
     bounds = TranslationBounds({"position": ([-0.5, -0.5], [0.5, 0.5])})
-    rb = offline_buffer(data, batch_size=32, bounds=bounds, goal_keys={}, validity=wall_check)
+    augment = functools.partial(EquivariantAugment, bounds, goal_keys={}, validity=wall_check)
+    rb = offline_buffer(data, batch_size=32, augment=augment)
     assert rb.transform[0].validity is wall_check
     assert rb.sample()["edas", "valid"].shape == (32, 1)
-    with pytest.raises(ValueError, match="validity judges translations: it needs bounds"):
-        offline_buffer(data, batch_size=32, validity=wall_check)
