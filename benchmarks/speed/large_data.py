@@ -275,7 +275,10 @@ def run(size: int, storage: str, steps: int, pythonpath: str | None) -> dict:
             return call(["--child", str(size), storage, str(steps), scratch], pythonpath)
         call(["--sweep", str(size), str(steps), scratch, "shared"], pythonpath)
         result = call(["--sweep", str(size), str(steps), scratch, "cell"], pythonpath)
-        dataset_folder = Path(scratch) / "synthetic/seed-0/shared/stages/dataset/result"
+        from torchrl_edas.experiments.stages import stage_folder
+
+        shared = Path(scratch) / "synthetic/seed-0/shared"
+        dataset_folder = stage_folder(shared, "dataset") / "result"  # the memory-mapped data
         files = [f for f in dataset_folder.rglob("*") if f.is_file()]
         return result | {"data_bytes": sum(f.stat().st_size for f in files)}
 

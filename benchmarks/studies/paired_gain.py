@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_comm
 from _common import output_folder
 
 from torchrl_edas.experiments.evaluation import split_evaluators
+from torchrl_edas.experiments.stages import load_stage
 from torchrl_edas.experiments.tasks import PointMassTask, ReacherTask
 from torchrl_edas.experiments.training import load_policy
 
@@ -61,7 +62,7 @@ def main() -> None:
         )[args.split]
         returns = {}
         for name in {n for pair in pairs for n in pair}:
-            policy = load_policy(run / "stages" / f"train_{name}" / "result.pt")
+            policy = load_policy(load_stage(run, f"train_{name}", kind="checkpoint"))
             returns[name] = evaluator(policy)["episodes"]["normalized_return"]
             recorded = results["variants"][name][args.split]["normalized_return"]
             if not math.isclose(returns[name].mean().item(), recorded, abs_tol=1e-9):

@@ -40,7 +40,10 @@ def test_paired_gain_reproduces_the_runs_returns(tmp_path):
         expected -= returns[base]["test"]["normalized_return"]
         assert row["gain"] == pytest.approx(expected, abs=1e-9)
         assert row["ci95"][0] <= row["gain"] <= row["ci95"][1]
-        assert row["episodes"] == 4 and 0 <= row["better_share"] + row["worse_share"] <= 1
+        assert row["episodes"] == 4
+        for share in ("better_share", "worse_share"):  # shares of the 4 paired episodes
+            assert row[share] * 4 == pytest.approx(round(row[share] * 4))
+        assert row["better_share"] + row["worse_share"] <= 1
 
 
 def test_augment_overhead_prints_every_configuration():

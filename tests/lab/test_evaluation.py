@@ -122,7 +122,9 @@ def test_float32_network_policy_runs():
     )
     linear = nn.Linear(6, 2)
     result = evaluator(net)
-    assert 0 <= result["normalized_return"] <= 1
+    assert result["normalized_return"] == pytest.approx(
+        result["episodes"]["normalized_return"].double().mean().item()
+    )
     assert evaluator.env.reset()["position"].dtype == torch.float32
 
 

@@ -47,9 +47,18 @@ def check_layout(results: dict, variants: tuple[str, ...]) -> None:
     assert results["format"] == 1
     assert tuple(results["variants"]) == variants
     for splits in results["variants"].values():
-        for split in ("train", "test"):
-            for metric in ("success", "normalized_return"):
-                assert 0.0 <= splits[split][metric] <= 1.0
+        assert {"train", "test"} <= set(splits)
+        for metrics in splits.values():
+            # The headline success is one of the two named ones; reaching the goal at the
+            # last step is reaching it at some step.
+            assert metrics["success"] in (metrics["success_final"], metrics["success_any"])
+            assert metrics["success_final"] <= metrics["success_any"]
+            if "by_start_distance" in metrics:  # a share of episodes, and the bins' mean
+                bins = metrics["by_start_distance"]
+                n = sum(bins["count"])
+                assert metrics["success"] * n == pytest.approx(round(metrics["success"] * n))
+                mean = sum(c * r for c, r in zip(bins["count"], bins["normalized_return"]) if c)
+                assert metrics["normalized_return"] == pytest.approx(mean / n)
     assert set(results["bounds"]) == {"low", "high"}
     for key, low in results["bounds"]["low"].items():
         high = results["bounds"]["high"][key]
@@ -207,7 +216,11 @@ def test_the_maze_example_and_its_benchmarks_run_on_any_env_id(tmp_path):
     for box in ("learned", "certified", "learned_positions"):
         for suffix in ("", "_valid_redraws0", "_valid_redraws1", "_valid_redraws3"):
             rate = results["validity"][f"{box}{suffix}"]
-            assert 0 <= rate["valid"] <= 1 and 0 <= rate["translated"] <= 1
+            # Shares of the quick run's 2 batches of 256: counts, not just numbers in [0, 1].
+            assert rate["checked"] == round(rate["translated"] * 2 * 256)
+            if rate["checked"]:
+                valid = rate["valid"] * rate["checked"]
+                assert valid == pytest.approx(round(valid))
     assert sum(results["check_vs_truth"].values()) == 3000
     for name in ("maze_validity", "returns"):
         assert (tmp_path / f"{name}.png").stat().st_size > 0
