@@ -179,7 +179,7 @@ def _help(script: str, capsys, monkeypatch) -> str:
 
 def test_help_comes_from_the_config_docstrings(capsys, monkeypatch):
     text = _help("crr_point_mass.py", capsys, monkeypatch)
-    assert "Gradient steps of each offline policy" in text
+    assert "--train.steps" in text and "1,500 gradient steps of each offline policy" in text
     assert "--quick" in text and "--output-dir" in text and "--no-progress" in text
     assert "(default: 1500)" in text  # the script's own default, over EDASConfig's
     text = _help("noisy_point_mass.py", capsys, monkeypatch)

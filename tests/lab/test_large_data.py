@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import pytest
@@ -13,7 +14,13 @@ from tensordict.memmap import MemoryMappedTensor
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 import torchrl_edas.data as data_module
-from torchrl_edas import BoundLearner, DynamicsModel, HindsightRelabel, TranslationBounds
+from torchrl_edas import (
+    BoundLearner,
+    DynamicsModel,
+    EquivariantAugment,
+    HindsightRelabel,
+    TranslationBounds,
+)
 from torchrl_edas.data import RunningMoments, transitions
 from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
 from torchrl_edas.experiments.training import TrainConfig, offline_buffer, train_policy
@@ -108,7 +115,8 @@ def test_a_memmap_buffer_trains_in_place_with_the_numbers_of_memory(data, tmp_pa
     runs = []
     for source in (data, rb):
         torch.manual_seed(0)
-        run = train_policy(source, config, in_keys=[*KEYS, "goal"], bounds=bounds,
+        edas = functools.partial(EquivariantAugment, bounds, goal_keys={"goal": "position"})
+        run = train_policy(source, config, in_keys=[*KEYS, "goal"], augment=edas,
                            goal_keys={"goal": "position"}, reward_fn=PointMassTask().reward,
                            generator=torch.Generator().manual_seed(1), progress=False)  # fmt: skip
         runs.append(run.loss.state_dict())
