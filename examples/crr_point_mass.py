@@ -48,6 +48,7 @@ from torchrl_edas.experiments.recipes import RECIPES
 from torchrl_edas.experiments.training import TrainConfig
 from torchrl_edas.utils import make_generator
 
+RECIPE = RECIPES["point_mass"]  # keys, datasets, oracle, evaluation of the task
 VARIANTS = ("none", "edas", "oracle", "bc_edas", "bc_none")
 
 
@@ -66,7 +67,7 @@ class Config(CertifiedConfig):
     """Hindsight relabelling share of the behaviour-cloning control. 0: plain BC of the data's
     actions toward the data's (translated) goals; relabelled goals would ask BC to imitate
     full-speed actions at the goal itself, which a critic filters out and BC cannot."""
-    test_starts: str = "matched"
+    test_starts: str = RECIPE.test_starts
     """Test episodes' starts: matched (each train episode's start-to-goal displacement moved to
     a test goal, reflected along an axis where it would leave the arena, so both splits ask
     for journeys of the same lengths; the uniform starts, farther from off-centre goals, are
@@ -77,7 +78,7 @@ class Config(CertifiedConfig):
 
 def main(cfg: Config) -> dict:
     run = Run(cfg, "crr_point_mass", known=VARIANTS)  # threads, seeds, cached stages, logger
-    recipe = RECIPES["point_mass"]  # keys, datasets, oracle, evaluation of the task
+    recipe = RECIPE
     task, state_keys = recipe.task(), list(recipe.state_keys)
 
     # The offline dataset: every trajectory ends at rest at (0, 0), the only train goal.
