@@ -69,16 +69,14 @@ class Config(CertifiedConfig):
     """Fresh offsets a translation the check rejects gets before it stays untranslated."""
     support_width: float = TaskRecipe.support_width
     """Cell size of the check's grid of visited positions, in standard deviations of the data's
-    positions (docs/results.md, "Point Maze": 0.25 let 1% to 3% of invalid translations through
-    on Medium)."""
+    positions (docs/results.md, "Point Maze", measures wider grids)."""
     goal_support: bool = False
     """The check also keeps each translated goal in the grid of visited positions (a state
     translated into a corridor can carry its goal into a wall; docs/results.md, "Point
     Maze")."""
     validity_batches: int = 100
-    """Batches of 256 whose translated transitions the simulator checks (ground truth): 100
-    give 16,000 to 24,000 translated transitions, a standard error of 0.02 to 0.07 points at
-    99% valid (20 gave 0.15, and one run's 98.99%: docs/results.md, "Point Maze")."""
+    """Batches of 256 whose translated transitions the simulator checks (ground truth; the
+    standard error this gives is in docs/results.md, "Point Maze")."""
     train: TrainConfig = dataclasses.field(default_factory=lambda: example_training(steps=1500))
     """Step 3's training (``--train.steps``, ...): 1,500 gradient steps of each offline policy,
     CRR and IQL (docs/results.md, "Point Maze")."""
