@@ -258,53 +258,6 @@ def test_crr_critic_warmup_branches_every_weighting_from_the_warm_up(tmp_path):
     assert results["binary"]["ess"] == pytest.approx(results["binary"]["weight_mean"], rel=1e-4)
 
 
-@pytest.mark.slow
-def test_fault_injection_resumes_every_kill_and_names_every_damaged_file(tmp_path):
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks/studies/fault_injection.py"), "--kills", "0",
-         "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=1800, cwd=ROOT,
-        env={**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"},
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    report = json.loads((tmp_path / "fault_injection.json").read_text())
-    assert report["all_hold"] and all(
-        r["final results equal the reference"] for r in report["rows"]
-    )
-    assert any(r["fault"] == "truncated to half" for r in report["rows"])
-    assert {m["input"] for m in report["mistakes"]} and (tmp_path / "fault_injection.md").exists()
-
-
-@pytest.fixture(scope="module")
-def maze_run(tmp_path_factory):
-    """A quick run of examples/point_maze.py (UMaze), for the scripts that read one."""
-    run = tmp_path_factory.mktemp("maze")
-    script("examples/point_maze.py", "--quick", "--no-progress", "--env-id", "PointMaze_UMaze-v3",
-           "--output-dir", str(run))  # fmt: skip
-    return run
-
-
-@pytest.mark.slow
-def test_validity_share_times_every_redraw_count_on_a_maze_run(maze_run):
-    out = script("benchmarks/speed/validity_share.py", "--run", str(maze_run), "--repeats", "1",
-                 "--calls", "2", "--steps", "2", "--batch", "32").stdout  # fmt: skip
-    for redraws in (0, 1, 3):
-        assert re.search(rf"edas\+validity, {redraws} redraws +[\d.]+ us, [\d.]+% of the", out)
-    assert re.search(r"edas - identity: -?[\d.]+ us = -?[\d.]+% of a full step", out), out
-
-
-@pytest.mark.slow
-def test_maze_studies_read_a_maze_run(maze_run, tmp_path):
-    script("benchmarks/studies/maze_success_precision.py", "--runs", str(maze_run), "--episodes",
-           "4", "--variants", "none", "edas_valid", "--out", str(tmp_path))  # fmt: skip
-    rows = json.loads((tmp_path / "maze_success_precision.json").read_text())["rows"]
-    assert {r["variant"] for r in rows} == {"none", "edas_valid"}
-    script("benchmarks/studies/maze_support_width.py", "--runs", str(maze_run), "--widths", "0.15",
-           "--batches", "1", "--out", str(tmp_path))  # fmt: skip
-    (row,) = json.loads((tmp_path / "maze_support_width.json").read_text())["rows"]
-    assert row["valid"] >= 0 and row["run"] == str(maze_run)
-
-
 def test_every_benchmark_script_is_run_by_a_test():
     """A script added to benchmarks/speed or benchmarks/studies needs a test that runs it."""
     tests = "".join(p.read_text() for p in (ROOT / "tests").rglob("test_*.py"))

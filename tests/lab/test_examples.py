@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -256,6 +257,28 @@ def test_the_maze_example_and_its_benchmarks_run_on_any_env_id(tmp_path):
         (tmp_path / "maze_success_precision.json").read_text())["rows"]
         if row["run"] == str(tmp_path)}  # fmt: skip
     assert set(precision) == set(MAZE_VARIANTS)
+    # The validity check's share of a full step, timed on the same run.
+    command = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "speed" / "validity_share.py"),
+        "--run",
+        str(tmp_path),
+        "--repeats",
+        "1",
+        "--calls",
+        "2",
+        "--steps",
+        "2",
+        "--batch",
+        "32",
+    ]
+    out = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    for redraws in (0, 1, 3):
+        assert re.search(
+            rf"edas\+validity, {redraws} redraws +[\d.]+ us, [\d.]+% of the", out.stdout
+        )
+    assert re.search(r"edas - identity: -?[\d.]+ us = -?[\d.]+% of a full step", out.stdout)
     assert precision["edas_valid"]["vs"]["baseline"] == "none"
     assert sum(c for _, c in precision["none"]["by_path_cells"].values()) == 4
     [summary] = json.loads((tmp_path / "maze_success_precision.json").read_text())["summary"]

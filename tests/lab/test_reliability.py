@@ -164,3 +164,5 @@ def test_fault_injection_suite_ends_with_the_uninterrupted_results(tmp_path):
     assert len(damaged) >= 12 and all(r["got"] == "named and recomputed" for r in damaged)
     assert all(r["final results equal the reference"] for r in report["rows"])
     assert report["all_hold"]
+    assert any(r["fault"] == "truncated to half" for r in damaged)
+    assert {m["input"] for m in report["mistakes"]} and (tmp_path / "fault_injection.md").exists()

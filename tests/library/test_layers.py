@@ -313,9 +313,10 @@ def test_the_library_installs_and_passes_its_tests_without_the_lab(tmp_path):
     # (doctests of the lab in addopts, testpaths) and its conftest do not apply here; the
     # conftest is copied for its thread setting, it imports nothing else.
     suite = tmp_path / "suite"
-    (suite / "tests").mkdir(parents=True)
+    # The same layout as here (tests/library/), so that paths relative to a test file hold.
+    (suite / "tests" / "library").mkdir(parents=True)
     for name in LIBRARY_TESTS:
-        shutil.copy(TESTS / name, suite / "tests" / name)
+        shutil.copy(TESTS / name, suite / "tests" / "library" / name)
     shutil.copy(ROOT / "conftest.py", suite / "conftest.py")
     # Read by a test; as a config, pytest.ini takes precedence over it.
     shutil.copy(ROOT / "pyproject.toml", suite / "pyproject.toml")
