@@ -233,9 +233,9 @@ def test_the_maze_example_and_its_benchmarks_run_on_any_env_id(tmp_path):
     assert json.loads((reseeded / "results.json").read_text())["bounds"] == results["bounds"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
     for script, *args in (
-        ("maze_success_precision.py", "--episodes", "4"),
+        ("benchmarks/studies/maze_success_precision.py", "--episodes", "4"),
         (
-            "maze_support_width.py",
+            "benchmarks/studies/maze_support_width.py",
             "--widths",
             "0.15",
             "--batches",
@@ -245,9 +245,9 @@ def test_the_maze_example_and_its_benchmarks_run_on_any_env_id(tmp_path):
             "on",
         ),
     ):
-        name = script.removesuffix(".py")
+        name = Path(script).stem
         runs = [str(tmp_path)] + [str(reseeded)] * (name == "maze_success_precision")
-        command = [sys.executable, str(ROOT / "benchmarks" / "studies" / script), "--runs", *runs,
+        command = [sys.executable, str(ROOT / script), "--runs", *runs,
                    *args, "--out", str(tmp_path), "--name", name]  # fmt: skip
         proc = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
         assert proc.returncode == 0, proc.stderr[-3000:]
@@ -260,7 +260,7 @@ def test_the_maze_example_and_its_benchmarks_run_on_any_env_id(tmp_path):
     # The validity check's share of a full step, timed on the same run.
     command = [
         sys.executable,
-        str(ROOT / "benchmarks" / "speed" / "validity_share.py"),
+        str(ROOT / "benchmarks/speed/validity_share.py"),
         "--run",
         str(tmp_path),
         "--repeats",

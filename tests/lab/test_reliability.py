@@ -152,7 +152,7 @@ def test_fault_injection_suite_ends_with_the_uninterrupted_results(tmp_path):
     """The main job (--quick) killed at every stage boundary and at random points, resumed
     each time, and every cached file truncated in turn: benchmarks/studies/fault_injection.py."""
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "studies" / "fault_injection.py"),
+        [sys.executable, str(ROOT / "benchmarks/studies/fault_injection.py"),
          "--kills", "20", "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=1500, cwd=ROOT,
     )  # fmt: skip
