@@ -38,7 +38,7 @@ from torchrl_edas import (
 from torchrl_edas.experiments.claims import point_mass_claims
 from torchrl_edas.experiments.config import CertifiedConfig, example_training, parse_config
 from torchrl_edas.experiments.example import Run
-from torchrl_edas.experiments.pipeline import Variant, calibrated_check
+from torchrl_edas.experiments.pipeline import Variant
 from torchrl_edas.experiments.plots import (
     plot_bounds_history,
     plot_point_mass_augmentation,
@@ -105,7 +105,7 @@ def main(cfg: Config) -> dict:
     models = run.fit_ensemble(
         model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps
     )
-    check = calibrated_check(models, held_out, data, state_keys=state_keys)
+    check = recipe.validity_check(models, held_out, data)
     certificate = run.certify(
         lambda: certify_bounds(learned.bounds, held_out, check, seed=cfg.seed)
     )

@@ -35,7 +35,7 @@ from torchrl_edas import (
 from torchrl_edas.experiments.claims import reacher_claims
 from torchrl_edas.experiments.config import CertifiedConfig, example_training, parse_config
 from torchrl_edas.experiments.example import Run
-from torchrl_edas.experiments.pipeline import Variant, calibrated_check
+from torchrl_edas.experiments.pipeline import Variant
 from torchrl_edas.experiments.plots import plot_bounds_history, plot_returns
 from torchrl_edas.experiments.recipes import RECIPES
 from torchrl_edas.experiments.training import TrainConfig
@@ -102,7 +102,7 @@ def main(cfg: Config) -> dict:
     models = run.fit_ensemble(
         model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps
     )
-    check = calibrated_check(models, held_out, data, state_keys=state_keys, periods=recipe.periods)
+    check = recipe.validity_check(models, held_out, data)  # wraps the angles (recipe.periods)
     certificate = run.certify(
         lambda: certify_bounds(learned.bounds, held_out, check, seed=cfg.seed)
     )

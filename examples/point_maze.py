@@ -38,7 +38,7 @@ from torchrl_edas import (
 from torchrl_edas.experiments.claims import maze_claims
 from torchrl_edas.experiments.config import CertifiedConfig, example_training, parse_config
 from torchrl_edas.experiments.example import Run
-from torchrl_edas.experiments.pipeline import Variant, calibrated_check, support_box
+from torchrl_edas.experiments.pipeline import Variant, support_box
 from torchrl_edas.experiments.plots import plot_maze, plot_returns
 from torchrl_edas.experiments.recipes import TaskRecipe, maze_recipe
 from torchrl_edas.experiments.tasks import (
@@ -116,10 +116,9 @@ def main(cfg: Config) -> dict:
     models = run.fit_ensemble(
         model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps
     )
-    positions = list(range(task.position_dim))
-    check = calibrated_check(
-        models, held_out, data, state_keys=state_keys, support_dims=positions,
-        support_width=cfg.support_width,
+    positions = list(recipe.support_dims)
+    check = recipe.validity_check(
+        models, held_out, data, support_width=cfg.support_width,
         support_goals={"desired_goal": positions} if cfg.goal_support else None,
     )  # fmt: skip
     certificate = run.certify(

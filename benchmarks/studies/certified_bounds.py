@@ -34,7 +34,6 @@ from _common import CERTIFIED_TASKS, output_folder
 
 from torchrl_edas import BoundLearner, DynamicsModel, certify_bounds
 from torchrl_edas.experiments.pipeline import (
-    calibrated_check,
     certify,
     fit_bounds,
     fit_dynamics,
@@ -85,9 +84,7 @@ def main() -> None:
             models = fit_ensemble(
                 stages, model, data, size=args.ensemble, steps=args.dynamics_steps, **fit
             )
-            check = calibrated_check(
-                models, held, data, state_keys=STATE_KEYS, periods=recipe.periods
-            )
+            check = recipe.validity_check(models, held, data)
             certify_them = functools.partial(certify_bounds, learned, held, check, seed=seed)
             certificate = certify(stages, certify_them)
             certified = certificate.bounds

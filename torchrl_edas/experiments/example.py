@@ -106,11 +106,10 @@ class Run:
         self, model: DynamicsModel, data: TensorDictBase, *, size: int, steps: int
     ) -> list[DynamicsModel]:
         """The certifying ensemble (:func:`~torchrl_edas.experiments.pipeline.fit_ensemble`)."""
-        args = self._fit_args(False)
+        cfg = self.cfg
         return pipeline.fit_ensemble(
-            self.stages, model, data, size=size, steps=steps, seed=args["seed"],
-            progress=args["progress"],
-        )  # fmt: skip
+            self.stages, model, data, size=size, steps=steps, seed=cfg.seed, progress=cfg.progress
+        )
 
     def certify(self, compute: Callable[[], Certificate]) -> Certificate:
         """The certificate ``compute()`` returns (a ``certify_bounds`` call), as a stage

@@ -12,13 +12,15 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from tensordict import TensorDictBase
 
 from torchrl_edas.bounds import TranslationBounds
+from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.experiments.evaluation import split_evaluators
+from torchrl_edas.experiments.pipeline import calibrated_check
 from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.experiments.tasks import (
     GoalTask,
@@ -31,6 +33,7 @@ from torchrl_edas.experiments.tasks import (
     point_mass_dataset,
     reacher_dataset,
 )
+from torchrl_edas.validity import ValidityCheck
 
 __all__ = ["RECIPES", "TaskRecipe", "maze_recipe"]
 
@@ -101,6 +104,37 @@ class TaskRecipe:
         """Held-out trajectories (seed ``seeds.child("held_out")``), which the models never
         saw: they calibrate the validity check and certify the bounds."""
         return self.dataset(num_trajectories, seed=seeds.child("held_out"), **kwargs)
+
+    def validity_check(
+        self,
+        models: Sequence[DynamicsModel],
+        held_out: TensorDictBase,
+        data: TensorDictBase,
+        **changes: Any,
+    ) -> ValidityCheck:
+        """The task's :class:`~torchrl_edas.ValidityCheck` around ``models``, calibrated on
+        ``held_out``, with its support the states of ``data``: the recipe's periods, support
+        dimensions and width, each replaced by ``changes`` where given (``support_width=``,
+        ``support_goals=``: :func:`~torchrl_edas.experiments.pipeline.calibrated_check`).
+
+        Examples:
+            >>> from torchrl_edas import DynamicsModel
+            >>> recipe = RECIPES["point_mass"]
+            >>> data, held = recipe.dataset(2, steps=30), recipe.held_out(1, Seeds(0), steps=30)
+            >>> model = DynamicsModel(state_keys=list(recipe.state_keys), num_cells=(8,))
+            >>> _ = model.fit(data, steps=3, progress=False)
+            >>> recipe.validity_check([model], held, data).support_dims is None
+            True
+        """
+        settings = {
+            "periods": self.periods,
+            "support_dims": self.support_dims,
+            "support_width": self.support_width,
+            **changes,
+        }
+        return calibrated_check(
+            models, held_out, data, state_keys=list(self.state_keys), **settings
+        )
 
     def evaluators(
         self,

@@ -19,7 +19,6 @@ from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.experiments.files import write_json
 from torchrl_edas.experiments.pipeline import (
     Variant,
-    calibrated_check,
     certify,
     fit_bounds,
     fit_dynamics,
@@ -27,7 +26,7 @@ from torchrl_edas.experiments.pipeline import (
     support_box,
     train_variants,
 )
-from torchrl_edas.experiments.recipes import RECIPES, TaskRecipe
+from torchrl_edas.experiments.recipes import RECIPES
 from torchrl_edas.experiments.seeds import Seeds
 from torchrl_edas.experiments.stages import (
     Stages,
@@ -46,7 +45,6 @@ from torchrl_edas.experiments.sweep.config import (
 )
 from torchrl_edas.experiments.training import TrainConfig
 from torchrl_edas.learner import BoundLearner
-from torchrl_edas.validity import ValidityCheck
 
 __all__ = ["run_cell", "run_shared"]
 
@@ -93,21 +91,13 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
             stages, model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps,
             **fit,
         )  # fmt: skip
-        check = _check(recipe, models, held_out, data)
+        check = recipe.validity_check(models, held_out, data)
         certificate = certify(stages, lambda: certify_bounds(learned, held_out, check, seed=seed))
         bounds = certificate.bounds
     stages.run("edas_bounds", bounds.to_dict)
     if recipe.support_dims is not None:
         stages.run("valid_bounds", support_box(learned, bounds, recipe.support_dims).to_dict)
     return sum(t for name, t in stages.timings.items() if name not in stages.resumed)
-
-
-def _check(recipe: TaskRecipe, models, held_out, data) -> ValidityCheck:
-    """The recipe's validity check around ``models``, calibrated on ``held_out``."""
-    return calibrated_check(
-        models, held_out, data, state_keys=list(recipe.state_keys), periods=recipe.periods,
-        support_dims=recipe.support_dims, support_width=recipe.support_width,
-    )  # fmt: skip
 
 
 def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
@@ -137,7 +127,8 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         check = None
         if cell.variant == "edas_valid":
             models = load_stage(shared, "ensemble", kind="torch").models
-            check = _check(recipe, models, recipe.held_out(cfg.held_out, Seeds(cell.seed)), data)
+            held_out = recipe.held_out(cfg.held_out, Seeds(cell.seed))
+            check = recipe.validity_check(models, held_out, data)
         augment = functools.partial(
             EquivariantAugment, bounds, goal_keys=dict(recipe.goal_keys), p=cfg.augment_p,
             validity=check, redraws=recipe.redraws if check is not None else 1,
@@ -173,8 +164,7 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         progress=False,
     )[cell.variant].evaluation
     for evaluator in evaluators.values():
-        if hasattr(evaluator, "close"):  # a maze's vector of envs
-            evaluator.close()
+        evaluator.close()  # every Evaluator has one (a maze's holds a vector of envs)
     result = {
         "cell": dataclasses.asdict(cell),
         "returns": returns,
