@@ -2,6 +2,8 @@
 with EDAS appended to its replay buffer: what standardized inputs change.
 
     python examples/torchrl_iql.py              # 4 runs: raw or standardized inputs x none/EDAS
+    python examples/torchrl_iql.py --data PATH --state-keys pos vel --goal-key target \
+        --goal-state-key pos                    # a dataset of your own (no evaluation)
     python examples/torchrl_iql.py --help
 
 Nothing here comes from the lab's training loop: the networks are TorchRL's ``MLP``,
@@ -11,7 +13,11 @@ TorchRL's ``SoftUpdate``, the batches a ``TensorDictReplayBuffer`` with
 own script. The only other change is :func:`~torchrl_edas.standardize_inputs` around each
 network (``--standardize``): the inputs scaled by the data's statistics, the goal like the
 position it lives in. The data are Point Mass's (every trajectory ends at (0, 0), the only
-goal, with its sparse reward); test goals lie elsewhere in the arena. The bounds come from
+goal, with its sparse reward); test goals lie elsewhere in the arena. With ``--data`` the data
+are a TensorDict saved with ``td.memmap(path)`` (TorchRL's transition layout: the state and
+goal keys, ``"action"``, ``("next", key)``, ``("next", "reward")``, ``("next", "done")``), the
+runs train the same way, and their policies are saved instead of evaluated (there is no env to
+evaluate them in). The bounds come from
 the library's steps 1 and 2 (:class:`~torchrl_edas.DynamicsModel`,
 :class:`~torchrl_edas.BoundLearner`). Results: docs/how-to/standardize-inputs.md.
 """
@@ -24,6 +30,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
+from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
@@ -39,9 +46,6 @@ from torchrl_edas.experiments.plots import plot_returns
 from torchrl_edas.experiments.results import format_table, versions
 from torchrl_edas.experiments.tasks import PointMassTask, point_mass_dataset
 
-OBS_KEYS = ["position", "velocity", "goal"]
-GOAL_KEYS = {"goal": "position"}
-
 
 @dataclasses.dataclass
 class Config(ExperimentConfig):
@@ -50,6 +54,15 @@ class Config(ExperimentConfig):
 
     output_dir: str = "runs/torchrl_iql"
     """Folder for results.json, the figure and the logs."""
+    data: str | None = None
+    """A dataset of your own: the folder of a TensorDict saved with ``td.memmap(path)``
+    (default: Point Mass's, collected here, and evaluated on its train and test goals)."""
+    state_keys: tuple[str, ...] = ("position", "velocity")
+    """The data's state keys (nested ones dotted: ``observation.position``)."""
+    goal_key: str = "goal"
+    """The data's goal key."""
+    goal_state_key: str = "position"
+    """The state key whose coordinates the goal shares (EDAS translates it with them)."""
     num_trajectories: int = 100
     """Point Mass trajectories in the dataset."""
     steps: int = 1500
@@ -86,25 +99,37 @@ class Config(ExperimentConfig):
     }
 
 
-def make_replay_buffer(data, batch_size, bounds=None):
+def key(name: str):
+    """A dotted name as a TensorDict key: ``"a.b"`` is ``("a", "b")``."""
+    return tuple(name.split(".")) if "." in name else name
+
+
+def keys(cfg: Config):
+    """The state keys, the networks' inputs (state, then goal) and the goal mapping."""
+    state = [key(k) for k in cfg.state_keys]
+    return state, [*state, key(cfg.goal_key)], {key(cfg.goal_key): key(cfg.goal_state_key)}
+
+
+def make_replay_buffer(data, batch_size, goal_keys, bounds=None):
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=batch_size)
     rb.extend(data)
     if bounds is not None:  # the one line EDAS adds
-        rb.append_transform(EquivariantAugment(bounds, goal_keys=GOAL_KEYS))
+        rb.append_transform(EquivariantAugment(bounds, goal_keys=goal_keys))
     return rb
 
 
 def make_iql_model(data, cfg, standardize):
-    obs_dim = sum(data[k].shape[-1] for k in OBS_KEYS)
+    _, obs_keys, goal_keys = keys(cfg)
+    obs_dim = sum(data[k].shape[-1] for k in obs_keys)
     action_dim = data["action"].shape[-1]
 
     def maybe(module):
-        return standardize_inputs(module, data, goal_keys=GOAL_KEYS) if standardize else module
+        return standardize_inputs(module, data, goal_keys=goal_keys) if standardize else module
 
     actor_net = maybe(
         TensorDictModule(
             MLP(in_features=obs_dim, out_features=2 * action_dim, num_cells=cfg.num_cells),
-            in_keys=OBS_KEYS,
+            in_keys=obs_keys,
             out_keys=["params"],
         )
     )
@@ -119,13 +144,13 @@ def make_iql_model(data, cfg, standardize):
     qvalue = maybe(
         ValueOperator(
             MLP(in_features=obs_dim + action_dim, out_features=1, num_cells=cfg.num_cells),
-            in_keys=[*OBS_KEYS, "action"],
+            in_keys=[*obs_keys, "action"],
         )
     )
     value = maybe(
         ValueOperator(
             MLP(in_features=obs_dim, out_features=1, num_cells=cfg.num_cells),
-            in_keys=OBS_KEYS,
+            in_keys=obs_keys,
             out_keys=["state_value"],
         )
     )
@@ -139,7 +164,7 @@ def train(data, cfg, *, standardize, bounds, logger, name):
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=cfg.tau)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
-    rb = make_replay_buffer(data, cfg.batch_size, bounds)
+    rb = make_replay_buffer(data, cfg.batch_size, keys(cfg)[2], bounds)
     for step in tqdm(range(1, cfg.steps + 1), desc=name, disable=not cfg.progress):
         out = loss(rb.sample())
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
@@ -151,7 +176,7 @@ def train(data, cfg, *, standardize, bounds, logger, name):
             for key, v in out.items():
                 if key.startswith("loss_"):
                     logger.log_scalar(f"{name}/{key}", v.item(), step=step)
-    return actor
+    return actor, {k: v.item() for k, v in out.items() if k.startswith("loss_")}
 
 
 def main(cfg: Config) -> dict:
@@ -162,25 +187,29 @@ def main(cfg: Config) -> dict:
     logger = get_logger(cfg.logger, logger_name=str(out / "logs"), experiment_name="iql") if (
         cfg.logger
     ) else None  # fmt: skip
-    data = point_mass_dataset(cfg.num_trajectories, seed=cfg.seed)
-    # dm_control's float64 to the networks' float32, at the edge; flags stay booleans.
+    state_keys, _, _ = keys(cfg)
+    if cfg.data is None:
+        data = point_mass_dataset(cfg.num_trajectories, seed=cfg.seed)
+    else:
+        data = TensorDict.load_memmap(cfg.data).to_tensordict()
+    # float64 (dm_control's) to the networks' float32, at the edge; flags stay booleans.
     data = data.apply(lambda x: x.float() if x.is_floating_point() else x)
     bounds = None
     if any(run.endswith("_edas") for run in cfg.runs):
         torch.manual_seed(cfg.seed)
-        model = DynamicsModel(state_keys=["position", "velocity"])
+        model = DynamicsModel(state_keys=state_keys)
         model.fit(data, steps=cfg.dynamics_steps, seed=cfg.seed, progress=cfg.progress)
-        learner = BoundLearner(state_keys=["position", "velocity"])
+        learner = BoundLearner(state_keys=state_keys)
         bounds = learner.fit(data, model, steps=cfg.bound_steps, seed=cfg.seed,
                              progress=cfg.progress)  # fmt: skip
         print(bounds)
-    evaluators = split_evaluators(
+    evaluators = None if cfg.data else split_evaluators(
         PointMassTask(), episodes=cfg.eval_episodes, steps=300, seed=cfg.seed,
         test_starts="matched",
     )  # fmt: skip
-    returns = {}
+    returns, losses = {}, {}
     for run in cfg.runs:
-        actor = train(
+        actor, losses[run] = train(
             data,
             cfg,
             standardize=run.startswith("standardized"),
@@ -188,11 +217,16 @@ def main(cfg: Config) -> dict:
             logger=logger,
             name=run,
         )
-        returns[run] = evaluate_splits(actor, evaluators)
-    print(format_table(returns))
-    plot_returns(returns, out / "returns")
+        if evaluators is None:  # a user's dataset: keep the policy, there is no env here
+            torch.save(actor.state_dict(), out / f"policy_{run}.pt")
+        else:
+            returns[run] = evaluate_splits(actor, evaluators)
+    if returns:
+        print(format_table(returns))
+        plot_returns(returns, out / "returns")
     results = {
         "variants": returns,
+        "final_losses": losses,
         "bounds": None if bounds is None else bounds.to_dict(),
         "config": dataclasses.asdict(cfg),
         "seconds": time.perf_counter() - start,

@@ -1,5 +1,5 @@
 """Evaluation: the scripted controller succeeds on train and test goals, a random policy fails;
-every task's evaluator is an Evaluator (the protocol), with two named success definitions."""
+every task's evaluator is a GoalEvaluator (the protocol), with two named success definitions."""
 
 import pytest
 import torch
@@ -10,7 +10,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 
 from torchrl_edas.experiments.evaluation import (
     SUCCESS_DEFINITIONS,
-    Evaluator,
+    GoalEvaluator,
     GoalEnvEvaluator,
     evaluate_splits,
     split_evaluators,
@@ -179,7 +179,7 @@ def _every_evaluator():
 @pytest.mark.parametrize("name", list(_every_evaluator()))
 def test_every_tasks_evaluator_satisfies_the_protocol(name):
     evaluator = _every_evaluator()[name]()
-    assert isinstance(evaluator, Evaluator)
+    assert isinstance(evaluator, GoalEvaluator)
     n = len(evaluator.reference_return)
     assert evaluator.initial.batch_size == (n,)
     assert evaluator.start_distance.shape == (n,)
@@ -200,4 +200,15 @@ def test_an_evaluator_without_start_distance_is_not_one():
         def close(self):
             pass
 
-    assert not isinstance(NoStarts(), Evaluator)
+    assert not isinstance(NoStarts(), GoalEvaluator)
+
+
+def test_no_name_of_the_evaluation_module_shadows_one_of_torchrls():
+    """A user imports TorchRL's collectors (its Evaluator among them) beside the lab's."""
+    import torchrl.collectors
+    import torchrl.trainers
+
+    from torchrl_edas.experiments import evaluation
+
+    theirs = set(dir(torchrl.collectors)) | set(dir(torchrl.trainers))
+    assert not set(evaluation.__all__) & theirs

@@ -326,6 +326,26 @@ def test_the_torchrl_style_iql_script_runs_its_four_variants(tmp_path):
 
 
 @pytest.mark.slow
+def test_the_torchrl_style_iql_script_trains_on_a_users_saved_dataset(tmp_path):
+    """A dataset of one's own, saved with td.memmap(path), under keys of one's own."""
+    from torchrl_edas.experiments.tasks import point_mass_dataset
+
+    data = point_mass_dataset(2, steps=40)
+    for old, new in (("position", "pos"), ("velocity", "vel"), ("goal", "target")):
+        data.rename_key_(old, new)
+        data["next"].rename_key_(old, new)
+    data.memmap(tmp_path / "data")
+    out = tmp_path / "run"
+    keys = ["--state-keys", "pos", "vel", "--goal-key", "target", "--goal-state-key", "pos"]
+    run("torchrl_iql.py", out, "--quick", "--no-progress", "--data", str(tmp_path / "data"), *keys)
+    results = json.loads((out / "results.json").read_text())
+    assert results["variants"] == {}  # no env to evaluate in
+    assert list(results["final_losses"]) == ["raw", "raw_edas", "standardized", "standardized_edas"]
+    assert set(results["bounds"]["low"]) == {"pos", "vel"}
+    assert all((out / f"policy_{name}.pt").exists() for name in results["final_losses"])
+
+
+@pytest.mark.slow
 def test_the_sweep_script_runs_a_grid_in_one_process_and_fills_the_results_page(tmp_path):
     page = tmp_path / "results.md"
     page.write_text("# Results\n<!-- sweep:begin -->\nold\n<!-- sweep:end -->\n")

@@ -1,10 +1,13 @@
 """Evaluation of goal-conditioned policies: the protocol, the evaluators, the splits, their metrics.
 
-:class:`Evaluator` is what every task's evaluator is: :class:`GoalEnvEvaluator` for the
+:class:`GoalEvaluator` is what every task's evaluator is: :class:`GoalEnvEvaluator` for the
 dm_control tasks (here) and :class:`~torchrl_edas.experiments.tasks.MazeEvaluator` for the
 Point Mazes (``tasks.maze``). :func:`split_evaluators` builds the train and test splits the
 dm_control examples report; :func:`evaluate_splits` runs a policy on each split of any
 evaluators and gathers success and normalized return, optionally by start-goal distance.
+
+The protocol is not called ``Evaluator``: that is TorchRL's own ``torchrl.collectors.Evaluator``
+(evaluation during training), which a user may import beside this one.
 
 This module imports the tasks, never the other way: the tasks' evaluators satisfy the
 protocol by their shape, and share :func:`summarize_episodes` from ``tasks.episodes``.
@@ -29,7 +32,7 @@ from torchrl_edas.utils import make_generator
 
 __all__ = [
     "SUCCESS_DEFINITIONS",
-    "Evaluator",
+    "GoalEvaluator",
     "GoalEnvEvaluator",
     "evaluate",
     "evaluate_splits",
@@ -41,12 +44,12 @@ Policy = Callable[[TensorDictBase], TensorDictBase]
 
 
 @runtime_checkable
-class Evaluator(Protocol):
+class GoalEvaluator(Protocol):
     """What every task's evaluator is: fixed episodes (a start and a goal each), a policy in.
 
     Satisfied by :class:`GoalEnvEvaluator` (dm_control tasks) and
     :class:`~torchrl_edas.experiments.tasks.MazeEvaluator` (Point Mazes); ``isinstance(e,
-    Evaluator)`` checks the members below. Calling one runs a policy (a TensorDictModule,
+    GoalEvaluator)`` checks the members below. Calling one runs a policy (a TensorDictModule,
     or any ``td -> td`` writing the action) on its ``B`` episodes, deterministically and
     without gradients, and returns :func:`summarize_episodes`' dict: ``success_rate``,
     ``success_final_rate``, ``success_any_rate``, ``normalized_return`` and the per-episode
@@ -75,7 +78,7 @@ class Evaluator(Protocol):
         >>> from torchrl_edas.experiments.tasks import PointMassTask
         >>> task = PointMassTask()
         >>> evaluator = GoalEnvEvaluator(task, task.sample_goals(2), steps=200)
-        >>> isinstance(evaluator, Evaluator), evaluator.success_definition
+        >>> isinstance(evaluator, GoalEvaluator), evaluator.success_definition
         (True, 'final')
     """
 
@@ -94,7 +97,7 @@ class Evaluator(Protocol):
 class GoalEnvEvaluator:
     """Runs policies on fixed (start, goal) pairs of a dm_control task in one batched env.
 
-    An :class:`Evaluator` (the protocol).
+    A :class:`GoalEvaluator` (the protocol).
 
     One episode per goal, all in parallel in a :class:`GoalEnv` of ``batch_size =
     len(goals)``, each reset to its start and goal before it runs (so no dm_control time
@@ -326,13 +329,13 @@ def split_evaluators(
 
 
 def evaluate_splits(
-    policy, evaluators: Mapping[str, Evaluator], *, distance_bins: Sequence[float] = ()
+    policy, evaluators: Mapping[str, GoalEvaluator], *, distance_bins: Sequence[float] = ()
 ) -> dict[str, dict[str, Any]]:
     """``{split: {"success", "success_final", "success_any", "normalized_return"}}`` of
     ``policy`` under each evaluator.
 
     ``success`` is each evaluator's headline success, ``success_final`` and ``success_any``
-    the two definitions by name (:class:`Evaluator`). With ``distance_bins`` (edges, in the
+    the two definitions by name (:class:`GoalEvaluator`). With ``distance_bins`` (edges, in the
     task's distance units) each split also gets ``"by_start_distance"``: the episodes
     grouped by the distance from their start to their goal (``evaluator.start_distance``),
     with each group's count, success and normalized return, so train and test goals can be
@@ -340,7 +343,7 @@ def evaluate_splits(
 
     Args:
         policy: a TensorDictModule writing the action.
-        evaluators: ``{split: Evaluator}``, any task's (see :class:`Evaluator`).
+        evaluators: ``{split: GoalEvaluator}``, any task's (see :class:`GoalEvaluator`).
 
     Keyword Args:
         distance_bins: inner bin edges, increasing.

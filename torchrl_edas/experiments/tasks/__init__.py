@@ -1,6 +1,6 @@
 """Goal-conditioned dm_control tasks, Point Mazes (the ``.maze`` package) and their datasets.
 
-Evaluation: ``..evaluation`` (the ``Evaluator`` protocol, the dm_control tasks' evaluator),
+Evaluation: ``..evaluation`` (the ``GoalEvaluator`` protocol, the dm_control tasks' evaluator),
 and for the mazes ``.maze.evaluation`` (:class:`MazeEvaluator`, re-exported here).
 """
 

@@ -1,7 +1,7 @@
 """Evaluation on a Point Maze: :class:`MazeEvaluator` and the splits the examples report.
 
 :class:`MazeEvaluator` runs TorchRL policies through TorchRL's ``GymWrapper`` of the env and
-satisfies the :class:`~torchrl_edas.experiments.evaluation.Evaluator` protocol (so
+satisfies the :class:`~torchrl_edas.experiments.evaluation.GoalEvaluator` protocol (so
 :func:`~torchrl_edas.experiments.evaluation.evaluate_splits` takes it);
 :func:`maze_split_evaluators` builds the train and test goal splits, and
 :func:`ogbench_task_evaluator` OGBench's own five evaluation tasks.
@@ -92,7 +92,7 @@ class MazeEvaluator:
     past ``steps`` so that no sub-env is done, hence reset, inside a rollout.
 
     Metrics, per episode then averaged, as the
-    :class:`~torchrl_edas.experiments.evaluation.Evaluator` protocol has them:
+    :class:`~torchrl_edas.experiments.evaluation.GoalEvaluator` protocol has them:
 
     - success (``success_definition = "any"``): ``success_any``, the goal was reached,
       within ``task.success_radius``, at some step (Gymnasium's ``info["success"]`` at any
