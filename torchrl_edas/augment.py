@@ -69,6 +69,15 @@ class EquivariantAugment(Transform):
     ``t(td, offsets=batch["edas", "offset"])`` applies given offsets instead of drawing new
     ones, so a call can be replayed.
 
+    With TorchRL's ``OfflineToOnlineReplayBuffer``, which concatenates a sample of its
+    offline dataset with one of its online buffer: append the transform to the offline
+    dataset and :meth:`untranslated` to ``rb.online_buffer``, so the online rows pass
+    untranslated and record a zero offset, and both halves carry the same entries (without
+    it the concatenation fails with ``KeyError: got keys ... which are incompatible``: the
+    online rows lack ``offset_key``). Passed as the mixed buffer's own ``transform=``
+    instead, it translates every row, online ones too: the mixed batch does not say which
+    rows came from where.
+
     The state dict (what ``rb.dumps()`` saves and ``rb.loads()`` restores) holds the bounds
     and the keys they belong to: the state keys, their shapes and the goal mapping. Loading
     it into a transform with other keys, shapes or goals raises an error naming both sides.
@@ -199,6 +208,34 @@ class EquivariantAugment(Transform):
                 f"{_describe(state)}, this transform {_describe(mine)}; build the transform "
                 "with the keys the bounds were learned for"
             )
+
+    def untranslated(self) -> Transform:
+        """A replay-buffer transform for rows this one must not translate (an
+        ``OfflineToOnlineReplayBuffer``'s online buffer): they pass unchanged and record a
+        zero offset per state key at ``offset_key`` (the key's dtype) and, where this
+        transform has a validity check, ``False`` at ``valid_key``. Entries already there
+        are kept; a state key missing from the batch or of another shape is an error.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer
+            >>> from torchrl.data import ReplayBuffer
+            >>> from torchrl_edas import EquivariantAugment, TranslationBounds
+            >>> def rows(x):
+            ...     x = torch.full((9, 1), x)
+            ...     return TensorDict({"x": x, "next": {"x": x + 1}}, [9])
+            >>> t = EquivariantAugment(TranslationBounds({"x": ([5.0], [6.0])}), goal_keys={})
+            >>> offline = ReplayBuffer(storage=LazyTensorStorage(9), transform=t)
+            >>> _ = offline.extend(rows(0.0))
+            >>> rb = OfflineToOnlineReplayBuffer(offline, online_capacity=9, batch_size=4)
+            >>> _ = rb.online_buffer.append_transform(t.untranslated())
+            >>> _ = rb.extend(rows(-1.0))
+            >>> batch = rb.sample()  # two offline rows, then two online ones
+            >>> (batch["x"] - batch["edas", "offset", "x"]).squeeze(-1)
+            tensor([ 0.,  0., -1., -1.])
+        """
+        return _Untranslated(self)
 
     @property
     def bounds(self) -> TranslationBounds:
@@ -412,6 +449,40 @@ class EquivariantAugment(Transform):
             f"goal_keys={goals}, p={self.p}, traj_key="
             f"{None if self.traj_key is None else key_str(self.traj_key)!r})"
         )
+
+
+class _Untranslated(Transform):
+    """:meth:`EquivariantAugment.untranslated`'s transform: zero offsets, nothing moved."""
+
+    def __init__(self, augment: EquivariantAugment) -> None:
+        prefix = augment.offset_key
+        offsets = [] if prefix is None else [unravel_key((prefix, k)) for k in augment.state_keys]
+        super().__init__(in_keys=list(augment.state_keys), out_keys=offsets)
+        self._shapes = augment._shapes
+        # Translated rows record validity only where a check judged them.
+        self.valid_key = augment.valid_key if augment.validity is not None else None
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        zeros = []
+        for key, shape in zip(self.in_keys, self._shapes):
+            x = tensordict.get(key, None)
+            if x is None or x.shape != batch + shape:
+                got = "missing" if x is None else f"of shape {tuple(x.shape)}"
+                raise KeyError(
+                    f"EquivariantAugment.untranslated: {key_str(key)!r} is {got} in the sampled "
+                    f"batch, expected {tuple(batch + shape)} (keys: {_keys(tensordict)})"
+                )
+            zeros.append(torch.zeros_like(x))
+        for key, zero in zip(self.out_keys, zeros):
+            if tensordict.get(key, None) is None:
+                tensordict.set(key, zero)
+        if self.valid_key is not None and tensordict.get(self.valid_key, None) is None:
+            untranslated = torch.zeros(*batch, 1, dtype=torch.bool, device=zeros[0].device)
+            tensordict.set(self.valid_key, untranslated)
+        return tensordict
+
+    _call = _reset = _step = EquivariantAugment._env_error
 
 
 def goal_source(value) -> tuple[NestedKey, list[int] | slice | None]:
