@@ -12,8 +12,9 @@ torchrl, tensordict, tqdm and numpy only; the lab that reproduces the paper live
 from torchrl_edas.augment import EquivariantAugment, augment
 from torchrl_edas.bounds import TranslationBounds, uniform_offsets
 from torchrl_edas.certify import Certificate, certify_bounds
+from torchrl_edas.checkpoint import load_policy, policy_checkpoint, save_policy
 from torchrl_edas.dynamics import DynamicsModel
-from torchrl_edas.export import export_policy, exported_inputs
+from torchrl_edas.export import EXPORT_METADATA, export_policy, exported_inputs, exported_signature
 from torchrl_edas.learner import BoundLearner, symmetry_report
 from torchrl_edas.networks import (
     Standardized,
@@ -28,6 +29,7 @@ from torchrl_edas.relabel import HindsightRelabel
 from torchrl_edas.validity import ValidityCheck, equivariance_errors
 
 __all__ = [
+    "EXPORT_METADATA",
     "BoundLearner",
     "CRRLoss",
     "Certificate",
@@ -42,10 +44,14 @@ __all__ = [
     "equivariance_errors",
     "export_policy",
     "exported_inputs",
+    "exported_signature",
     "goal_conditioned_actor",
     "goal_conditioned_qvalue",
     "goal_conditioned_value",
     "input_statistics",
+    "load_policy",
+    "policy_checkpoint",
+    "save_policy",
     "standardize_inputs",
     "symmetry_report",
     "uniform_offsets",

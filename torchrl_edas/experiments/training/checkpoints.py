@@ -1,6 +1,13 @@
 """The checkpoint format of :func:`~torchrl_edas.experiments.training.train_policy`: a dict
 of tensors, lists and strings that ``torch.load(..., weights_only=True)`` reads, saved
-atomically; :func:`load_policy` rebuilds the policy from it."""
+atomically; :func:`load_policy` rebuilds the policy from it.
+
+Format 2 carries the policy in the library's format under ``"policy"``
+(:func:`torchrl_edas.policy_checkpoint`), so :func:`torchrl_edas.load_policy` reloads it with
+torch, torchrl, tensordict and torchrl_edas alone; the rest (config, loss, optimizer,
+generators) is for resuming. Format 1 (no ``"policy"``) stays readable here: its policy is
+rebuilt from the whole loss, which needs the lab.
+"""
 
 from __future__ import annotations
 
@@ -10,13 +17,15 @@ import torch
 from tensordict import NestedKey, TensorDict
 from tensordict.nn import TensorDictModuleBase
 
+from torchrl_edas.checkpoint import load_policy as load_policy_file
 from torchrl_edas.experiments.files import atomic_write
 from torchrl_edas.experiments.training.learners import TrainConfig, make_loss
 from torchrl_edas.utils import key_str
 
 __all__ = ["load_policy"]
 
-_CHECKPOINT_FORMAT = 1
+_CHECKPOINT_FORMAT = 2
+_READABLE_FORMATS = (1, 2)  # 1: before checkpoints carried the policy part
 
 
 def _plain(value):
@@ -39,8 +48,12 @@ def _save(state: dict, path: str | Path) -> None:
 
 def _read_checkpoint(path: str | Path | dict) -> dict:
     state = path if isinstance(path, dict) else _load_file(path)
-    if not isinstance(state, dict) or state.get("format") != _CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a train_policy checkpoint of format {_CHECKPOINT_FORMAT}")
+    if not isinstance(state, dict) or state.get("format") not in _READABLE_FORMATS:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise ValueError(
+            f"{path} is not a train_policy checkpoint of format {_READABLE_FORMATS} "
+            f"(its format: {found!r})"
+        )
     return state
 
 
@@ -56,11 +69,13 @@ def _load_file(path: str | Path) -> dict:
 
 def load_policy(path: str | Path | dict) -> TensorDictModuleBase:
     """The policy of a :func:`train_policy` checkpoint (a file, or the dict itself: a
-    :attr:`TrainResult.checkpoint`), rebuilt from its config and loaded.
+    :attr:`TrainResult.checkpoint`), rebuilt and loaded.
 
-    Reads the file with ``torch.load(..., weights_only=True)``; the networks are built from
-    the saved config and input shapes (so no data is needed), then take the saved
-    parameters and input statistics.
+    Reads the file with ``torch.load(..., weights_only=True)``. A checkpoint of format 2
+    goes to the library's :func:`torchrl_edas.load_policy` (its ``"policy"`` entry: the
+    actor's spec and weights; the simulators are not needed, nor this function); one of
+    format 1 has its whole loss rebuilt from the saved config and input shapes (no data is
+    needed), which then takes the saved parameters and input statistics.
 
     Examples:
         >>> import tempfile, torch
@@ -80,6 +95,8 @@ def load_policy(path: str | Path | dict) -> TensorDictModuleBase:
         True
     """
     state = _read_checkpoint(path)
+    if "policy" in state:
+        return load_policy_file(state["policy"])
     hp = dict(state["config"])
     hp["num_cells"] = tuple(hp["num_cells"])
     config = TrainConfig(**hp)

@@ -18,6 +18,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
 
+from torchrl_edas.checkpoint import policy_checkpoint
 from torchrl_edas.data import stored
 from torchrl_edas.experiments.training.buffer import offline_buffer
 from torchrl_edas.experiments.training.checkpoints import (
@@ -50,7 +51,8 @@ class TrainResult:
     """The loss outputs and timings of the last logged interval (and callbacks' metrics)."""
     checkpoint: dict
     """The run's final checkpoint (see :func:`train_policy`), also without a ``checkpoint``
-    path: ``torch.save`` it, :func:`load_policy` reads it back."""
+    path: ``torch.save`` it, :func:`load_policy` (or the library's
+    :func:`torchrl_edas.load_policy`) reads it back."""
 
 
 def train_policy(
@@ -97,8 +99,13 @@ def train_policy(
     the end the run is saved there (atomically, a dict of tensors, lists and strings that
     ``torch.load(..., weights_only=True)`` reads): the config, the input shapes, the loss's
     state dict (actor, critics, targets), the optimizer's, the step and every generator's
-    state. ``resume=path`` continues such a run to ``config.steps`` and ends with the same
-    parameters as an uninterrupted run; :func:`load_policy` rebuilds the policy alone.
+    state, and under ``"policy"`` the policy in the library's format
+    (:func:`torchrl_edas.policy_checkpoint`; absent when ``loss`` brings an actor that
+    :func:`~torchrl_edas.goal_conditioned_actor` does not build).
+    ``resume=path`` continues such a run to ``config.steps`` and ends with the same
+    parameters as an uninterrupted run; :func:`torchrl_edas.load_policy` rebuilds the
+    policy alone, with the library only (:func:`load_policy`, the lab's, also reads the
+    checkpoints of format 1, which have no policy part).
 
     Examples:
         >>> import torch
@@ -159,10 +166,16 @@ def train_policy(
     meta = {"config": dataclasses.asdict(config), "in_keys": [key_str(k) for k in in_keys]}
     meta |= {"goal_keys": {key_str(g): _plain(s) for g, s in (goal_keys or {}).items()}}
     meta |= {"shapes": shapes}
+    try:  # the policy part, in the library's format, when the actor is one it rebuilds
+        policy_checkpoint(policy, data)
+        carries_policy = True
+    except (TypeError, KeyError):  # a ready loss's own actor: load_policy rebuilds the loss
+        carries_policy = False
 
     def state(step: int) -> dict:
         return {
             **meta,
+            **({"policy": policy_checkpoint(policy, data)} if carries_policy else {}),
             "format": _CHECKPOINT_FORMAT,
             "step": step,
             "loss": loss.state_dict(),
