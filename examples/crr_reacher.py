@@ -108,8 +108,6 @@ def main(cfg: Config) -> dict:
     )
     bounds = certificate.bounds if cfg.bounds == "certified" else learned.bounds
     print(f"{cfg.bounds} bounds used:", bounds)
-    report = symmetry_report(bounds, data)
-    print(report)
 
     # Step 3: offline goal-conditioned CRR and behaviour cloning (BCLoss, no critic), same
     # data and seed, per variant; the oracle translates by the known shoulder rotation.
@@ -128,6 +126,13 @@ def main(cfg: Config) -> dict:
     evaluators = recipe.evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
     )
+    # How many test goals can the translations carry the data to (the data's range moved by
+    # the bounds, per dimension)? symmetry_report warns when few.
+    report = symmetry_report(
+        bounds, data, goals=evaluators["test"].initial.select(recipe.goal_key),
+        goal_keys=recipe.goal_keys,
+    )  # fmt: skip
+    print(report)
     trained = run.train(data, variants, evaluators, recipe, reward_fn=task.reward)
     returns = {name: t.evaluation for name, t in trained.items()}
 

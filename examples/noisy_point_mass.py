@@ -105,8 +105,6 @@ def main(cfg: Config) -> dict:
     )  # fmt: skip
     bounds = learned.bounds
     print(bounds)
-    report = symmetry_report(bounds, data)
-    print(report)
 
     # Step 3: offline goal-conditioned CRR with and without the learned translations.
     edas = partial(EquivariantAugment, bounds, goal_keys=RECIPE.goal_keys)
@@ -115,6 +113,13 @@ def main(cfg: Config) -> dict:
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed,
         test_starts=cfg.test_starts,
     )  # fmt: skip
+    # How many test goals can the translations carry the data to (the data's range moved by
+    # the bounds, per dimension)? symmetry_report warns when few.
+    report = symmetry_report(
+        bounds, data, goals=evaluators["test"].initial.select(RECIPE.goal_key),
+        goal_keys=RECIPE.goal_keys,
+    )  # fmt: skip
+    print(report)
     trained = run.train(data, variants, evaluators, RECIPE, reward_fn=task.reward)
     returns = {name: t.evaluation for name, t in trained.items()}
 

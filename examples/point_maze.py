@@ -126,8 +126,6 @@ def main(cfg: Config) -> dict:
     )
     bounds = certificate.bounds if cfg.bounds == "certified" else learned.bounds
     print(f"{cfg.bounds} bounds used:", bounds)
-    report = symmetry_report(bounds, data)
-    print(report)
 
     # Ground truth: which translated transitions does the simulator itself make?
     # The box the validity check filters: Eq. 2's positions, the certified velocities (no
@@ -157,6 +155,13 @@ def main(cfg: Config) -> dict:
     evaluators = recipe.evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
     )
+    # How many test goals can the translations carry the data to (the data's range moved by
+    # the bounds, per dimension)? symmetry_report warns when few.
+    report = symmetry_report(
+        bounds, data, goals=evaluators["test"].initial.select(recipe.goal_key),
+        goal_keys=recipe.goal_keys,
+    )  # fmt: skip
+    print(report)
     if task.backend == "ogbench":  # its own 5 evaluation tasks, success as OGBench counts it
         evaluators["ogbench_tasks"] = ogbench_task_evaluator(
             task, episodes_per_task=max(1, cfg.eval_episodes // 5), steps=cfg.eval_steps,

@@ -59,9 +59,21 @@ def _as_tensordict(value, name: str) -> TensorDictBase:
     if isinstance(value, Mapping):
         td = TensorDict({}, batch_size=[])
         for key, leaf in value.items():
-            td.set(unravel_key(key), torch.as_tensor(leaf))
+            try:
+                leaf = torch.as_tensor(leaf)
+            except (TypeError, ValueError, RuntimeError):
+                raise TypeError(
+                    f"{name}[{key_str(key)!r}] must be a number, a sequence of numbers or a "
+                    f"tensor, got {type(leaf).__name__} {leaf!r}"
+                ) from None
+            td.set(unravel_key(key), leaf)
         return td
     raise TypeError(f"{name} must be a TensorDict or a mapping of key -> tensor, got {type(value)}")
+
+
+def _looks_like_to_dict(bounds: Mapping) -> bool:
+    """``{"low": {...}, "high": {...}}``: what :meth:`TranslationBounds.to_dict` writes."""
+    return set(bounds) == {"low", "high"} and all(isinstance(v, Mapping) for v in bounds.values())
 
 
 class TranslationBounds:
@@ -120,9 +132,15 @@ class TranslationBounds:
                     "`bounds` must be a non-empty mapping {state_key: (low, high)}, "
                     f"got {bounds!r}"
                 )
+            if _looks_like_to_dict(bounds):
+                raise TypeError(
+                    "TranslationBounds(bounds) takes {state_key: (low, high)}, but got "
+                    "{'low': {...}, 'high': {...}}, the layout of to_dict(): rebuild it with "
+                    "TranslationBounds.from_dict(...)"
+                )
             low, high = {}, {}
             for key, pair in bounds.items():
-                if isinstance(pair, torch.Tensor) or len(pair) != 2:
+                if isinstance(pair, (torch.Tensor, Mapping, str)) or len(pair) != 2:
                     raise ValueError(
                         f"bounds[{key_str(key)!r}] must be a pair (low, high), got {pair!r}"
                     )
@@ -315,12 +333,59 @@ class TranslationBounds:
     def to_dict(self) -> dict[str, dict[str, list]]:
         """``{"low": {key: [...]}, "high": {key: [...]}}`` with plain floats, for JSON.
 
-        Nested keys are joined with ``"."``.
+        Nested keys are joined with ``"."``, which :meth:`from_dict` splits again; a key whose
+        own name holds a ``"."`` could not be told from a nested one, and is refused (use
+        :meth:`save` for it).
+
+        Examples:
+            >>> b = TranslationBounds({("agent", "position"): ([-0.5], [0.5])})
+            >>> b.to_dict()
+            {'low': {'agent.position': [-0.5]}, 'high': {'agent.position': [0.5]}}
         """
+        for key in self.keys:
+            parts = (key,) if isinstance(key, str) else key
+            if any("." in part for part in parts):
+                raise ValueError(
+                    f"to_dict joins nested keys with '.', so the key {key!r} would come back "
+                    "as another one; save it with TranslationBounds.save instead"
+                )
         return {
             name: {key_str(k): td.get(k).tolist() for k in self.keys}
             for name, td in (("low", self._low), ("high", self._high))
         }
+
+    @classmethod
+    def from_dict(cls, state: Mapping[str, Mapping[str, Sequence]]) -> TranslationBounds:
+        """The bounds :meth:`to_dict` wrote (a JSON document of it, say): the inverse.
+
+        Each key is split at ``"."`` into a nested key, as :meth:`to_dict` joined it; the
+        values become tensors of torch's default dtype (float32 unless changed), integers
+        included: JSON keeps no dtype (:meth:`save` and :meth:`load` keep it, bit for bit).
+
+        Examples:
+            >>> b = TranslationBounds({"position": ([-0.3, -0.3], [0.3, 0.3]),
+            ...                        ("agent", "angle"): ([-1.0], [1.0])})
+            >>> TranslationBounds.from_dict(b.to_dict()) == b
+            True
+            >>> TranslationBounds.from_dict(b.to_dict()).keys
+            [('agent', 'angle'), 'position']
+        """
+        if not isinstance(state, Mapping) or not _looks_like_to_dict(state):
+            got = sorted(map(str, state)) if isinstance(state, Mapping) else type(state).__name__
+            raise ValueError(
+                "TranslationBounds.from_dict needs {'low': {key: [...]}, 'high': {key: [...]}} "
+                f"(what to_dict writes), got {got}"
+            )
+
+        dtype = torch.get_default_dtype()
+
+        def tensors(side: Mapping) -> dict:
+            return {
+                unravel_key(tuple(str(k).split("."))): torch.as_tensor(v, dtype=dtype)
+                for k, v in side.items()
+            }
+
+        return cls(low=tensors(state["low"]), high=tensors(state["high"]))
 
     def save(self, path: str | Path) -> None:
         """Saves the bounds to one file; :meth:`load` restores them bit for bit.

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -22,7 +23,7 @@ from torchrl_edas.data import transitions
 from torchrl_edas.utils import check_positive, key_str, make_generator
 from torchrl_edas.validity import ValidityCheck
 
-__all__ = ["Certificate", "certify_bounds"]
+__all__ = ["Certificate", "certify_bounds", "refuting_samples"]
 
 
 @dataclasses.dataclass
@@ -84,8 +85,8 @@ class Certificate:
                 f"a certificate needs the entries {sorted(missing)}, got {sorted(state)}"
             )
         fields = {f.name: state[f.name] for f in dataclasses.fields(cls)}
-        fields["bounds"] = TranslationBounds(**state["bounds"])
-        fields["learned"] = TranslationBounds(**state["learned"])
+        fields["bounds"] = TranslationBounds.from_dict(state["bounds"])
+        fields["learned"] = TranslationBounds.from_dict(state["learned"])
         return cls(**fields)
 
     def to_dict(self) -> dict:
@@ -190,6 +191,15 @@ def certify_bounds(
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     check_positive(tolerance=tolerance, steps=steps)
+    if len(models) == 1:
+        warnings.warn(
+            "certify_bounds got 1 dynamics model: one model has no disagreement to excuse what "
+            "it cannot know, so every extrapolation counts against a width and the certified "
+            "bounds come out narrower than the data support; give two or more (an ensemble "
+            "fitted with different seeds)",
+            UserWarning,
+            stacklevel=2,
+        )
     keys = bounds.keys
     # A check of its own, calibrated on the held-out data: the caller's is left as it is.
     check = ValidityCheck(models, state_keys=keys, next_key=next_key, periods=periods)
@@ -197,6 +207,17 @@ def certify_bounds(
     n = data.batch_size[0]
     if n < 2:
         raise ValueError(f"need at least 2 held-out transitions, got {n}")
+    needed, share = refuting_samples(confidence, tolerance), 0.5 + tolerance
+    if n < needed:
+        warnings.warn(
+            f"certify_bounds got {n} held-out transitions, too few to refute any width: at "
+            f"the tolerated share of {share:.0%} worse, all {n} come out worse with "
+            f"probability {share:g}^{n} = {share**n:.1%}, above the {1 - confidence:.0%} a "
+            f"refutation at {confidence:.0%} confidence allows, so no outcome is evidence "
+            f"against a width; give at least {needed}",
+            UserWarning,
+            stacklevel=2,
+        )
     check.calibrate(data)
     z = torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor(confidence)).item()
     gen = make_generator(generator, seed)
@@ -244,6 +265,29 @@ def certify_bounds(
         tolerance=tolerance,
         samples=n,
     )
+
+
+def refuting_samples(confidence: float = 0.95, tolerance: float = 0.05) -> int:
+    """The fewest held-out transitions that can refute a width at all.
+
+    A width is refuted when more than ``0.5 + tolerance`` of the transitions are worse
+    translated, at ``confidence``. With ``n`` transitions the strongest evidence there can be
+    is all ``n`` worse, which a tolerated share ``p = 0.5 + tolerance`` still produces with
+    probability ``p^n`` (the exact binomial tail); it refutes only if ``p^n <= 1 -
+    confidence``, i.e. ``n >= log(1 - confidence) / log(p)``. Below that, no outcome of the
+    test is evidence against a width (the normal approximation :func:`certify_bounds` uses
+    does not see this: it is not valid there).
+
+    Examples:
+        >>> refuting_samples(0.95, 0.05), refuting_samples(0.99, 0.05)
+        (6, 8)
+    """
+    share = 0.5 + tolerance
+    if not 0 < share < 1:
+        raise ValueError(f"tolerance must be in (0, 0.5), got {tolerance}")
+    # The ratio of logs, rounded to 12 digits first: a share whose power lands exactly on
+    # 1 - confidence refutes, and must not be pushed one sample up by rounding.
+    return math.ceil(round(math.log(1 - confidence) / math.log(share), 12))
 
 
 def _dim_names(bounds: TranslationBounds) -> list[str]:

@@ -12,7 +12,8 @@ whole, and one in memory is not copied at all.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+import warnings
+from collections.abc import Iterator, Mapping, Sequence
 
 import torch
 from tensordict import NestedKey, TensorDictBase
@@ -23,6 +24,7 @@ from torchrl_edas.utils import key_str
 __all__ = [
     "CHUNK_ROWS",
     "RunningMoments",
+    "check_goal_keys",
     "chunks",
     "flatten",
     "split_indices",
@@ -33,6 +35,10 @@ __all__ = [
 
 CHUNK_ROWS = 1 << 16
 """Transitions read at once by the whole-dataset passes: a few MB for typical states."""
+GOAL_CHECK_ROWS = 4096
+"""Transitions :func:`check_goal_keys` reads (evenly spaced)."""
+GOAL_TRACKING_RATIO = 0.5
+""":func:`check_goal_keys` warns above this ratio of near distances, own state to others'."""
 
 
 def flatten(values: Sequence[torch.Tensor], batch_shape: Sequence[int]) -> torch.Tensor:
@@ -242,3 +248,90 @@ def split_indices(
             "each side needs at least one"
         )
     return perm[n_val:], perm[:n_val]
+
+
+def check_goal_keys(data: TensorDictBase | ReplayBuffer, goal_keys: Mapping | None) -> None:
+    """Warns when a goal does not track the state coordinates ``goal_keys`` maps it to.
+
+    A goal lives in the state it is mapped to (``{"goal": "position"}``, or ``{"goal":
+    ("observation", [0, 1])}``): trajectories head for their goals and relabelled goals are
+    states reached later, so the states of a transition come nearer its own goal than the
+    states of other transitions do. Over at most :data:`GOAL_CHECK_ROWS` evenly spaced
+    transitions ``i``, with ``d(i, j) = |goal_i - state_j|`` (Euclidean over the goal's
+    coordinates), it compares the 10% quantile of ``d(i, i)`` with that of ``d(i, j)`` for
+    ``j`` half the rows away; a ratio above :data:`GOAL_TRACKING_RATIO` means the goal is no
+    nearer its own state than to any other, as for a goal mapped to a velocity instead of
+    its position, and is warned about with both numbers. A goal that never changes in
+    ``data`` (one goal for every transition) cannot be judged so, and is passed: its own
+    state and the others' are then the same distance away.
+
+    Args:
+        data: transitions ``[N]`` with every goal key and the state keys they map to (a
+            TensorDict or a replay buffer's storage).
+        goal_keys: ``{goal_key: state_key}`` or ``{goal_key: (state_key, dims)}``; ``None``
+            or empty checks nothing.
+
+    Examples:
+        >>> import warnings
+        >>> from tensordict import TensorDict
+        >>> g = torch.Generator().manual_seed(0)
+        >>> goal = torch.rand(100, 2, generator=g)
+        >>> position = goal + 0.01 * torch.randn(100, 2, generator=g)  # states reach goals
+        >>> velocity = torch.rand(100, 2, generator=g)
+        >>> data = TensorDict({"position": position, "velocity": velocity, "goal": goal}, [100])
+        >>> check_goal_keys(data, {"goal": "position"})  # silent
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     check_goal_keys(data, {"goal": "velocity"})
+        >>> print(caught[0].message)  # doctest: +ELLIPSIS
+        goal_keys maps 'goal' to 'velocity', but the goal does not track it: ...
+    """
+    if not goal_keys:
+        return
+    # The parser of goal_keys lives with the transform that translates goals.
+    from torchrl_edas.augment import goal_source
+
+    data = stored(data)
+    rows = len(data)
+    if rows < 2:
+        return
+    index = torch.linspace(0, rows - 1, min(rows, GOAL_CHECK_ROWS)).long()
+    for goal, value in goal_keys.items():
+        state, dims = goal_source(value)
+        present = set(data.keys(include_nested=True, leaves_only=True))
+        missing = [key_str(k) for k in (goal, state) if k not in present]
+        if missing:
+            raise KeyError(
+                f"goal_keys maps {key_str(goal)!r} to {key_str(state)!r}, but data has no "
+                f"entry {missing}"
+            )
+        g = data.get(goal)[index].double()
+        s = data.get(state)[index].double()
+        s = s if dims is None else s[..., dims]
+        g, s = g.reshape(len(index), -1), s.reshape(len(index), -1)
+        if g.shape != s.shape:
+            raise ValueError(
+                f"goal_keys maps {key_str(goal)!r} ({g.shape[-1]} features) to "
+                f"{key_str(state)!r} with {s.shape[-1]} features"
+            )
+        if not bool((g != g[:1]).any()):
+            continue  # one goal throughout: nothing to tell its own state from others' by
+        own = (g - s).norm(dim=-1).quantile(0.1).item()
+        other = (g - s.roll(len(index) // 2, 0)).norm(dim=-1).quantile(0.1).item()
+        if other > 0 and own > GOAL_TRACKING_RATIO * other:
+            where = key_str(state) if dims is None else f"{key_str(state)}{_dims_str(dims)}"
+            warnings.warn(
+                f"goal_keys maps {key_str(goal)!r} to {where!r}, but the goal does not track "
+                f"it: a goal lies {own:.3g} from its own transition's {where!r} and "
+                f"{other:.3g} from another transition's (10% quantiles, ratio "
+                f"{own / other:.2f} > {GOAL_TRACKING_RATIO}); map each goal to the state "
+                "coordinates it is a value of (a position, not a velocity)",
+                UserWarning,
+                stacklevel=2,
+            )
+
+
+def _dims_str(dims) -> str:
+    if isinstance(dims, slice):
+        return f"[{dims.start or ''}:{'' if dims.stop is None else dims.stop}]"
+    return str(list(dims))

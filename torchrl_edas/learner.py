@@ -3,7 +3,8 @@ equivariant, and report it."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import warnings
+from collections.abc import Mapping, Sequence
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
@@ -20,6 +21,12 @@ from torchrl_edas.utils import check_positive, key_str, make_generator
 __all__ = ["BoundLearner", "symmetry_report"]
 
 OBJECTIVES = ("equivariance", "relative", "entropy")
+MODEL_CHECK_ROWS = 4096
+"""Transitions on which :meth:`BoundLearner.fit` measures its model's one-step error."""
+POOR_MODEL_SHARE = 0.5
+"""A model whose one-step error exceeds this share of the error of ``s' = s`` is warned about:
+it explains less than half of the data's change (docs/design-notes.md, "A model too poor for
+bounds")."""
 TOLERANCES = ("shared", "per_dim")
 
 
@@ -358,6 +365,7 @@ class BoundLearner(nn.Module):
             data, list(dict.fromkeys([*model.in_keys, *self.state_keys, *self.next_keys]))
         )
         self.reset(data)
+        self._check_model_error(data, model)
         gen = make_generator(generator, seed)
         optim = torch.optim.Adam([self.low, self.high], lr=lr)
         frozen = [p for p in model.parameters() if p.requires_grad]
@@ -387,6 +395,46 @@ class BoundLearner(nn.Module):
             for p in frozen:
                 p.requires_grad_(True)
         return self.bounds()
+
+    def model_error(self, data: TensorDictBase, model: TensorDictModuleBase) -> tuple[float, float]:
+        """The model's one-step error on ``data`` and that of predicting ``s' = s``.
+
+        Both are mean squared errors of ``s' - s`` in units of its spread (the units of
+        ``loss_dyn``), over at most :data:`MODEL_CHECK_ROWS` evenly spaced transitions (no
+        random draw: a fit's draws stay what they were). With ``scale_key`` the variance
+        the model predicts for its noise is taken off both: what is left is what neither
+        its mean nor its noise explains. :meth:`fit` warns when the first is more than
+        :data:`POOR_MODEL_SHARE` of the second.
+        """
+        self._require_reset()
+        rows = torch.linspace(0, len(data) - 1, min(len(data), MODEL_CHECK_ROWS)).long()
+        batch = data[rows]
+        target = (self._flat(batch, self.next_keys) - self._flat(batch, self.state_keys)).to(
+            torch.float32
+        ) / self.delta_scale
+        with torch.no_grad():
+            still, var = self._predict(batch, model, torch.zeros_like(target))
+        error, change = (still - target).pow(2).mean().item(), target.pow(2).mean().item()
+        if var is not None:
+            noise = (var - self.scale_floor).clamp_min(0).mean().item()
+            error, change = max(error - noise, 0.0), max(change - noise, 0.0)
+        return error, change
+
+    def _check_model_error(self, data: TensorDictBase, model: TensorDictModuleBase) -> None:
+        error, change = self.model_error(data, model)
+        if error > POOR_MODEL_SHARE * change:
+            explained = max(1 - error / change, 0.0) if change > 0 else 0.0
+            noise = " and its noise" if self.scale_keys else ""
+            warnings.warn(
+                f"BoundLearner: the dynamics model's one-step error on these transitions is "
+                f"{error:.3g}, against {change:.3g} for predicting s' = s (mean squared "
+                f"s' - s in units of its spread): it explains {explained:.0%} of the "
+                f"data's one-step change{noise}, so the equivariance error measures mostly "
+                "what it does not know and the bounds follow that; fit it longer or larger, "
+                "or, on noisy data, give it a model of its noise (scale_key)",
+                UserWarning,
+                stacklevel=3,
+            )
 
     def _record(self, step: int, terms: TensorDictBase | None, logger: Logger | None) -> None:
         bounds = self.bounds()
@@ -423,8 +471,21 @@ def symmetry_report(
     data: TensorDictBase | ReplayBuffer,
     *,
     min_fraction: float = 0.1,
+    goals: TensorDictBase | Mapping | None = None,
+    goal_keys: Mapping | None = None,
+    min_reachable: float = 0.5,
 ) -> str:
-    """Per state dimension, the learned width of the bounds against the data's range.
+    """Per state dimension, the learned width of the bounds against the data's range; and,
+    given goals, the share of them the bounds can carry the data to.
+
+    **Reach.** A goal ``g`` mapped to state key ``k`` (``goal_keys``, as for
+    :class:`~torchrl_edas.EquivariantAugment`) is *within reach* when, in every one of its
+    dimensions ``j``, ``g_j`` lies in ``[min_j + low_j, max_j + high_j]``: the data's range
+    of ``k`` moved by the bounds. Per dimension, so an upper bound: a goal out of reach is
+    out of reach of every translated state, whatever the data's shape (a goal inside may
+    still lie in a gap of the data). A box of goals ``(low, high)`` is given the share of its
+    volume within reach. Below ``min_reachable`` a warning names the share: EDAS cannot
+    carry the data to the other goals.
 
     Args:
         bounds: learned (or hand-set) bounds.
@@ -433,10 +494,17 @@ def symmetry_report(
     Keyword Args:
         min_fraction: a dimension whose width is below this fraction of the data's range is
             reported as not translatable.
+        goals: the goals to reach (an evaluation's test goals): a TensorDict or mapping
+            ``{goal_key: goals}``, each ``[M, d]`` goals or a box, a tuple ``(low, high)`` of
+            ``[d]``.
+        goal_keys: ``{goal_key: state_key}`` or ``{goal_key: (state_key, dims)}``.
+        min_reachable: the share of goals within reach below which the report warns.
 
     Returns:
         one line per dimension, e.g. ``position[0]: translatable over 0.62 (data spans
-        0.58)`` or ``velocity[1]: not translatable (width 0.002, data spans 0.91)``.
+        0.58)`` or ``velocity[1]: not translatable (width 0.002, data spans 0.91)``; then one
+        line per goal key, e.g. ``goal: 7 of 10 goals (70%) within reach of position (data
+        range + bounds)``.
 
     Examples:
         >>> import torch
@@ -450,17 +518,15 @@ def symmetry_report(
         p[0]: translatable over 0.62 in [-0.31, 0.31] (data spans 0.58)
         p[1]: translatable over 0.6 in [-0.3, 0.3] (data spans 0.58)
         v[0]: not translatable (width 0.002, data spans 2)
+        >>> goals = {"goal": torch.tensor([[0.5, 0.5], [0.5, 0.9]])}
+        >>> print(symmetry_report(bounds, data, goals=goals, goal_keys={"goal": "p"},
+        ...                       min_reachable=0.0).splitlines()[-1])
+        goal: 1 of 2 goals (50%) within reach of p (data range + bounds)
     """
     check_positive(min_fraction=min_fraction)
     data = transitions(data, bounds.keys)
     lines = []
-    highest, lowest = {}, {}
-    for part in chunks(data):
-        for key in bounds.keys:
-            values = part.get(key)
-            top, bottom = values.amax(0), values.amin(0)
-            highest[key] = top if key not in highest else torch.maximum(highest[key], top)
-            lowest[key] = bottom if key not in lowest else torch.minimum(lowest[key], bottom)
+    lowest, highest = _data_range(data, bounds.keys)
     for key in bounds.keys:
         span = (highest[key] - lowest[key]).flatten().tolist()
         low, high = (b.flatten().tolist() for b in bounds[key])
@@ -477,4 +543,100 @@ def symmetry_report(
                 )
             else:
                 lines.append(f"{name}: not translatable (width {width:.3g}, data spans {sp:.3g})")
+    if goals is not None:
+        lines += _reach_lines(bounds, lowest, highest, goals, goal_keys, min_reachable)
     return "\n".join(lines)
+
+
+def _data_range(data: TensorDictBase, keys: Sequence[NestedKey]) -> tuple[dict, dict]:
+    """Per key, the data's smallest and largest value of each feature, chunk by chunk."""
+    highest, lowest = {}, {}
+    for part in chunks(data):
+        for key in keys:
+            values = part.get(key)
+            top, bottom = values.amax(0), values.amin(0)
+            highest[key] = top if key not in highest else torch.maximum(highest[key], top)
+            lowest[key] = bottom if key not in lowest else torch.minimum(lowest[key], bottom)
+    return lowest, highest
+
+
+def _reach_lines(bounds, lowest, highest, goals, goal_keys, min_reachable) -> list[str]:
+    # The parser of goal_keys lives with the transform that translates goals.
+    from torchrl_edas.augment import goal_source
+
+    if not 0 <= min_reachable <= 1:
+        raise ValueError(f"min_reachable must be in [0, 1], got {min_reachable}")
+    if not isinstance(goals, (Mapping, TensorDictBase)):
+        raise TypeError(f"goals must be a mapping {{goal_key: goals}}, got {type(goals)}")
+    mapping = {unravel_key(g): v for g, v in (goal_keys or {}).items()}
+    names = (
+        list(goals.keys(include_nested=True, leaves_only=True))
+        if isinstance(goals, TensorDictBase)
+        else list(goals)
+    )
+    lines = []
+    for goal in names:
+        value = goals.get(goal) if isinstance(goals, TensorDictBase) else goals[goal]
+        goal = unravel_key(goal)
+        if goal not in mapping:
+            raise KeyError(
+                f"goals has {key_str(goal)!r}, which goal_keys does not map to a state key "
+                f"(goal_keys maps {sorted(map(key_str, mapping))})"
+            )
+        state, dims = goal_source(mapping[goal])
+        if state not in bounds.keys:
+            raise ValueError(
+                f"goal_keys maps {key_str(goal)!r} to {key_str(state)!r}, which has no bounds; "
+                f"state keys are {[key_str(k) for k in bounds.keys]}"
+            )
+        dims = slice(None) if dims is None else dims
+        low, high = bounds[state]
+        reach_low = (lowest[state] + low.to(lowest[state].dtype))[..., dims].double()
+        reach_high = (highest[state] + high.to(highest[state].dtype))[..., dims].double()
+        box = isinstance(value, tuple)
+        parts = [torch.as_tensor(v, dtype=torch.float64) for v in (value if box else [value])]
+        if any(p.shape[-1:] != reach_low.shape[-1:] for p in parts) or (
+            not box and parts[0].ndim != 2
+        ):
+            want = (
+                f"a box (low, high) of [{reach_low.shape[-1]}]"
+                if box
+                else (f"[M, {reach_low.shape[-1]}] goals")
+            )
+            raise ValueError(
+                f"goals[{key_str(goal)!r}] must be {want} (the coordinates of "
+                f"{key_str(state)!r} it lives in), got {[tuple(p.shape) for p in parts]}"
+            )
+        where = f"{key_str(state)} (data range + bounds)"
+        if box:
+            g_low, g_high = parts
+            inside = torch.minimum(g_high, reach_high) - torch.maximum(g_low, reach_low)
+            size = (g_high - g_low).clamp_min(0)
+            share = torch.where(size > 0, inside.clamp_min(0) / size, (inside >= 0).double())
+            share = share.prod().item()
+            lines.append(f"{key_str(goal)}: {share:.0%} of the goal box within reach of {where}")
+            what, verb = "of the goal box", "is"
+        else:
+            g = parts[0]
+            ok = ((g >= reach_low) & (g <= reach_high)).all(-1)
+            share = ok.double().mean().item()
+            lines.append(
+                f"{key_str(goal)}: {int(ok.sum())} of {len(g)} goals ({share:.0%}) within reach "
+                f"of {where}"
+            )
+            what, verb = f"of the goals ({int(ok.sum())} of {len(g)})", "are"
+        if share < min_reachable:
+            warnings.warn(
+                f"symmetry_report: only {share:.0%} {what} of {key_str(goal)!r} {verb} within "
+                f"reach of the data translated by the bounds (the range of "
+                f"{key_str(state)!r} in the data, moved by [low, high]: "
+                f"[{_fmt(reach_low)}] to [{_fmt(reach_high)}]): EDAS cannot carry the data "
+                "to the others; collect data nearer them, or expect no gain there",
+                UserWarning,
+                stacklevel=3,
+            )
+    return lines
+
+
+def _fmt(values: torch.Tensor) -> str:
+    return ", ".join(f"{v:.3g}" for v in values.flatten().tolist())

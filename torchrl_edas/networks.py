@@ -17,7 +17,7 @@ from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 from torchrl_edas.augment import goal_source
-from torchrl_edas.data import RunningMoments, chunks
+from torchrl_edas.data import RunningMoments, check_goal_keys, chunks
 from torchrl_edas.utils import key_str
 
 __all__ = [
@@ -93,14 +93,28 @@ def input_statistics(
         if not value.is_floating_point():
             raise TypeError(f"input {key_str(key)!r} has dtype {value.dtype}, not floating point")
         moments = RunningMoments()
+        start = 0
         for part in chunks(value):
             # The goal's coordinates are picked chunk by chunk: never a copy of all N.
             part = part if dims is None else part[..., dims]
+            _check_finite(part, key if source is None else state, start)
             moments.update(part.reshape(-1, part.shape[-1]))
+            start += len(part)
         locs.append(moments.mean)
         std = moments.std
         scales.append(torch.where(std < min_std, torch.ones_like(std), std))
     return torch.cat(locs).float(), torch.cat(scales).float()
+
+
+def _check_finite(part: torch.Tensor, key: NestedKey, start: int) -> None:
+    """NaN or inf would reach the network as a NaN scale: named here, with the row."""
+    bad = ~torch.isfinite(part)
+    if bad.any():
+        row = start + int(torch.nonzero(bad.reshape(len(part), -1).any(-1))[0])
+        raise ValueError(
+            f"data[{key_str(key)!r}] holds non-finite values (NaN or inf), first in transition "
+            f"{row}: the inputs' statistics would be NaN"
+        )
 
 
 class Standardized(nn.Module):
@@ -174,6 +188,9 @@ def standardize_inputs(
             (:func:`input_statistics`).
         raw_keys: inputs left as they are.
 
+    Warns (:func:`~torchrl_edas.data.check_goal_keys`) when a goal does not track the state
+    it is mapped to, and raises on NaN or inf in the inputs, naming the key and row.
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -192,6 +209,7 @@ def standardize_inputs(
     if not isinstance(module, TensorDictModule) or not isinstance(module.module, nn.Module):
         raise TypeError(f"module must be a TensorDictModule around an nn.Module, got {module!r}")
     raw = {unravel_key(k) for k in raw_keys}
+    check_goal_keys(data, goal_keys)
     locs, scales = [], []
     for key in module.in_keys:
         if unravel_key(key) in raw:
@@ -224,6 +242,7 @@ class _Split(nn.Module):
 def _mlp(data, in_keys, out_features, num_cells, normalize, goal_keys, raw_keys=()):
     """TorchRL's MLP on ``in_keys`` (``raw_keys``, appended, are not standardized)."""
     keys = [*in_keys, *raw_keys]
+    check_goal_keys(data, goal_keys)
     mlp = MLP(in_features=_features(data, keys), out_features=out_features, num_cells=num_cells)
     if not normalize:
         return mlp
@@ -257,7 +276,8 @@ def goal_conditioned_actor(
         normalize: standardize the inputs with ``data``'s statistics
             (:class:`Standardized`, :func:`input_statistics`); ``False`` feeds them raw.
             Why it matters for EDAS: docs/design-notes.md, "Standardized inputs".
-        goal_keys: ``{goal_key: state_key}``: goals standardized like their state.
+        goal_keys: ``{goal_key: state_key}``: goals standardized like their state (and
+            checked to track it: :func:`~torchrl_edas.data.check_goal_keys`).
         deterministic: a deterministic policy instead, ``tanh(MLP(inputs))`` (TD3+BC's
             actor), a :class:`~tensordict.nn.TensorDictSequential` writing ``action_key``.
 

@@ -247,9 +247,41 @@ def test_save_load_and_flat_round_trips_are_exact_for_any_keys_and_shapes(shapes
         loaded = TranslationBounds.load(Path(folder) / "b.pt")
     assert loaded == b and loaded.dtype == dtype
     assert TranslationBounds.from_flat(*b.flat(), keys=b.keys, shapes=b.shapes) == b
-    # JSON holds the numbers to float32 at least; nested keys come back joined by "."
-    # ("n.b"), so the flat vectors are compared.
-    document = TranslationBounds(**json.loads(json.dumps(b.to_dict())))
-    assert document.keys == [".".join(k) if isinstance(k, tuple) else k for k in keys]
+    # JSON holds the numbers to float32 at least; from_dict splits the joined nested keys.
+    document = TranslationBounds.from_dict(json.loads(json.dumps(b.to_dict())))
+    assert document.keys == b.keys and document.shapes == b.shapes
     for ours, theirs in zip(document.flat(), b.flat(), strict=True):
         torch.testing.assert_close(ours.to(dtype), theirs, rtol=1e-7, atol=0)
+    assert TranslationBounds.from_dict(TranslationBounds.from_dict(b.to_dict()).to_dict()) == (
+        TranslationBounds.from_dict(b.to_dict())
+    )
+
+
+def test_from_dict_is_the_inverse_of_to_dict_with_nested_keys():
+    b = TranslationBounds(
+        {"position": ([-0.3, -0.2], [0.3, 0.4]), ("agent", "arm", "angle"): ([-1.0], [2.0])}
+    )
+    back = TranslationBounds.from_dict(b.to_dict())
+    assert back == b and back.keys == [("agent", "arm", "angle"), "position"]
+    # Hand-written JSON with integers still gives float bounds.
+    ints = TranslationBounds.from_dict({"low": {"x": [0, -1]}, "high": {"x": [1, 1]}})
+    assert ints.dtype == torch.get_default_dtype() and ints.width["x"].tolist() == [1.0, 2.0]
+
+
+def test_a_to_dict_document_given_to_the_constructor_names_from_dict():
+    """Was ``TypeError: new(): invalid data type 'str'`` (the two keys of each inner mapping
+    unpacked as a pair of strings)."""
+    two_keys = TranslationBounds({"x": ([0.0], [1.0]), "y": ([0.0], [2.0])}).to_dict()
+    with pytest.raises(TypeError, match=r"the layout of to_dict\(\): rebuild it with "):
+        TranslationBounds(two_keys)
+    with pytest.raises(ValueError, match=r"bounds\['x'\] must be a pair \(low, high\), got \{"):
+        TranslationBounds({"x": {"low": 0.0, "high": 1.0}})
+    with pytest.raises(TypeError, match=r"low\['x'\] must be a number, .* got str 'ab'"):
+        TranslationBounds(low={"x": "ab"}, high={"x": "cd"})
+    with pytest.raises(ValueError, match=r"from_dict needs .* got \['bounds'\]"):
+        TranslationBounds.from_dict({"bounds": two_keys})
+
+
+def test_to_dict_refuses_a_key_whose_name_holds_a_dot():
+    with pytest.raises(ValueError, match=r"the key 'a\.b' would come back as another one"):
+        TranslationBounds({"a.b": (0.0, 1.0)}).to_dict()
