@@ -4,6 +4,7 @@
     python examples/sweep.py                          # the full grid, a local Ray instance
     python examples/sweep.py --address 127.0.0.1:6379 # the cells on a running Ray cluster
     python examples/sweep.py --engine serial          # one process, no Ray
+    python examples/sweep.py --train.steps 3000 --train.num-cells 256 256  # every cell's training
     python examples/sweep.py --help                   # every setting
 
 Tasks: the examples' Point Mass, noisy Point Mass and Reacher, each built as its example

@@ -10,6 +10,7 @@ import glob
 import ipaddress
 import json
 import os
+import pickle
 import re
 import shutil
 import signal
@@ -23,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import stats
 
 from torchrl_edas import EquivariantAugment, TranslationBounds
@@ -32,17 +35,30 @@ from torchrl_edas.experiments.aggregate import (
     update_results_page,
     write_summary,
 )
+from torchrl_edas.experiments.config import CertifiedConfig, parse_config, with_values
+from torchrl_edas.experiments.recipes import RECIPES, TaskRecipe
 from torchrl_edas.experiments.stages import Stages, load_stage
-from torchrl_edas.experiments.sweep import Cell, SweepConfig, grid, run_sweep
+from torchrl_edas.experiments.sweep import (
+    REFUSED,
+    Cell,
+    SweepConfig,
+    grid,
+    run_sweep,
+    sweep_training,
+)
+from torchrl_edas.experiments.training import LEARNERS, TrainConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 GRID = {"tasks": ("point_mass",), "seeds": (0,), "learners": ("crr", "bc_mse")}
 
 
 def quick(tmp: Path, **kwargs) -> SweepConfig:
-    """The sweep's --quick budgets on a small grid (seconds per cell)."""
-    cfg = SweepConfig(output_dir=str(tmp), progress=False, quick=True, **SweepConfig.QUICK)
-    return dataclasses.replace(cfg, **{**GRID, "engine": "serial", **kwargs})
+    """The sweep's --quick budgets on a small grid (seconds per cell); ``kwargs`` name a
+    nested field with a dot (``**{"train.steps": 200}``)."""
+    cfg = with_values(
+        SweepConfig(output_dir=str(tmp), progress=False, quick=True), SweepConfig.QUICK
+    )
+    return with_values(cfg, {**GRID, "engine": "serial", **kwargs})
 
 
 def returns(root: Path) -> dict[str, dict]:
@@ -76,6 +92,113 @@ def test_the_grid_and_its_mistakes_are_named():
         grid(SweepConfig(engine="dask"))
     with pytest.raises(ValueError, match=re.escape("address='127.0.0.1:6379' needs engine='ray'")):
         grid(SweepConfig(engine="serial", address="127.0.0.1:6379"))
+
+
+# The sweep's defaults before its training moved into ``train``: every one kept.
+SWEEP_DEFAULTS = {
+    "num_trajectories": 100, "dynamics_steps": 3000, "bound_steps": 1500, "held_out": 20,
+    "ensemble": None, "eval_episodes": 50, "augment_p": 1.0, "train.steps": 1500,
+    "train.batch_size": 256, "train.lr": 3e-4, "train.num_cells": (128, 128),
+    "train.relabel_ratio": 0.5, "train.fast": False,
+}  # fmt: skip
+SWEEP_QUICK = {
+    "num_trajectories": 4, "dynamics_steps": 20, "bound_steps": 10, "held_out": 2,
+    "ensemble": 2, "train.steps": 5, "train.batch_size": 32, "train.num_cells": (16,),
+    "eval_episodes": 2,
+}  # fmt: skip
+
+
+def _get(cfg, name: str):
+    head, _, rest = name.partition(".")
+    return _get(getattr(cfg, head), rest) if rest else getattr(cfg, name)
+
+
+def test_the_sweep_config_is_the_examples_with_one_home_per_setting(capsys):
+    assert issubclass(SweepConfig, CertifiedConfig)
+    names = {f.name for f in dataclasses.fields(SweepConfig)}
+    # The training settings live in train alone (no flat steps, lr, num_cells, ... beside it)
+    assert not names & {f.name for f in dataclasses.fields(TrainConfig)}
+    default, quick_cfg = parse_config(SweepConfig, []), parse_config(SweepConfig, ["--quick"])
+    assert {k: _get(default, k) for k in SWEEP_DEFAULTS} == SWEEP_DEFAULTS
+    assert default.train == sweep_training() == TrainConfig(steps=1500, relabel_ratio=0.5)
+    assert default.eval_steps is None  # each task's recipe's, as before
+    assert SweepConfig.QUICK == SWEEP_QUICK
+    assert {k: _get(quick_cfg, k) for k in SWEEP_QUICK} == SWEEP_QUICK
+    assert quick_cfg.eval_steps is None
+    argv = ["--train.steps", "7", "--train.num-cells", "8", "8", "--train.fast"]
+    train = parse_config(SweepConfig, [*argv, "--train.lr", "1e-3", "--quick"]).train
+    assert (train.steps, train.num_cells, train.fast, train.lr) == (7, (8, 8), True, 1e-3)
+    assert train.batch_size == 32  # --quick's, for what the command line leaves
+    with pytest.raises(SystemExit):
+        parse_config(SweepConfig, ["--steps", "7"])  # gone: --train.steps
+    assert "--steps" in capsys.readouterr().err
+    # Every recorded name resolves, and every training setting but the learner is recorded.
+    for name in SweepConfig.SHARED + SweepConfig.TRAINING:
+        assert with_values(default, {name: _get(default, name)}) == default
+    trained = {f"train.{f.name}" for f in dataclasses.fields(TrainConfig)} - {"train.learner"}
+    assert trained <= set(SweepConfig.TRAINING)
+    assert {"lambda_e", "held_out", "ensemble"} <= set(SweepConfig.SHARED)
+
+
+@pytest.mark.parametrize(
+    ("name", "value"),
+    [("seed", 1), ("train_seed", 3), ("train.learner", "iql"), ("bounds", "learned")],
+)
+def test_a_field_the_grid_decides_is_refused_in_one_line(tmp_path, name, value):
+    assert name in REFUSED
+    out = tmp_path / "sweep"
+    cfg = with_values(SweepConfig(output_dir=str(out), engine="serial"), {name: value})
+    with pytest.raises(ValueError, match=f"^{re.escape(name)}={value!r} means nothing") as err:
+        run_sweep(cfg)
+    assert "\n" not in str(err.value) and REFUSED[name] in str(err.value)
+    assert not out.exists()  # refused before anything ran
+
+
+@given(learner=st.sampled_from(LEARNERS[1:]))
+@settings(max_examples=5, deadline=None)
+def test_any_learner_set_in_train_is_refused(learner):
+    with pytest.raises(ValueError, match=f"train.learner='{learner}' means nothing"):
+        grid(SweepConfig(train=sweep_training(learner=learner)))
+
+
+def test_a_sweep_folder_recorded_with_flat_training_fields_is_refused_by_field(tmp_path):
+    cfg = quick(tmp_path, learners=("crr",), variants=("none",))
+    path = Cell("point_mass", 0, "crr", "none").folder(tmp_path) / "result.json"
+    path.parent.mkdir(parents=True)
+    # What the sweep recorded when its training settings were flat fields (these budgets).
+    old = {"task": "point_mass", "seed": 0, "learner": "crr", "variant": "none"}
+    old |= {"num_trajectories": 4, "dynamics_steps": 20, "bound_steps": 10, "held_out": 2}
+    old |= {"ensemble": 2, "steps": 5, "batch_size": 32, "num_cells": [16]}
+    old |= {"relabel_ratio": 0.5, "eval_episodes": 2, "augment_p": 1.0, "fast": False}
+    path.write_text(json.dumps({"cell": {}, "returns": {}, "config": old | {"lr": 3e-4}}))
+    # The flat names it has and the new ones it lacks at another value than their default
+    flat = "'batch_size', 'fast', 'lr', 'num_cells', 'relabel_ratio', 'steps'"
+    fields = f"[{flat}, 'train.batch_size', 'train.num_cells', 'train.steps']"
+    with pytest.raises(ValueError, match=re.escape(f"(fields {fields} differ)")):
+        run_sweep(cfg)
+
+
+def test_edas_valid_cells_read_the_held_out_data_the_shared_stages_collected(tmp_path, monkeypatch):
+    # Point Mass with a support to check translations against, as a maze has.
+    boxed = dataclasses.replace(RECIPES["point_mass"], support_dims=(0, 1))
+    monkeypatch.setitem(RECIPES, "point_mass_box", boxed)
+    collected, held_out = [], TaskRecipe.held_out
+
+    def counted(self, *args, **kwargs):
+        collected.append(args)
+        return held_out(self, *args, **kwargs)
+
+    monkeypatch.setattr(TaskRecipe, "held_out", counted)
+    cfg = quick(tmp_path, tasks=("point_mass_box",), variants=("edas_valid",))
+    assert not run_sweep(cfg)["runs"][-1]["failures"]
+    assert len(collected) == 1  # by the shared stages, for both cells
+    cell = Cell("point_mass_box", 0, "crr", "edas_valid").folder(tmp_path)
+    first = json.loads((cell / "result.json").read_text())["returns"]
+    shutil.rmtree(cell)
+    again = run_sweep(cfg)["runs"][-1]
+    assert again["computed"] == ["point_mass_box/seed-0/crr-edas_valid"]
+    assert len(collected) == 1  # the resumed shared stages load them too
+    assert json.loads((cell / "result.json").read_text())["returns"] == first
 
 
 def test_load_stage_reads_without_the_lock_and_names_damage(tmp_path):
@@ -189,8 +312,8 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     assert {p: p.stat().st_mtime_ns for p in done} == done  # finished cells never recomputed
     assert len(second["runs"]) == 2 and second["stage_seconds"] > 0
 
-    with pytest.raises(ValueError, match=r"other settings \(fields \['steps'\] differ\)"):
-        run_sweep(dataclasses.replace(cfg, steps=cfg.steps + 1))
+    with pytest.raises(ValueError, match=r"other settings \(fields \['train.steps'\] differ\)"):
+        run_sweep(with_values(cfg, {"train.steps": cfg.train.steps + 1}))
 
     narrower = {"tasks": ["point_mass"], "seeds": [0], "learners": ["crr"], "variants": ["none"]}
     assert [Cell(**r["cell"]).name for r in collect(tmp_path, narrower)] == [
@@ -211,10 +334,10 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
     # setting's default. Another grid over the same folder keeps the earlier runs' records.
     for path in [*tmp_path.glob("point_mass/seed-0/crr-*/result.json")]:
         result = json.loads(path.read_text())
-        del result["config"]["fast"], result["config"]["augment_p"]
+        del result["config"]["train.fast"], result["config"]["augment_p"]
         path.write_text(json.dumps(result))
         folder_config = json.loads((path.parent / "config.json").read_text())
-        del folder_config["fast"]
+        del folder_config["train.fast"]
         (path.parent / "config.json").write_text(json.dumps(folder_config))
     third = run_sweep(dataclasses.replace(cfg, learners=("crr",)))
     assert third["runs"][-1]["computed"] == [] and len(third["runs"][-1]["found_done"]) == 3
@@ -307,16 +430,17 @@ def _ray_pids(temp_dir: str) -> set[int]:
 def reference(tmp_path_factory) -> dict[str, dict]:
     """The quick grid's numbers from one process, one cell after another."""
     root = tmp_path_factory.mktemp("serial")
-    assert not run_sweep(quick(root, steps=200))["runs"][-1]["failures"]
+    assert not run_sweep(quick(root, **{"train.steps": 200}))["runs"][-1]["failures"]
     return returns(root)
 
 
 # Run in a fresh process: Ray forks its services from the process that starts it, and a
 # pytest process grown by the slow suite can be refused that fork (ENOMEM) on a loaded machine.
 LOCAL_RAY = """
-import json, os, sys
-from torchrl_edas.experiments.sweep import SweepConfig, ray_init, run_sweep
-cfg = SweepConfig(**json.loads(sys.argv[1]))
+import json, os, pickle, sys
+from torchrl_edas.experiments.sweep import ray_init, run_sweep
+with open(sys.argv[1], "rb") as f:
+    cfg = pickle.load(f)
 ray_init(num_cpus=2)  # what run_sweep starts; it finds it running and shuts it down
 import ray
 
@@ -336,10 +460,11 @@ print(json.dumps({"initialized": ray.is_initialized(), "run": summary["runs"][-1
 def test_local_ray_gives_the_numbers_of_one_process_and_listens_on_loopback_only(
     tmp_path, reference
 ):
-    cfg = dataclasses.asdict(quick(tmp_path, steps=200, engine="ray", workers=2))
+    cfg = quick(tmp_path / "cells", **{"train.steps": 200, "engine": "ray", "workers": 2})
+    (tmp_path / "cfg.pkl").write_bytes(pickle.dumps(cfg))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
     proc = subprocess.Popen(
-        [sys.executable, "-c", LOCAL_RAY, json.dumps(cfg)], cwd=ROOT, env=env, text=True,
+        [sys.executable, "-c", LOCAL_RAY, str(tmp_path / "cfg.pkl")], cwd=ROOT, env=env, text=True,
         stdin=subprocess.PIPE, stdout=subprocess.PIPE,
     )  # fmt: skip
     try:
@@ -356,13 +481,14 @@ def test_local_ray_gives_the_numbers_of_one_process_and_listens_on_loopback_only
     done = json.loads(out.strip().splitlines()[-1])
     assert not done["initialized"]  # run_sweep shut down the instance it found
     assert not done["run"]["failures"] and done["run"]["workers"] == 2
-    assert returns(tmp_path) == reference
+    assert returns(tmp_path / "cells") == reference
 
 
 def _start(out: Path, *args: str, extra_env: dict | None = None) -> subprocess.Popen:
     cmd = [sys.executable, str(ROOT / "examples" / "sweep.py"), "--quick", "--no-progress"]
     cmd += ["--output-dir", str(out), "--tasks", "point_mass", "--seeds", "0"]
-    cmd += ["--learners", "crr", "bc_mse", "--steps", "200", "--workers", "2", "--reps", "50"]
+    cmd += ["--learners", "crr", "bc_mse", "--train.steps", "200", "--workers", "2"]
+    cmd += ["--reps", "50"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "MPLBACKEND": "Agg"}
     env.update(extra_env or {})
     return subprocess.Popen(

@@ -20,16 +20,25 @@ this process (``engine="serial"``, no Ray needed). Ray is an optional extra
 
 Each task is built from its :class:`~torchrl_edas.experiments.recipes.TaskRecipe`
 (:data:`~torchrl_edas.experiments.recipes.RECIPES`), as the examples build it. The parts:
-:mod:`.config` (:class:`SweepConfig`, :class:`Cell`, :func:`grid`, :data:`VARIANTS`),
+:mod:`.config` (:class:`SweepConfig`, :func:`sweep_training`, :class:`Cell`, :func:`grid`,
+:data:`VARIANTS`, :data:`REFUSED`),
 :mod:`.cells` (:func:`run_shared`, :func:`run_cell`) and :mod:`.engines`
 (:func:`run_sweep`, :func:`ray_init`).
 """
 
 from torchrl_edas.experiments.sweep.cells import run_cell, run_shared
-from torchrl_edas.experiments.sweep.config import VARIANTS, Cell, SweepConfig, grid
+from torchrl_edas.experiments.sweep.config import (
+    REFUSED,
+    VARIANTS,
+    Cell,
+    SweepConfig,
+    grid,
+    sweep_training,
+)
 from torchrl_edas.experiments.sweep.engines import ray_init, run_sweep
 
 __all__ = [
+    "REFUSED",
     "VARIANTS",
     "Cell",
     "SweepConfig",
@@ -38,4 +47,5 @@ __all__ = [
     "run_cell",
     "run_shared",
     "run_sweep",
+    "sweep_training",
 ]

@@ -28,22 +28,17 @@ from torchrl_edas.experiments.pipeline import (
 )
 from torchrl_edas.experiments.recipes import RECIPES
 from torchrl_edas.experiments.seeds import Seeds
-from torchrl_edas.experiments.stages import (
-    Stages,
-    field_defaults,
-    load_stage,
-    seed_everything,
-)
+from torchrl_edas.experiments.stages import Stages, load_stage, seed_everything
 from torchrl_edas.experiments.sweep.config import (
     _IMITATION,
     RESULT,
     Cell,
     SweepConfig,
     _cell_config,
+    _defaults,
     _settings,
     _shared_folder,
 )
-from torchrl_edas.experiments.training import TrainConfig
 from torchrl_edas.learner import BoundLearner
 
 __all__ = ["run_cell", "run_shared"]
@@ -58,7 +53,8 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
     (:class:`~torchrl_edas.experiments.recipes.TaskRecipe`): ``fit_dynamics``,
     ``fit_bounds``, and where the task certifies ``fit_ensemble`` and ``certify``
     (:mod:`~torchrl_edas.experiments.pipeline`). They live in ``Cell.shared``'s folder; the
-    bounds EDAS cells translate by are its stage ``edas_bounds``.
+    bounds EDAS cells translate by are its stage ``edas_bounds``, the held-out trajectories
+    that certify them (and calibrate the edas_valid cells' check) its stage ``held_out``.
     """
     torch.set_num_threads(cfg.num_threads)
     seed_everything(seed)
@@ -69,7 +65,7 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
         folder,
         {"task": task, **_settings(cfg, cfg.SHARED)},
         seed=seed,
-        defaults=field_defaults(cfg),
+        defaults=_defaults(cfg),
     )
     data = stages.run(
         "dataset", lambda: recipe.dataset(cfg.num_trajectories, seed=seed), kind="tensordict"
@@ -81,12 +77,16 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
     )  # fmt: skip
     learner = BoundLearner(
         state_keys=keys, objective=recipe.objective, scale_key=recipe.scale_key,
-        tolerance=recipe.tolerance,
+        tolerance=recipe.tolerance, lambda_e=cfg.lambda_e,
     )  # fmt: skip
     learned = bounds = fit_bounds(stages, learner, data, model, steps=cfg.bound_steps, **fit).bounds
     stages.run("learned_bounds", bounds.to_dict)
     if recipe.certify:
-        held_out = recipe.held_out(cfg.held_out, Seeds(seed))
+        # A stage, so that the edas_valid cells calibrate their check on these trajectories
+        # without collecting them again (and a resumed sweep does not either).
+        held_out = stages.run(
+            "held_out", lambda: recipe.held_out(cfg.held_out, Seeds(seed)), kind="tensordict"
+        )
         models = fit_ensemble(
             stages, model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps,
             **fit,
@@ -123,21 +123,24 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         bounds = TranslationBounds(**load_stage(shared, stage[cell.variant]))
     augment = None
     if bounds is not None:
-        # edas_valid: the shared ensemble, calibrated as the shared stages calibrated it.
+        # edas_valid: the shared ensemble, calibrated on the shared held-out trajectories, as
+        # the shared stages calibrated it.
         check = None
         if cell.variant == "edas_valid":
             models = load_stage(shared, "ensemble", kind="torch").models
-            held_out = recipe.held_out(cfg.held_out, Seeds(cell.seed))
+            held_out = load_stage(shared, "held_out", kind="tensordict")
             check = recipe.validity_check(models, held_out, data)
         augment = functools.partial(
             EquivariantAugment, bounds, goal_keys=dict(recipe.goal_keys), p=cfg.augment_p,
             validity=check, redraws=recipe.redraws if check is not None else 1,
         )  # fmt: skip
-    ratio = 0.0 if cell.learner in _IMITATION else cfg.relabel_ratio
+    ratio = 0.0 if cell.learner in _IMITATION else cfg.train.relabel_ratio
     config = _cell_config(cfg, cell)
-    stages = Stages(folder, config, seed=cell.seed, defaults=field_defaults(cfg))
+    stages = Stages(folder, config, seed=cell.seed, defaults=_defaults(cfg))
     task = recipe.task()
-    evaluators = recipe.evaluators(task, episodes=cfg.eval_episodes, seed=cell.seed)
+    evaluators = recipe.evaluators(
+        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cell.seed
+    )
     logger = get_logger(
         cfg.logger, logger_name=str(folder / "logs"), experiment_name=cell.name.replace("/", "_")
     ) if cfg.logger else None  # fmt: skip
@@ -146,13 +149,7 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         data,
         {cell.variant: Variant(cell.learner, augment=augment, relabel_ratio=ratio)},
         evaluators,
-        training=TrainConfig(
-            steps=cfg.steps,
-            batch_size=cfg.batch_size,
-            lr=cfg.lr,
-            num_cells=tuple(cfg.num_cells),
-            fast=cfg.fast,
-        ),
+        training=cfg.train,  # each cell's learner and relabelling: its Variant's
         in_keys=list(recipe.obs_keys),
         goal_keys=dict(recipe.goal_keys),
         reward_fn=task.reward,

@@ -4,14 +4,15 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 from typing import Any, ClassVar
 
-from torchrl_edas.experiments.config import ExperimentConfig
+from torchrl_edas.experiments.config import CertifiedConfig, example_training
 from torchrl_edas.experiments.recipes import RECIPES
-from torchrl_edas.experiments.stages import config_differences, field_defaults
-from torchrl_edas.experiments.training import LEARNERS
+from torchrl_edas.experiments.stages import config_differences
+from torchrl_edas.experiments.training import LEARNERS, TrainConfig
 
 VARIANTS = ("none", "edas", "edas_learned", "edas_valid", "oracle")
 # Learners whose policy imitates the data's actions toward the data's goals: relabelled goals
@@ -19,12 +20,42 @@ VARIANTS = ("none", "edas", "edas_learned", "edas_valid", "oracle")
 _IMITATION = ("bc", "bc_mse")
 RESULT = "result.json"
 
-__all__ = ["VARIANTS", "Cell", "SweepConfig", "grid"]
+__all__ = ["REFUSED", "VARIANTS", "Cell", "SweepConfig", "grid", "sweep_training"]
+
+
+def sweep_training(**changes: Any) -> TrainConfig:
+    """The sweep's training: the examples' (:func:`example_training`: half the goals
+    relabelled) at 1,500 steps (Point Mass's example budget, for every task: Reacher's
+    example trains 3,000 steps at 256 x 256), with ``changes``. The grid's learners set each
+    cell's ``learner``; bc and bc_mse relabel none (they imitate the data's own goals).
+
+    Examples:
+        >>> sweep_training().steps, sweep_training(lr=1e-3).relabel_ratio
+        (1500, 0.5)
+    """
+    return example_training(**{"steps": 1500, **changes})
 
 
 @dataclasses.dataclass
-class SweepConfig(ExperimentConfig):
-    """A grid of offline policies: tasks x variants x learners x seeds (docs/results.md)."""
+class SweepConfig(CertifiedConfig):
+    """A grid of offline policies: tasks x variants x learners x seeds (docs/results.md).
+
+    The examples' settings (:class:`~torchrl_edas.experiments.config.CertifiedConfig`), each
+    with one home: the budgets of steps 1 and 2 and the certification at the top
+    (``--dynamics-steps``, ``--held-out``, ...), the policies' training in ``train``
+    (``--train.steps``, ``--train.num-cells``, ``--train.fast``, ...), with the sweep's own
+    defaults where they differ (1,500 training steps, 50 evaluation episodes, each task's
+    own evaluation steps). The fields the grid decides (:data:`REFUSED`: ``seed``,
+    ``train_seed``, ``train.learner``, ``bounds``) are refused by :meth:`check` when set.
+
+    Examples:
+        >>> SweepConfig().train.steps, SweepConfig().held_out
+        (1500, 20)
+        >>> SweepConfig(bounds="learned").check()  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: bounds='learned' means nothing in a sweep: the variants name the bounds ...
+    """
 
     output_dir: str = "runs/sweep"
     """Folder of the cells, the shared stages and the aggregates (a re-run resumes)."""
@@ -51,76 +82,60 @@ class SweepConfig(ExperimentConfig):
     retries: int = 3
     """Times a cell whose worker died (killed, node lost) is run again; a cell that raises is
     not retried (it would raise again): it is reported as a failure."""
-    num_trajectories: int = 100
-    """Trajectories in each dataset."""
-    dynamics_steps: int = 3000
-    """Gradient steps of each dynamics model (step 1, and the certifying ensemble)."""
-    bound_steps: int = 1500
-    """Adam steps of the bound learner (step 2)."""
-    held_out: int = 20
-    """Held-out trajectories (the seed tree's ``held_out`` child) that certify the bounds."""
-    ensemble: int | None = None
-    """Dynamics models that certify the bounds (None: each task recipe's)."""
-    steps: int = 1500
-    """Gradient steps of each policy (Point Mass's example budget, for every task: Reacher's
-    example trains 3,000 steps at 256 x 256)."""
-    batch_size: int = 256
-    """Transitions per gradient step."""
-    lr: float = 3e-4
-    """Adam's learning rate, of every network."""
-    num_cells: tuple[int, ...] = (128, 128)
-    """Hidden layers of every policy and critic (every task and learner alike)."""
-    relabel_ratio: float = 0.5
-    """Hindsight relabelling share of the learners with a critic (crr, iql, td3bc, cql);
-    bc and bc_mse imitate the data's own goals (0)."""
+    train: TrainConfig = dataclasses.field(default_factory=lambda: sweep_training())
+    """Every cell's training (TrainConfig's fields: ``--train.steps``, ``--train.batch-size``,
+    ``--train.lr``, ``--train.num-cells``, ``--train.relabel-ratio``, ``--train.fast``, ...),
+    the same for every task and learner; its ``learner`` is the grid's (``--learners``).
+    Relabelling is that of the learners with a critic (crr, iql, td3bc, cql); bc and bc_mse
+    imitate the data's own goals (0). ``--train.fast``: CRR's critics in a loop, Adam's fused
+    kernel: faster on a CPU, rounded differently (networks equal to float32 rounding, not bit
+    for bit)."""
     eval_episodes: int = 50
     """Evaluation episodes per split."""
+    eval_steps: int | None = None
+    """Steps per evaluation episode (None: each task recipe's, e.g. 300 for Point Mass,
+    100 for Reacher, the env's episode length for a maze)."""
     augment_p: float = 1.0
     """The share of each batch that EDAS cells translate (EquivariantAugment's p; the rest
     passes as stored, as training on original + augmented data does)."""
-    fast: bool = False
-    """Train with TrainConfig.fast (CRR's critics in a loop, Adam's fused kernel): faster
-    on a CPU, rounded differently (networks equal to float32 rounding, not bit for bit)."""
 
     QUICK: ClassVar[dict[str, Any]] = {
-        "num_trajectories": 4,
-        "dynamics_steps": 20,
-        "bound_steps": 10,
-        "held_out": 2,
-        "ensemble": 2,
-        "steps": 5,
-        "batch_size": 32,
-        "num_cells": (16,),
+        # The examples' quick budgets, with each task's evaluation steps and fewer episodes.
+        **{k: v for k, v in CertifiedConfig.QUICK.items() if k != "eval_steps"},
         "eval_episodes": 2,
     }
 
-    # The fields a cell's numbers depend on, by stage: what its folder's config records.
+    # The fields a cell's numbers depend on, by stage: what its folder's config records (a
+    # nested field named with a dot). Every training setting but the learner, which the cell
+    # names.
     SHARED: ClassVar[tuple[str, ...]] = (
         "num_trajectories",
         "dynamics_steps",
         "bound_steps",
+        "lambda_e",
         "held_out",
         "ensemble",
     )
     TRAINING: ClassVar[tuple[str, ...]] = (
-        "steps",
-        "batch_size",
-        "num_cells",
-        "relabel_ratio",
+        *(f"train.{f.name}" for f in dataclasses.fields(TrainConfig) if f.name != "learner"),
         "eval_episodes",
+        "eval_steps",
         "augment_p",
-        "fast",
-        "lr",
     )
 
     def check(self) -> None:
-        """Raises a ValueError naming the first unknown task, variant, learner or engine.
+        """Raises a ValueError naming the first unknown task, variant, learner or engine, or
+        the first field of :data:`REFUSED` set away from its default.
 
         Examples:
             >>> SweepConfig(learners=("crr", "ppo")).check()  # doctest: +ELLIPSIS
             Traceback (most recent call last):
             ...
             ValueError: unknown learners ['ppo']; choose from ('crr', 'bc', ...)
+            >>> SweepConfig(train=sweep_training(learner="iql")).check()  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+            ...
+            ValueError: train.learner='iql' means nothing in a sweep: the grid names ...
         """
         for name, given, known in (
             ("tasks", self.tasks, tuple(RECIPES)),
@@ -135,6 +150,24 @@ class SweepConfig(ExperimentConfig):
             raise ValueError(f"address={self.address!r} needs engine='ray'")
         if self.retries < 0:
             raise ValueError(f"retries must be >= 0, got {self.retries}")
+        default = type(self)()
+        for name, why in REFUSED.items():
+            if (value := _value(self, name)) != (was := _value(default, name)):
+                raise ValueError(
+                    f"{name}={value!r} means nothing in a sweep: {why}; leave it at its "
+                    f"default {was!r}"
+                )
+
+
+REFUSED: dict[str, str] = {
+    "seed": "the grid's seeds (--seeds) seed each cell",
+    "train_seed": "the grid's seeds (--seeds) seed each cell's training too",
+    "train.learner": "the grid names the learners (--learners)",
+    "bounds": "the variants name the bounds (--variants edas: the task's, certified where it "
+    "certifies; edas_learned: as learned)",
+}
+"""The fields of the examples' config that a sweep's grid decides, and what decides each:
+:meth:`SweepConfig.check` refuses them set away from their defaults."""
 
 
 @dataclasses.dataclass(frozen=True, order=True)
@@ -195,8 +228,20 @@ def grid(cfg: SweepConfig) -> list[Cell]:
     ]
 
 
+def _value(cfg: Any, name: str) -> Any:
+    """``cfg``'s field ``name``, a nested one named with dots (``"train.steps"``)."""
+    return functools.reduce(getattr, name.split("."), cfg)
+
+
 def _settings(cfg: SweepConfig, fields: tuple[str, ...]) -> dict:
-    return {f: getattr(cfg, f) for f in fields}
+    return {f: _value(cfg, f) for f in fields}
+
+
+def _defaults(cfg: SweepConfig) -> dict:
+    """The default of every recorded field (:attr:`SweepConfig.SHARED`, ``TRAINING``), as a
+    file gives it back: what a folder made before that field was recorded computed with."""
+    fields = cfg.SHARED + cfg.TRAINING
+    return json.loads(json.dumps(_settings(type(cfg)(), fields)))
 
 
 def _cell_config(cfg: SweepConfig, cell: Cell) -> dict:
@@ -216,7 +261,7 @@ def _check_done(cfg: SweepConfig, cells: list[Cell]) -> list[Cell]:
         # Results written before the config was recorded in them carry none to compare.
         old = json.loads(path.read_text()).get("config")
         new = _cell_config(cfg, cell)
-        if old is not None and (differ := config_differences(old, new, field_defaults(cfg))):
+        if old is not None and (differ := config_differences(old, new, _defaults(cfg))):
             raise ValueError(
                 f"{path} was computed with other settings (fields {differ} differ); choose "
                 "another --output-dir or delete that folder"

@@ -24,8 +24,9 @@ __all__ = ["ray_init", "run_sweep"]
 
 def run_sweep(cfg: SweepConfig) -> dict:
     """Runs every cell of ``cfg``'s grid that has no ``result.json`` yet; writes and returns
-    ``sweep.json``. A ``result.json`` made with other settings (``--steps``, say) is refused,
-    naming the fields, before anything runs.
+    ``sweep.json``. A ``result.json`` made with other settings (``--train.steps``, say) is
+    refused, naming the fields, before anything runs; so is a field the grid decides
+    (:data:`~torchrl_edas.experiments.sweep.config.REFUSED`, :meth:`SweepConfig.check`).
 
     ``sweep.json`` holds the grid, ``stage_seconds`` (the compute time of every stage its
     cells and shared stages hold, whichever run computed them: what one process would take
