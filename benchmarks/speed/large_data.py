@@ -142,7 +142,7 @@ def dataset(size: int):
 def sweep_config(size: int, steps: int, output_dir: str):
     """A one-cell sweep (EDAS CRR, seed 0) on the synthetic task, at the sweep's widths."""
     from torchrl_edas.experiments.recipes import RECIPES, TaskRecipe
-    from torchrl_edas.experiments.sweep import SweepConfig
+    from torchrl_edas.experiments.sweep import SweepConfig, sweep_training
     from torchrl_edas.experiments.tasks import PointMassTask
 
     RECIPES["synthetic"] = TaskRecipe(
@@ -161,7 +161,7 @@ def sweep_config(size: int, steps: int, output_dir: str):
         num_trajectories=size // EPISODE,
         dynamics_steps=steps,
         bound_steps=steps,
-        steps=steps,
+        train=sweep_training(steps=steps),
         eval_episodes=5,
         num_threads=1,
     )
