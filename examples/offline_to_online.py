@@ -110,7 +110,8 @@ def finetune(cfg: Config, run: Run, variant: str, data, bounds, evaluators) -> d
         target_update.step()
 
     # The offline stream: hindsight relabelling, then (edas) EDAS's translations; both
-    # variants draw the same batches from the same seeds.
+    # variants draw the same batches from the same seeds. A ReplayBuffer: the samples of a
+    # TensorDictReplayBuffer carry "index", which the online half lacks (TorchRL 0.14.1).
     generator = run.seeds.generator("train/transforms")
     offline = ReplayBuffer(storage=TensorStorage(data),
                            generator=run.seeds.generator("train/sampler"))  # fmt: skip
