@@ -148,7 +148,8 @@ def test_a_run_resumed_from_its_checkpoint_ends_as_an_uninterrupted_one(tmp_path
 
 def test_checkpoints_load_with_weights_only_in_a_fresh_process_and_act_the_same(tmp_path):
     """A d3rlpy user's workflow: train from a TensorDict with the defaults, save, reload in a
-    new process with weights_only=True, get the same actions; export and compare."""
+    new process with weights_only=True and the library alone (the lab and its simulators
+    not importable there), get the same actions; export and compare."""
     data = batch(256)
     torch.manual_seed(0)
     run = train_policy(
@@ -157,10 +158,14 @@ def test_checkpoints_load_with_weights_only_in_a_fresh_process_and_act_the_same(
     )  # fmt: skip
     torch.save(data.float()[:20].to_dict(), tmp_path / "obs.pt")
     code = (
-        "import json, sys, torch\n"
+        "import json, sys\n"
+        "for name in ('torchrl_edas.experiments', 'dm_control', 'mujoco', 'gymnasium',\n"
+        "             'gymnasium_robotics', 'ogbench'):\n"
+        "    sys.modules[name] = None  # not importable: reloading must not need them\n"
+        "import torch\n"
         "from tensordict import TensorDict\n"
         "from torchrl.envs.utils import ExplorationType, set_exploration_type\n"
-        "from torchrl_edas.experiments.training import load_policy\n"
+        "from torchrl_edas import load_policy\n"
         "policy = load_policy(sys.argv[1])\n"
         "obs = TensorDict(torch.load(sys.argv[2], weights_only=True), [20])\n"
         "with set_exploration_type(ExplorationType.DETERMINISTIC):\n"
@@ -177,6 +182,47 @@ def test_checkpoints_load_with_weights_only_in_a_fresh_process_and_act_the_same(
     assert torch.equal(reloaded, live)
     program = torch.export.load(export_policy(run.policy, data.float()[:8], tmp_path / "p.pt2"))
     assert torch.equal(program.module()(*(data.float()[:20][k] for k in KEYS)), live)
+
+
+@pytest.mark.parametrize("learner", LEARNERS)
+def test_every_learners_checkpoint_carries_a_policy_the_library_reloads(learner):
+    """The checkpoint's "policy" entry (the library's format) gives the trained policy's
+    actions, with the TanhNormal or the deterministic actor the learner trains; the lab's
+    load_policy agrees."""
+    from torchrl_edas import load_policy as library_load_policy
+    from torchrl_edas.experiments.training import load_policy
+
+    config = TrainConfig(learner=learner, steps=3, batch_size=16, num_cells=(8,))
+    run = _run(config)
+    state = run.checkpoint
+    assert state["format"] == 2 and state["policy"]["format"] == "torchrl_edas.policy/1"
+    expected = "deterministic" if learner in ("bc_mse", "td3bc") else "TanhNormal"
+    assert state["policy"]["spec"]["distribution"] == expected
+    probe = batch(16, seed=5).float()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        live = run.policy(probe.clone())["action"]
+        assert torch.equal(library_load_policy(state)(probe.clone())["action"], live)
+        assert torch.equal(load_policy(state)(probe.clone())["action"], live)
+
+
+def test_checkpoints_of_format_1_stay_readable_by_the_lab_and_are_refused_by_the_library():
+    """A checkpoint written before checkpoints carried the policy part: the lab rebuilds its
+    loss and reads it; the library says where to go."""
+    from torchrl_edas import load_policy as library_load_policy
+    from torchrl_edas.experiments.training import load_policy
+
+    run = _run(TrainConfig(steps=3, batch_size=16, num_cells=(8,)))
+    old = {k: v for k, v in run.checkpoint.items() if k != "policy"} | {"format": 1}
+    probe = batch(16, seed=5).float()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        live = run.policy(probe.clone())["action"]
+        assert torch.equal(load_policy(old)(probe.clone())["action"], live)
+    with pytest.raises(ValueError, match="format 1, which carries no policy part"):
+        library_load_policy(old)
+    with pytest.raises(ValueError, match=r"not a train_policy checkpoint of format \(1, 2\)"):
+        load_policy(old | {"format": 7})
+    resumed = _run(TrainConfig(steps=5, batch_size=16, num_cells=(8,)), resume=old)
+    assert resumed.step == 5
 
 
 def test_callbacks_and_timings_reach_the_logger():

@@ -2,7 +2,8 @@
 torch, torchrl, tensordict, tqdm and numpy only; the lab (``torchrl_edas.experiments``, the
 examples) and its extras (dm-control, mujoco, gymnasium, matplotlib, tyro) are never needed
 by it. The fast checks read the source and import it with the lab's packages blocked; the
-slow one installs the library alone into a fresh virtualenv and runs its tests there."""
+slow one builds the release artefacts (sdist and wheel), installs the wheel alone into a fresh
+virtualenv and runs its tests there, and reloads a policy that the lab trained."""
 
 from __future__ import annotations
 
@@ -219,6 +220,37 @@ def test_pyproject_dependencies_are_the_library_stack():
     assert extras >= LAB_EXTRAS, project["optional-dependencies"]["examples"]
 
 
+# What installs from an index (PyPI): right only once the package is published there.
+_INDEX_INSTALL = re.compile(r"pip install\s+[\"']?torchrl_edas\b")
+
+
+def test_every_install_line_from_the_index_says_it_waits_for_publication():
+    """The package is on no index yet: every ``pip install torchrl_edas`` of the README and
+    the docs says, on its line, that it is for once the package is published (the lines that
+    work today install from a checkout or a built wheel)."""
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    if not (ROOT / "docs").is_dir():
+        pytest.skip("no docs beside the tests (the library's suite run on its own)")
+    bad = [
+        f"{page.relative_to(ROOT)}:{n}: {line.strip()}"
+        for page in pages
+        for n, line in enumerate(page.read_text().splitlines(), 1)
+        if _INDEX_INSTALL.search(line) and "published" not in line
+    ]
+    assert not bad, "install lines that need the package on an index:\n" + "\n".join(bad)
+
+
+def test_the_version_has_one_source():
+    """pyproject.toml reads the version from ``torchrl_edas.__version__`` (no second copy)."""
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert "version" not in pyproject["project"], pyproject["project"].get("version")
+    assert "version" in pyproject["project"]["dynamic"]
+    dynamic = pyproject["tool"]["setuptools"]["dynamic"]["version"]
+    assert dynamic == {"attr": "torchrl_edas.__version__"}, dynamic
+    assert re.fullmatch(r"\d+\.\d+\.\d+", torchrl_edas.__version__), torchrl_edas.__version__
+
+
 # --- the library alone, in a fresh virtualenv -------------------------------------------------
 
 _INI = """\
@@ -254,12 +286,56 @@ def _readme_usage() -> str:
     return blocks[0]
 
 
+# Run in the fresh virtualenv: the policy that the lab's train_policy wrote, reloaded with the
+# library alone (the lab is in the wheel, so it is blocked; its simulators are not installed).
+_RELOAD = """
+import json, sys
+for name in ("torchrl_edas.experiments", "dm_control", "mujoco", "gymnasium", "ogbench"):
+    sys.modules[name] = None
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl_edas import load_policy
+policy = load_policy(sys.argv[1])
+inputs = torch.load(sys.argv[2], weights_only=True)
+with set_exploration_type(ExplorationType.DETERMINISTIC):
+    action = policy(TensorDict(inputs, batch_size=[len(inputs["goal"])]))["action"]
+print(json.dumps(action.tolist()))
+"""
+
+
+def _lab_checkpoint(folder: Path) -> tuple[Path, Path, list]:
+    """A checkpoint written by the lab's ``train_policy`` (the test's own environment has the
+    lab), the observations to act on and the trained policy's actions on them."""
+    import torch
+    from _synthetic import point_batch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_edas.experiments.training import TrainConfig, train_policy
+
+    data = point_batch(128, 0, transitions=True)
+    torch.manual_seed(0)
+    run = train_policy(
+        data, TrainConfig(steps=4, batch_size=16, num_cells=(16,)),
+        in_keys=["position", "velocity", "goal"], goal_keys={"goal": "position"},
+        checkpoint=folder / "run.pt", progress=False,
+    )  # fmt: skip
+    obs = data[:16].float()
+    torch.save(obs.select("position", "velocity", "goal").to_dict(), folder / "obs.pt")
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        live = run.policy(obs)["action"].tolist()
+    return folder / "run.pt", folder / "obs.pt", live
+
+
 @pytest.mark.slow
 def test_the_library_installs_and_passes_its_tests_without_the_lab(tmp_path):
-    """A fresh virtualenv with torch, torchrl and the library (``--no-deps``, so nothing the
-    library does not declare sneaks in) plus tqdm, numpy, pytest and hypothesis: the lab's
-    extras are absent, the README's usage block runs, and the library's tests and doctests
-    pass. Takes a few minutes (pip, then the tests on the CPU)."""
+    """The release artefacts build (``python -m build``: the sdist, then the wheel from it)
+    and pass ``twine check --strict``; a fresh virtualenv with torch, torchrl and that wheel
+    (``--no-deps``, so nothing the library does not declare sneaks in) plus tqdm, numpy,
+    pytest and hypothesis: the lab's extras are absent, the installed version is
+    ``torchrl_edas.__version__``, the README's usage block runs, a checkpoint the lab wrote
+    reloads with the library alone and acts as the trained policy did, and the library's
+    tests and doctests pass. Takes a few minutes (pip, then the tests on the CPU)."""
     times = {}
     start = last = time.perf_counter()
 
@@ -277,8 +353,8 @@ def test_the_library_installs_and_passes_its_tests_without_the_lab(tmp_path):
     pip = [python, "-m", "pip", "install", "--disable-pip-version-check"]
     _run([*pip, "torch==2.13.0", "torchrl==0.14.1"], cwd=tmp_path, env=env, timeout=1800)
     lap("torch + torchrl")
-    # The library is installed from a copy of what a wheel is built from, so that the
-    # build's by-products (build/, *.egg-info) stay out of the working tree.
+    # The artefacts are built from a copy of the checkout's sources, so that the build's
+    # by-products (build/, *.egg-info) stay out of the working tree.
     src = tmp_path / "src"
     shutil.copytree(
         PACKAGE_SOURCE, src / "torchrl_edas", ignore=shutil.ignore_patterns("__pycache__")
@@ -286,16 +362,29 @@ def test_the_library_installs_and_passes_its_tests_without_the_lab(tmp_path):
     for name in ("pyproject.toml", "README.md", "LICENSE"):
         if (ROOT / name).exists():
             shutil.copy(ROOT / name, src / name)
-    _run([*pip, "--no-deps", src], cwd=tmp_path, env=env, timeout=900)
+    dist = tmp_path / "dist"
+    # build and twine come with the tests extra, in the environment running this test.
+    _run([sys.executable, "-m", "build", "--outdir", dist, src], cwd=tmp_path, env=env,
+         timeout=900)  # fmt: skip
+    version = torchrl_edas.__version__
+    wheel = dist / f"torchrl_edas-{version}-py3-none-any.whl"
+    sdist = dist / f"torchrl_edas-{version}.tar.gz"
+    assert wheel.is_file() and sdist.is_file(), sorted(p.name for p in dist.iterdir())
+    _run([sys.executable, "-m", "twine", "check", "--strict", sdist, wheel], cwd=tmp_path,
+         env=env, timeout=300)  # fmt: skip
+    lap("sdist + wheel + twine check")
+    _run([*pip, "--no-deps", wheel], cwd=tmp_path, env=env, timeout=900)
     _run([*pip, "tqdm", "numpy", "pytest", "hypothesis"], cwd=tmp_path, env=env, timeout=900)
     _run([python, "-m", "pip", "check"], cwd=tmp_path, env=env, timeout=300)
-    lap("library + test tools")
+    lap("library wheel + test tools")
 
     probe = (
         "import importlib.util, json, sysconfig, torchrl_edas\n"
         "absent = ['dm_control', 'mujoco', 'matplotlib', 'gymnasium', 'tyro']\n"
+        "from importlib.metadata import version\n"
         "print(json.dumps({'found': [m for m in absent if importlib.util.find_spec(m)],\n"
         "                  'package': torchrl_edas.__file__,\n"
+        "                  'version': [torchrl_edas.__version__, version('torchrl_edas')],\n"
         "                  'purelib': sysconfig.get_paths()['purelib']}))\n"
     )
     printed = _run([python, "-c", probe], cwd=tmp_path, env=env, timeout=300)
@@ -303,11 +392,19 @@ def test_the_library_installs_and_passes_its_tests_without_the_lab(tmp_path):
     assert info["found"] == [], f"the lab's packages are importable in the venv: {info['found']}"
     purelib = Path(info["purelib"])
     assert Path(info["package"]).parent == purelib / "torchrl_edas", info
+    assert info["version"] == [version, version], info
 
     usage = tmp_path / "usage.py"
     usage.write_text(_readme_usage())
     _run([python, usage], cwd=tmp_path, env=env, timeout=600)
     lap("README usage")
+
+    checkpoint, obs, live = _lab_checkpoint(tmp_path)
+    reload = tmp_path / "reload.py"
+    reload.write_text(_RELOAD)
+    printed = _run([python, reload, checkpoint, obs], cwd=tmp_path, env=env, timeout=600)
+    assert json.loads(printed.strip().splitlines()[-1]) == live
+    lap("lab's checkpoint reloaded")
 
     # The library's tests, copied next to a config of their own: the repo's pyproject
     # (doctests of the lab in addopts, testpaths) and its conftest do not apply here; the
