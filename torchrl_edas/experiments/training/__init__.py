@@ -10,7 +10,8 @@ translates second, so relabelled goals move with the state they came from.
 The parts: :mod:`.learners` (:data:`LEARNERS`, :class:`TrainConfig`, :func:`make_loss`),
 :mod:`.buffer` (:func:`offline_buffer`), :mod:`.loop` (:func:`adam`,
 :class:`ForeachSoftUpdate`, :func:`soft_update`, :func:`train_offline`), :mod:`.checkpoints`
-(the checkpoint format, :func:`load_policy`) and :mod:`.policy` (:func:`train_policy`,
+(the checkpoint format, :func:`load_policy`; the policy a checkpoint carries also reloads with
+the library alone, :func:`torchrl_edas.load_policy`) and :mod:`.policy` (:func:`train_policy`,
 :class:`TrainResult`).
 """
 
