@@ -207,8 +207,9 @@ pass a file written by save_policy or a checkpoint with a 'policy' entry
         try:
             state = torch.load(Path(source), weights_only=True, map_location="cpu")
         except Exception as err:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else ""
             raise ValueError(
-                f"{name} is not a readable policy file: {type(err).__name__}: {err}"
+                f"{name} is not a readable policy file: {type(err).__name__}: {first}"
             ) from err
     if isinstance(state, Mapping) and state.get("format") != POLICY_FORMAT and "policy" in state:
         state = state["policy"]

@@ -50,8 +50,9 @@ def _read_checkpoint(path: str | Path | dict) -> dict:
     state = path if isinstance(path, dict) else _load_file(path)
     if not isinstance(state, dict) or state.get("format") not in _READABLE_FORMATS:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        name = "<dict>" if isinstance(path, dict) else path
         raise ValueError(
-            f"{path} is not a train_policy checkpoint of format {_READABLE_FORMATS} "
+            f"{name} is not a train_policy checkpoint of format {_READABLE_FORMATS} "
             f"(its format: {found!r})"
         )
     return state
