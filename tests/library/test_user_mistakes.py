@@ -304,7 +304,7 @@ def test_a_goal_mapped_to_the_wrong_state_key_is_warned_about():
     assert not recorded(check_goal_keys, data, {"goal": "position"})
     messages = recorded(check_goal_keys, data, {"goal": "velocity"})
     assert len(messages) == 1 and messages[0].startswith(
-        "goal_keys maps 'goal' to 'velocity', but the goal does not track it: a goal lies "
+        "goal_keys maps 'goal' to 'velocity', but the goal tracks 'position' instead: "
     ), messages
     # Where the networks read data and goal_keys.
     wrong = {"goal": "velocity"}
@@ -316,11 +316,15 @@ def test_a_goal_mapped_to_the_wrong_state_key_is_warned_about():
     assert recorded(standardize_inputs, net, data, goal_keys=wrong)
 
 
-def test_one_goal_throughout_cannot_be_judged_and_passes():
-    """Point Mass: every trajectory ends at rest at its one goal (0, 0)."""
+def test_one_goal_throughout_or_goals_never_reached_cannot_be_judged_and_pass():
+    """Point Mass: every trajectory ends at rest at its one goal (0, 0); random goals that no
+    coordinate tracks (a random policy's data) are not a wrong mapping either."""
     data = reaching()
     data["goal"] = torch.zeros_like(data["goal"])
     assert not recorded(check_goal_keys, data, {"goal": "velocity"})
+    data["goal"] = torch.rand(data["goal"].shape, generator=torch.Generator().manual_seed(1))
+    assert not recorded(check_goal_keys, data, {"goal": "velocity"})
+    assert not recorded(check_goal_keys, data, {"goal": "position"})
 
 
 def nan_at(row: int, key=("velocity",)) -> TensorDict:
