@@ -1,12 +1,12 @@
 """torchrl_edas: Equivariant Data Augmentation from State inputs (EDAS) for TorchRL.
 
 The library, in the order of the algorithm: data (:mod:`.data`), step 1 (:mod:`.dynamics`),
-the offsets' bounds (:mod:`.bounds`), step 2 (:mod:`.learner`) and its check on held-out
-data (:mod:`.certify`), per-sample validity (:mod:`.validity`), step 3 (:mod:`.augment`,
-:mod:`.relabel`), networks for any TorchRL loss (:mod:`.networks`), the losses TorchRL lacks
-(:mod:`.objectives`) and the export of a trained policy (:mod:`.export`). It needs torch,
-torchrl, tensordict, tqdm and numpy only; the lab that reproduces the paper lives in
-:mod:`torchrl_edas.experiments` (extras).
+the offsets' bounds (:mod:`.bounds`), step 2 (:mod:`.learner`; in words: :mod:`.report`) and
+its check on held-out data (:mod:`.certify`), per-sample validity (:mod:`.validity`), step 3
+(:mod:`.augment`, :mod:`.relabel`), networks for any TorchRL loss (:mod:`.networks`), the
+losses TorchRL lacks (:mod:`.objectives`) and the export of a trained policy (:mod:`.export`).
+It needs torch, torchrl, tensordict, tqdm and numpy only; the lab that reproduces the paper
+lives in :mod:`torchrl_edas.experiments` (extras).
 """
 
 from torchrl_edas.augment import EquivariantAugment, augment
@@ -15,7 +15,7 @@ from torchrl_edas.certify import Certificate, certify_bounds
 from torchrl_edas.checkpoint import load_policy, policy_checkpoint, save_policy
 from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.export import EXPORT_METADATA, export_policy, exported_inputs, exported_signature
-from torchrl_edas.learner import BoundLearner, symmetry_report
+from torchrl_edas.learner import BoundLearner
 from torchrl_edas.networks import (
     Standardized,
     goal_conditioned_actor,
@@ -26,6 +26,7 @@ from torchrl_edas.networks import (
 )
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
+from torchrl_edas.report import symmetry_report
 from torchrl_edas.validity import ValidityCheck, equivariance_errors
 
 __all__ = [
