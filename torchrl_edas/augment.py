@@ -469,7 +469,7 @@ class _Untranslated(Transform):
             x = tensordict.get(key, None)
             if x is None or x.shape != batch + shape:
                 got = "missing" if x is None else f"of shape {tuple(x.shape)}"
-                raise KeyError(
+                raise (KeyError if x is None else ValueError)(
                     f"EquivariantAugment.untranslated: {key_str(key)!r} is {got} in the sampled "
                     f"batch, expected {tuple(batch + shape)} (keys: {_keys(tensordict)})"
                 )

@@ -171,17 +171,18 @@ def test_untranslated_keeps_an_offset_already_there():
 
 
 @pytest.mark.parametrize(
-    "change, match",
+    "change, error, match",
     [
-        (lambda td: td.exclude("velocity"), "'velocity' is missing in the sampled batch"),
+        (lambda td: td.exclude("velocity"), KeyError, "'velocity' is missing in the sampled"),
         (
             lambda td: td.set("position", torch.zeros(8, 3)),
+            ValueError,
             r"'position' is of shape \(8, 3\) in the sampled batch, expected \(8, 2\)",
         ),
     ],
 )
-def test_untranslated_names_a_missing_or_misshapen_state_key(change, match):
-    with pytest.raises(KeyError, match=match):
+def test_untranslated_names_a_missing_or_misshapen_state_key(change, error, match):
+    with pytest.raises(error, match=match):
         transform().untranslated()(change(rows(8, 0, seed=0)))
 
 
