@@ -31,7 +31,11 @@ from torchrl_edas.experiments.sweep import SweepConfig, run_sweep
 
 @dataclasses.dataclass
 class Config(SweepConfig):
-    """A sweep over the examples' tasks, every learner, with and without EDAS, on Ray."""
+    """A sweep over the examples' tasks, every learner, with and without EDAS, on Ray.
+
+    The examples' settings, every cell's training under --train.* (--train.steps,
+    --train.num-cells, --train.fast, ...). The grid decides --seed, --train-seed,
+    --train.learner and --bounds (--seeds, --learners, --variants): they are refused."""
 
     results_page: str | None = None
     """A markdown page with a <!-- BLOCK:begin --> ... <!-- BLOCK:end --> block that the

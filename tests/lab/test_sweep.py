@@ -174,7 +174,8 @@ def test_a_sweep_folder_recorded_with_flat_training_fields_is_refused_by_field(t
     # The flat names it has and the new ones it lacks at another value than their default
     flat = "'batch_size', 'fast', 'lr', 'num_cells', 'relabel_ratio', 'steps'"
     fields = f"[{flat}, 'train.batch_size', 'train.num_cells', 'train.steps']"
-    with pytest.raises(ValueError, match=re.escape(f"(fields {fields} differ)")):
+    hint = f"(fields {fields} differ) ([{flat}] are train.{{name}} now; the shared stages"
+    with pytest.raises(ValueError, match=re.escape(hint)):
         run_sweep(cfg)
 
 

@@ -262,9 +262,13 @@ def _check_done(cfg: SweepConfig, cells: list[Cell]) -> list[Cell]:
         old = json.loads(path.read_text()).get("config")
         new = _cell_config(cfg, cell)
         if old is not None and (differ := config_differences(old, new, _defaults(cfg))):
+            # A cell recorded when the training settings were flat fields (steps, not
+            # train.steps): named, since its task's shared stages still match.
+            flat = [f for f in differ if f in old and f"train.{f}" in new]
+            hint = f" ({flat} are train.{{name}} now; the shared stages still match)"
             raise ValueError(
-                f"{path} was computed with other settings (fields {differ} differ); choose "
-                "another --output-dir or delete that folder"
+                f"{path} was computed with other settings (fields {differ} differ)"
+                f"{hint if flat else ''}; choose another --output-dir or delete that folder"
             )
         done.append(cell)
     return done
