@@ -11,10 +11,11 @@ from torchrl.envs.transforms import Transform
 
 from torchrl_edas.bounds import TranslationBounds, uniform_offsets
 from torchrl_edas.data import flatten, unflatten
+from torchrl_edas.goals import check_goal_keys, checked_goal, dims_count, dims_list
 from torchrl_edas.utils import key_str
 from torchrl_edas.validity import ValidityCheck
 
-__all__ = ["EquivariantAugment", "augment", "goal_source"]
+__all__ = ["EquivariantAugment", "augment"]
 
 
 class EquivariantAugment(Transform):
@@ -39,7 +40,9 @@ class EquivariantAugment(Transform):
             (a list of indices or a ``slice``). ``{}``: the data's goals, if any, stay
             where they are. Left unset, a batch with an entry whose name contains ``goal``
             is refused, naming it: translating the states of a goal-conditioned dataset
-            and not its goals breaks it, so that takes an explicit ``{}``.
+            and not its goals breaks it, so that takes an explicit ``{}``. The first batch
+            is checked for goals that track other coordinates than those they are mapped to
+            (a warning with the numbers: :func:`~torchrl_edas.goals.check_goal_keys`).
         p: the probability that an element is translated; the others pass through unchanged.
         traj_key: when given, all elements of the batch that share a value of this key (a
             trajectory id, e.g. ``("collector", "traj_ids")`` for a ``SliceSampler``) share one
@@ -157,7 +160,7 @@ class EquivariantAugment(Transform):
         state_keys = bounds.keys
         goal_keys_given = goal_keys
         goal_keys = {
-            unravel_key(g): _checked_goal(g, s, bounds) for g, s in (goal_keys or {}).items()
+            unravel_key(g): checked_goal(g, s, bounds) for g, s in (goal_keys or {}).items()
         }
         # Every entry a draw moves, as (key, required, dims, index of its state key): the
         # state, its next value, then its goals; ("next", goal) is optional because offline
@@ -186,6 +189,9 @@ class EquivariantAugment(Transform):
         self.register_buffer("low", low)
         self.register_buffer("high", high)
         self._sequences_checked = False
+        # The first batch is checked for goals that do not track their state (once: a check
+        # reads every row it is given).
+        self._goals_given, self._goals_checked = goal_keys_given, False
         # augment() translates whole datasets, stored trajectory after trajectory by nature.
         self._check_slices = True
 
@@ -195,7 +201,7 @@ class EquivariantAugment(Transform):
             "state_keys": [_key_list(k) for k in self.state_keys],
             "shapes": [list(s) for s in self._shapes],
             "goal_keys": [
-                [_key_list(g), _key_list(s), None if d is None else _dims_list(d)]
+                [_key_list(g), _key_list(s), None if d is None else dims_list(d)]
                 for g, (s, d) in self.goal_keys.items()
             ],
         }
@@ -315,6 +321,9 @@ class EquivariantAugment(Transform):
             self._refuse_unmapped_goals(tensordict)
         if self.traj_key is None and not self._sequences_checked:
             self._warn_if_sequences(tensordict)
+        if not self._goals_checked:
+            check_goal_keys(tensordict.reshape(-1), self._goals_given)
+            self._goals_checked = True
         kept = None
         if offsets is None:
             flat = self._draw(tensordict, values[0])
@@ -395,7 +404,7 @@ class EquivariantAugment(Transform):
                     f"(keys: {_keys(tensordict)})"
                 )
             return None
-        shape = self._shapes[i] if dims is None else torch.Size([_count(dims)])
+        shape = self._shapes[i] if dims is None else torch.Size([dims_count(dims)])
         expected = tensordict.batch_size + shape
         if x.shape != expected:
             state = self.state_keys[i]
@@ -441,7 +450,7 @@ class EquivariantAugment(Transform):
 
     def __repr__(self) -> str:
         goals = {
-            key_str(g): key_str(s) if dims is None else (key_str(s), _dims_list(dims))
+            key_str(g): key_str(s) if dims is None else (key_str(s), dims_list(dims))
             for g, (s, dims) in self.goal_keys.items()
         }
         return (
@@ -483,65 +492,6 @@ class _Untranslated(Transform):
         return tensordict
 
     _call = _reset = _step = EquivariantAugment._env_error
-
-
-def goal_source(value) -> tuple[NestedKey, list[int] | slice | None]:
-    """One ``goal_keys`` value as ``(state key, dims)``, the coordinates a goal lives in.
-
-    ``"position"`` -> ``("position", None)`` (all of its coordinates);
-    ``("observation", [0, 1])`` -> ``("observation", [0, 1])`` (some coordinates of a flat
-    state, a list of indices or a ``slice``). A tuple of strings is a nested key.
-
-    Examples:
-        >>> goal_source("position"), goal_source(("observation", [0, 1]))
-        (('position', None), ('observation', [0, 1]))
-        >>> goal_source(("agent", "position"))
-        (('agent', 'position'), None)
-    """
-    if isinstance(value, tuple) and len(value) == 2 and not isinstance(value[1], str):
-        return unravel_key(value[0]), value[1]
-    return unravel_key(value), None
-
-
-def _checked_goal(goal, value, bounds: TranslationBounds):
-    """The checked (state key, dims) of one ``goal_keys`` entry; dims a slice or an index."""
-    state, dims = goal_source(value)
-    if state not in bounds.keys:
-        raise ValueError(
-            f"goal_keys maps {key_str(goal)!r} to {key_str(state)!r}, which has no "
-            f"bounds; state keys are {[key_str(k) for k in bounds.keys]}"
-        )
-    if unravel_key(goal) in bounds.keys:
-        raise ValueError(f"{key_str(goal)!r} is a state key; it cannot also be a goal key")
-    if dims is None:
-        return state, None
-    shape = bounds.low.get(state).shape
-    if len(shape) != 1:
-        raise ValueError(
-            f"goal_keys[{key_str(goal)!r}] selects dims of {key_str(state)!r}, which needs a "
-            f"flat feature shape, not {tuple(shape)}"
-        )
-    dims = list(range(*dims.indices(shape[0])) if isinstance(dims, slice) else dims)
-    if (
-        not dims
-        or not all(isinstance(d, int) and 0 <= d < shape[0] for d in dims)
-        or len(set(dims)) != len(dims)
-    ):
-        raise ValueError(
-            f"goal_keys[{key_str(goal)!r}]: dims {dims!r} must be distinct integers in "
-            f"[0, {shape[0]}) of {key_str(state)!r}"
-        )
-    if dims == list(range(dims[0], dims[-1] + 1)):
-        return state, slice(dims[0], dims[-1] + 1)
-    return state, torch.tensor(dims)
-
-
-def _count(dims) -> int:
-    return dims.stop - dims.start if isinstance(dims, slice) else dims.numel()
-
-
-def _dims_list(dims) -> list[int]:
-    return list(range(dims.start, dims.stop)) if isinstance(dims, slice) else dims.tolist()
 
 
 # Where TorchRL's collectors and samplers keep trajectory ids.

@@ -12,11 +12,10 @@ whole, and one in memory is not copied at all.
 from __future__ import annotations
 
 import math
-import warnings
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
-from tensordict import NestedKey, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDictBase
 from torchrl.data import ReplayBuffer
 
 from torchrl_edas.utils import key_str
@@ -24,7 +23,6 @@ from torchrl_edas.utils import key_str
 __all__ = [
     "CHUNK_ROWS",
     "RunningMoments",
-    "check_goal_keys",
     "chunks",
     "flatten",
     "split_indices",
@@ -35,10 +33,6 @@ __all__ = [
 
 CHUNK_ROWS = 1 << 16
 """Transitions read at once by the whole-dataset passes: a few MB for typical states."""
-GOAL_CHECK_ROWS = 4096
-"""Transitions :func:`check_goal_keys` reads (evenly spaced)."""
-GOAL_TRACKING_RATIO = 0.5
-"""The tracking ratio (:func:`check_goal_keys`) above which coordinates do not reach a goal."""
 
 
 def flatten(values: Sequence[torch.Tensor], batch_shape: Sequence[int]) -> torch.Tensor:
@@ -248,114 +242,3 @@ def split_indices(
             "each side needs at least one"
         )
     return perm[n_val:], perm[:n_val]
-
-
-def check_goal_keys(data: TensorDictBase | ReplayBuffer, goal_keys: Mapping | None) -> None:
-    """Warns when a goal tracks other state coordinates than those ``goal_keys`` maps it to.
-
-    A goal lives in the state it is mapped to (``{"goal": "position"}``, or ``{"goal":
-    ("observation", [0, 1])}``): trajectories head for their goals and relabelled goals are
-    states reached later, so the states of a transition come nearer its own goal than the
-    states of other transitions do. Over at most :data:`GOAL_CHECK_ROWS` evenly spaced
-    transitions ``i``, with ``d(i, j) = |goal_i - x_j|`` (Euclidean over the goal's
-    coordinates), the *tracking ratio* of coordinates ``x`` is the 10% quantile of ``d(i,
-    i)`` over that of ``d(i, j)`` for ``j`` half the rows away: near 0 when ``x`` reaches its
-    goals, near 1 when it is unrelated to them. It warns, with both ratios, when the mapped
-    coordinates' ratio is above :data:`GOAL_TRACKING_RATIO` while other coordinates of the
-    same size (another entry, or another window of the mapped entry) have one below it: a
-    goal mapped to a velocity instead of its position. A goal that tracks nothing (random
-    goals never reached) is passed, and so is one that never changes in ``data`` (one goal
-    for every transition: its own state and the others' are then the same distance away).
-
-    Args:
-        data: transitions ``[N]`` with every goal key and the state keys they map to (a
-            TensorDict or a replay buffer's storage).
-        goal_keys: ``{goal_key: state_key}`` or ``{goal_key: (state_key, dims)}``; ``None``
-            or empty checks nothing.
-
-    Examples:
-        >>> import warnings
-        >>> from tensordict import TensorDict
-        >>> g = torch.Generator().manual_seed(0)
-        >>> goal = torch.rand(100, 2, generator=g)
-        >>> position = goal + 0.01 * torch.randn(100, 2, generator=g)  # states reach goals
-        >>> velocity = torch.rand(100, 2, generator=g)
-        >>> data = TensorDict({"position": position, "velocity": velocity, "goal": goal}, [100])
-        >>> check_goal_keys(data, {"goal": "position"})  # silent
-        >>> with warnings.catch_warnings(record=True) as caught:
-        ...     warnings.simplefilter("always")
-        ...     check_goal_keys(data, {"goal": "velocity"})
-        >>> print(caught[0].message)  # doctest: +ELLIPSIS
-        goal_keys maps 'goal' to 'velocity', but the goal tracks 'position' instead: ...
-    """
-    if not goal_keys:
-        return
-    # The parser of goal_keys lives with the transform that translates goals.
-    from torchrl_edas.augment import goal_source
-
-    data = stored(data)
-    if len(data) < 2:
-        return
-    index = torch.linspace(0, len(data) - 1, min(len(data), GOAL_CHECK_ROWS)).long()
-    present = set(data.keys(include_nested=True, leaves_only=True))
-    goals = {unravel_key(k) for k in goal_keys}
-
-    def rows(key: NestedKey) -> torch.Tensor:
-        return data.get(key)[index].double().reshape(len(index), -1)
-
-    for goal, value in goal_keys.items():
-        state, dims = goal_source(value)
-        missing = [key_str(k) for k in (goal, state) if unravel_key(k) not in present]
-        if missing:
-            raise KeyError(
-                f"goal_keys maps {key_str(goal)!r} to {key_str(state)!r}, but data has no "
-                f"entry {missing}"
-            )
-        g, whole = rows(goal), rows(state)
-        s = whole if dims is None else whole[:, dims]
-        if g.shape != s.shape:
-            raise ValueError(
-                f"goal_keys maps {key_str(goal)!r} ({g.shape[-1]} features) to "
-                f"{key_str(state)!r} with {s.shape[-1]} features"
-            )
-        if not bool((g != g[:1]).any()):
-            continue  # one goal throughout: nothing to tell its own state from others' by
-        mapped = _tracking(g, s)
-        if mapped is None or mapped <= GOAL_TRACKING_RATIO:
-            continue
-        width, candidates = g.shape[-1], {}
-        for key in present - goals - {unravel_key(state)}:
-            if data.get(key).is_floating_point() and data.get(key)[:1].numel() == width:
-                candidates[key_str(key)] = rows(key)
-        for i in range(whole.shape[-1] - width + 1):
-            candidates[f"{key_str(state)}[{i}:{i + width}]"] = whole[:, i : i + width]
-        ratios = {name: _tracking(g, x) for name, x in candidates.items()}
-        tracking = [n for n, r in ratios.items() if r is not None and r <= GOAL_TRACKING_RATIO]
-        if not tracking:
-            continue  # nothing tracks the goal: random goals, never reached
-        # A next state tracks as well as its state: the less nested key is the one to name.
-        best = min(tracking, key=lambda name: (name.count("."), ratios[name]))
-        where = key_str(state) if dims is None else f"{key_str(state)}{_dims_str(dims)}"
-        warnings.warn(
-            f"goal_keys maps {key_str(goal)!r} to {where!r}, but the goal tracks {best!r} "
-            f"instead: tracking ratio {ratios[best]:.2f} against {mapped:.2f} for {where!r} "
-            f"(the 10% quantile of the distance from a goal to its own transition's "
-            f"coordinates over that to another transition's; above {GOAL_TRACKING_RATIO} "
-            "they do not reach their goals); map each goal to the state coordinates it is a "
-            "value of (a position, not a velocity)",
-            UserWarning,
-            stacklevel=2,
-        )
-
-
-def _tracking(goal: torch.Tensor, x: torch.Tensor) -> float | None:
-    """The tracking ratio of :func:`check_goal_keys` (None where it is 0 / 0)."""
-    own = (goal - x).norm(dim=-1).quantile(0.1).item()
-    other = (goal - x.roll(len(x) // 2, 0)).norm(dim=-1).quantile(0.1).item()
-    return own / other if other > 0 else None
-
-
-def _dims_str(dims) -> str:
-    if isinstance(dims, slice):
-        return f"[{dims.start or ''}:{'' if dims.stop is None else dims.stop}]"
-    return str(list(dims))

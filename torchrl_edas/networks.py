@@ -16,8 +16,8 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
-from torchrl_edas.augment import goal_source
-from torchrl_edas.data import RunningMoments, check_goal_keys, chunks
+from torchrl_edas.data import RunningMoments, chunks
+from torchrl_edas.goals import check_goal_keys, goal_source
 from torchrl_edas.utils import key_str
 
 __all__ = [
@@ -188,7 +188,7 @@ def standardize_inputs(
             (:func:`input_statistics`).
         raw_keys: inputs left as they are.
 
-    Warns (:func:`~torchrl_edas.data.check_goal_keys`) when a goal does not track the state
+    Warns (:func:`~torchrl_edas.goals.check_goal_keys`) when a goal does not track the state
     it is mapped to, and raises on NaN or inf in the inputs, naming the key and row.
 
     Examples:
@@ -277,7 +277,7 @@ def goal_conditioned_actor(
             (:class:`Standardized`, :func:`input_statistics`); ``False`` feeds them raw.
             Why it matters for EDAS: docs/design-notes.md, "Standardized inputs".
         goal_keys: ``{goal_key: state_key}``: goals standardized like their state (and
-            checked to track it: :func:`~torchrl_edas.data.check_goal_keys`).
+            checked to track it: :func:`~torchrl_edas.goals.check_goal_keys`).
         deterministic: a deterministic policy instead, ``tanh(MLP(inputs))`` (TD3+BC's
             actor), a :class:`~tensordict.nn.TensorDictSequential` writing ``action_key``.
 

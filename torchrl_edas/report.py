@@ -12,6 +12,7 @@ from torchrl.data import ReplayBuffer
 
 from torchrl_edas.bounds import TranslationBounds
 from torchrl_edas.data import chunks, transitions
+from torchrl_edas.goals import goal_source
 from torchrl_edas.utils import check_positive, key_str
 
 __all__ = ["symmetry_report"]
@@ -113,7 +114,6 @@ def _data_range(data: TensorDictBase, keys: Sequence[NestedKey]) -> tuple[dict, 
 
 def _reach_lines(bounds, lowest, highest, goals, goal_keys, min_reachable) -> list[str]:
     # The parser of goal_keys lives with the transform that translates goals.
-    from torchrl_edas.augment import goal_source
 
     if not 0 <= min_reachable <= 1:
         raise ValueError(f"min_reachable must be in [0, 1], got {min_reachable}")

@@ -36,7 +36,7 @@ from torchrl_edas import (
     standardize_inputs,
     symmetry_report,
 )
-from torchrl_edas.data import check_goal_keys
+from torchrl_edas.goals import check_goal_keys
 
 TRAJ = ("collector", "traj_ids")
 
@@ -376,3 +376,19 @@ def test_test_goals_out_of_reach_of_the_bounds_are_warned_about():
     box = {"goal": (torch.tensor([0.3, 0.3]), torch.tensor([0.5, 0.5]))}
     with pytest.warns(UserWarning, match=r"only 0% of the goal box of 'goal' is within reach"):
         symmetry_report(bounds, data, goals=box, goal_keys={"goal": "position"})
+
+
+def test_the_transform_warns_once_of_a_goal_mapped_to_the_wrong_state_key():
+    """At the first sampled batch: the transform sees batches, not the dataset."""
+    data = reaching()
+    box = TranslationBounds({"position": ([-0.1] * 2, [0.1] * 2), "velocity": ([-0.1] * 2,) * 2})
+    for goal_keys, expected in (({"goal": "velocity"}, 1), ({"goal": "position"}, 0)):
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=256)
+        rb.extend(data)
+        rb.append_transform(EquivariantAugment(box, goal_keys=goal_keys))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            for _ in range(3):
+                rb.sample()
+        said = [str(w.message) for w in caught if "goal_keys maps" in str(w.message)]
+        assert len(said) == expected, said
