@@ -32,6 +32,7 @@ nav:
       - TorchRL dataset classes (Minari, D4RL): how-to/torchrl-datasets.md
       - Standardized inputs for any TorchRL network: how-to/standardize-inputs.md
       - Sweeps on Ray, aggregates with rliable: how-to/sweeps.md
+      - Offline to online (OfflineToOnlineReplayBuffer, Collector): how-to/offline-to-online.md
       - Datasets larger than memory: how-to/larger-than-memory.md
   - Results: results.md
   - Reliability: reliability.md
@@ -48,6 +49,7 @@ nav:
           - HindsightRelabel: api/relabel.md
           - Networks: api/networks.md
           - CRRLoss: api/objectives.md
+          - Save, reload, export a policy: api/checkpoint.md
           - Data and utils: api/data.md
       - Lab (torchrl_edas.experiments):
           - Tasks and datasets: api/tasks.md
