@@ -147,7 +147,7 @@ def test_the_sweep_config_is_the_examples_with_one_home_per_setting(capsys):
 def test_a_field_the_grid_decides_is_refused_in_one_line(tmp_path, name, value):
     assert name in REFUSED
     out = tmp_path / "sweep"
-    cfg = with_values(SweepConfig(output_dir=str(out), engine="serial"), {name: value})
+    cfg = with_values(quick(out), {name: value})
     with pytest.raises(ValueError, match=f"^{re.escape(name)}={value!r} means nothing") as err:
         run_sweep(cfg)
     assert "\n" not in str(err.value) and REFUSED[name] in str(err.value)
