@@ -3,17 +3,17 @@
 1. A reference run, uninterrupted.
 2. Kills (SIGKILL) of a run, resumed each time until it finishes: one just after each stage
    is renamed into place (every stage boundary), then ``--kills`` minus those at seeded
-   random times during the run (mid-stage). The finished run's results must equal the
-   reference's.
-3. Every file of the reference run's cached stages, in turn, truncated to half, then the run
-   resumed: the damaged stage must be named (with the file) and recomputed, and the results
-   must equal the reference's.
-4. The usual mistakes around the transform (saved bounds loaded into other keys,
-   prefetching, slices without ``traj_key``, half precision, ``goal_keys`` as a list, a second
-   run into a busy folder), each with what it gets: the error or warning, word for word.
-
+   random times while stages compute (mid-stage), in chains: each resumed run is killed
+   again at a random time within the compute it has left, until a chain has taken its share
+   of the kills; then it finishes. Each chain's results must equal the reference's.
+3. Every file of the reference run's cached stages, in turn, truncated to half: the stage's
+   check (``check_manifest``, which a resuming run calls first) must name the file. Then for
+   each stage one of its files truncated and the run resumed: the stage must be named (with
+   the file) and recomputed, and the results must equal the reference's. (A stage found
+   damaged is recomputed whole, whichever file it was: one resume per stage shows the
+   recompute, the per-file check shows that no file escapes the manifest.)
 Prints a markdown table and writes it with the rows as JSON to ``--out``
-(docs/reliability.md shows a run of it).
+(docs/reliability.md shows a run of it; the usual mistakes are ``mistakes.py``'s).
 
     python benchmarks/studies/fault_injection.py [--kills 20] [--seed 0] [--out benchmarks/results]
 """
@@ -34,6 +34,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from torchrl_edas.experiments.stages import MANIFEST, check_manifest, stage_seconds
 
 ROOT = Path(__file__).resolve().parents[2]  # the repository
 SCRIPT = ROOT / "examples" / "crr_point_mass.py"
@@ -82,87 +84,6 @@ def kill_when(out: Path, stop) -> tuple[str, float]:
     return f"killed at {elapsed:.2f} s, {len(finished(out))} stages done", elapsed
 
 
-def mistakes(work: Path) -> list[dict]:
-    """Each mistake of docs/reliability.md's second table, and what it gets, verbatim."""
-    import warnings
-
-    import torch
-    from tensordict import TensorDict
-    from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
-
-    from torchrl_edas import EquivariantAugment, TranslationBounds, augment
-    from torchrl_edas.experiments.stages import Stages
-
-    n = 200
-    position = torch.rand(n, 2, generator=torch.Generator().manual_seed(0))
-    data = TensorDict(
-        {"position": position, "velocity": torch.zeros(n, 2), "goal": torch.zeros(n, 2),
-         "collector": {"traj_ids": torch.arange(n) // 20},
-         "next": {"position": position + 0.01, "velocity": torch.zeros(n, 2)}},
-        [n],
-    )  # fmt: skip
-    pm = TranslationBounds({"position": ([-0.3] * 2, [0.3] * 2), "velocity": ([0.0] * 2,) * 2})
-
-    def buffer(transform, **kwargs):
-        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n), batch_size=20, **kwargs)
-        rb.extend(data)
-        rb.append_transform(transform)
-        return rb
-
-    def loads_into_other_keys():
-        buffer(EquivariantAugment(pm, goal_keys={"goal": "position"})).dumps(work / "rb")
-        other = TranslationBounds({"observation": ([-1.0] * 4, [1.0] * 4)})
-        buffer(EquivariantAugment(other)).loads(work / "rb")
-
-    def prefetch():
-        rb = buffer(EquivariantAugment(pm, goal_keys={"goal": "position"}), prefetch=2)
-        wrong = 0
-        for _ in range(10):
-            batch = rb.sample()
-            moved = batch["position"] - data[batch["index"]]["position"]
-            wrong += not torch.allclose(moved, batch["edas", "offset", "position"], atol=1e-6)
-        return f"batch['edas', 'offset'] is the batch's own translation in {10 - wrong} of 10"
-
-    def slices():
-        sampler = SliceSampler(slice_len=10, traj_key=("collector", "traj_ids"))
-        buffer(EquivariantAugment(pm, goal_keys={"goal": "position"}), sampler=sampler).sample()
-
-    def busy_folder():
-        code = f"from torchrl_edas.experiments.stages import Stages; Stages({str(work)!r}, {{}})"
-        holder = Stages(work, {})
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-        del holder
-        said = next(line for line in proc.stderr.splitlines() if "in use by" in line)
-        raise RuntimeError(said.split(": ", 1)[1])
-
-    cases = {
-        "`rb.dumps()`, then `rb.loads()` into a transform with other keys of the same size": (
-            loads_into_other_keys
-        ),
-        "`ReplayBuffer(..., prefetch=2)`": prefetch,
-        "`SliceSampler` without `traj_key`": slices,
-        "float16 data": lambda: EquivariantAugment(pm, goal_keys={})(data.half()),
-        "`augment(data, bounds, copies=3)` of goal-conditioned data without `goal_keys`": (
-            lambda: augment(data, pm, copies=3)
-        ),
-        '`goal_keys=["goal"]` (a list)': lambda: EquivariantAugment(pm, goal_keys=["goal"]),
-        "a second run into the folder of a running one": busy_folder,
-    }
-    rows = []
-    for what, case in cases.items():
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            try:
-                out = case()
-                got = out if isinstance(out, str) else "no error"
-            except Exception as err:
-                got = f"{type(err).__name__}: {err}"
-        if caught and got == "no error":
-            got = f"{caught[0].category.__name__}: {caught[0].message}"
-        rows.append({"input": what, "got": got.replace("|", "\\|")})
-    return rows
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kills", type=int, default=20, help="kills in all (>= the stages)")
@@ -201,34 +122,65 @@ def main() -> None:
     for row in rows:
         row["final results equal the reference"] = boundary_equal
 
-    # Kills at seeded random times while stages run, each into a fresh folder, resumed.
+    # Kills at seeded random times while stages compute, in chains: a run killed, resumed,
+    # killed again within the compute it has left, and so on, then finished. A resumed run
+    # spends `startup` (imports, loading the stages done) before it computes again.
     rng = random.Random(args.seed)
-    for i in range(max(args.kills - len(stages), 0)):
-        chain = work / f"random{i}"
-        # While the uninterrupted run computed its stages (from a second before its first was
-        # in place to its last).
-        at = rng.uniform(timeline[stages[0]] - 1.0, timeline[stages[-1]])
-        what, _ = kill_when(chain, lambda elapsed, at=at: elapsed >= at)
-        done = finished(chain)
-        running = next((n for n in stages if n not in done), "after the last stage")
+    seconds = stage_seconds(ref)
+    startup = timeline[stages[0]] - seconds[stages[0]]
+    left = max(args.kills - len(stages), 0)
+    chains = [left // 2 + left % 2, left // 2] if left > 1 else [left]
+    for c, kills in enumerate(k for k in chains if k):
+        chain = work / f"random{c}"
+        for _ in range(kills):
+            todo = sum(seconds[n] for n in stages if n not in finished(chain))
+            at = startup + rng.uniform(0.0, todo)
+            what, _ = kill_when(chain, lambda elapsed, at=at: elapsed >= at)
+            done = finished(chain)
+            running = next((n for n in stages if n not in done), "after the last stage")
+            rows.append(
+                {"fault": "SIGKILL", "where": f"{at:.2f} s after a start (during {running})",
+                 "got": what, "chain": chain.name}
+            )  # fmt: skip
         finish(chain)
+        equal = numbers(chain) == reference
+        for row in rows:
+            if row.pop("chain", None) == chain.name:
+                row["final results equal the reference"] = equal
+
+    # Every cached file truncated to half, one at a time, on a copy of the reference: the
+    # stage's check names it.
+    files = sorted(p for p in (ref / "stages").rglob("*") if p.is_file())
+    for path in files:
+        stage = path.relative_to(ref / "stages").parts[0]
+        name = str(Path(*path.relative_to(ref / "stages" / stage).parts))
+        copy = work / "damaged_check"
+        shutil.rmtree(copy, ignore_errors=True)
+        shutil.copytree(ref / "stages" / stage, copy)
+        target = copy / name
+        target.write_bytes(target.read_bytes()[: target.stat().st_size // 2])
+        said = check_manifest(copy) or ""
         rows.append(
             {
-                "fault": "SIGKILL",
-                "where": f"{at:.2f} s after start (during {running})",
-                "got": what,
-                "final results equal the reference": numbers(chain) == reference,
+                "fault": "truncated to half",
+                "where": str(path.relative_to(ref)),
+                "got": "named"
+                if said.startswith(name) or (name == MANIFEST and MANIFEST in said)
+                else f"NOT NAMED: {said}",
+                "final results equal the reference": "(not resumed)",
             }
         )
 
-    # Every cached file truncated to half, one at a time, on a copy of the reference; these
-    # runs resume in this process (the example's main), which saves each one the imports.
+    # One file of each stage truncated, then the run resumed; these runs resume in this
+    # process (the example's main), which saves each one the imports.
     spec = importlib.util.spec_from_file_location("crr_point_mass", SCRIPT)
     module = sys.modules["crr_point_mass"] = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     example = vars(module)
-    files = sorted(p for p in (ref / "stages").rglob("*") if p.is_file())
-    for path in files:
+    for stage in stages:
+        # The stage's result (its largest file), which the run must notice before loading.
+        path = max((p for p in (ref / "stages" / stage).rglob("*") if p.is_file()),
+                   key=lambda p: p.stat().st_size)  # fmt: skip
         copy = work / "damaged"
         shutil.rmtree(copy, ignore_errors=True)
         shutil.copytree(ref, copy)
@@ -238,13 +190,12 @@ def main() -> None:
         cfg = example["parse_config"](example["Config"], [*ARGS, "--output-dir", str(copy)])
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
             example["main"](cfg)
-        stage = path.relative_to(ref / "stages").parts[0]
         named = f"stage {stage!r} at {copy / 'stages' / stage} is damaged" in err.getvalue()
         file_named = str(Path(*path.relative_to(ref / "stages").parts[1:])) in err.getvalue()
         said = next((line for line in err.getvalue().splitlines() if "is damaged" in line), "")
         rows.append(
             {
-                "fault": "truncated to half",
+                "fault": "truncated to half, resumed",
                 "where": str(path.relative_to(ref)),
                 "got": "named and recomputed" if named and file_named else f"NOT NAMED: {said}",
                 "final results equal the reference": numbers(copy) == reference,
@@ -257,25 +208,21 @@ def main() -> None:
     table = "\n".join(lines)
     print(table)
     kills = sum(r["fault"] == "SIGKILL" for r in rows)
-    ok = all(r["final results equal the reference"] for r in rows) and all(
-        r["got"] == "named and recomputed" for r in rows if r["fault"] != "SIGKILL"
-    )
-    bad = mistakes(work / "mistakes")
-    bad_table = "\n".join(
-        ["| input | what it gets |", "| --- | --- |"]
-        + [f"| {r['input']} | {r['got']} |" for r in bad]
-    )
-    print(bad_table)
+    expected = {"truncated to half": "named", "truncated to half, resumed": "named and recomputed"}
+    ok = all(r["final results equal the reference"] in (True, "(not resumed)") for r in rows)
+    ok = ok and all(r["got"] == expected[r["fault"]] for r in rows if r["fault"] in expected)
+    resumed = sum(r["fault"] == "truncated to half, resumed" for r in rows)
     summary = (
-        f"{kills} kills ({len(stages)} at stage boundaries), {len(rows) - kills} damaged files; "
+        f"{kills} kills ({len(stages)} at stage boundaries), {len(rows) - kills - resumed} damaged "
+        f"files named, {resumed} damaged stages resumed; "
         f"every final result equal to the uninterrupted run's: {ok}; "
         f"{time.perf_counter() - start:.0f} s in all"
     )
     print(summary)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "fault_injection.md").write_text(f"{table}\n\n{summary}\n\n{bad_table}\n")
+    (args.out / "fault_injection.md").write_text(f"{table}\n\n{summary}\n")
     (args.out / "fault_injection.json").write_text(
-        json.dumps({"rows": rows, "mistakes": bad, "all_hold": ok, "summary": summary}, indent=1)
+        json.dumps({"rows": rows, "all_hold": ok, "summary": summary}, indent=1)
     )
     if args.work is None:
         shutil.rmtree(work, ignore_errors=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -159,10 +160,34 @@ def test_fault_injection_suite_ends_with_the_uninterrupted_results(tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     report = json.loads((tmp_path / "fault_injection.json").read_text())
     kills = [r for r in report["rows"] if r["fault"] == "SIGKILL"]
-    damaged = [r for r in report["rows"] if r["fault"] != "SIGKILL"]
-    assert len(kills) >= 20 and sum("just after stage" in r["where"] for r in kills) >= 12
-    assert len(damaged) >= 12 and all(r["got"] == "named and recomputed" for r in damaged)
-    assert all(r["final results equal the reference"] for r in report["rows"])
+    damaged = [r for r in report["rows"] if r["fault"] == "truncated to half"]
+    resumed = [r for r in report["rows"] if r["fault"] == "truncated to half, resumed"]
+    boundaries = [r for r in kills if "just after stage" in r["where"]]
+    assert len(kills) >= 20 and len(boundaries) >= 12
+    # Every file of every stage truncated and named; one per stage resumed and recomputed.
+    assert len(damaged) >= 3 * len(boundaries) and all(r["got"] == "named" for r in damaged)
+    assert len(resumed) == len(boundaries)
+    assert all(r["got"] == "named and recomputed" for r in resumed)
+    assert all(r["final results equal the reference"] is True for r in kills + resumed)
     assert report["all_hold"]
-    assert any(r["fault"] == "truncated to half" for r in damaged)
-    assert {m["input"] for m in report["mistakes"]} and (tmp_path / "fault_injection.md").exists()
+    assert (tmp_path / "fault_injection.md").exists()
+
+
+def test_every_usual_mistake_gets_an_error_or_a_warning_that_names_it(tmp_path):
+    """benchmarks/studies/mistakes.py, whose table docs/reliability.md shows: no row silent."""
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks/studies/mistakes.py"), "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=600, cwd=ROOT,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    rows = {r["input"]: r["got"] for r in json.loads((tmp_path / "mistakes.json").read_text())}
+    assert "no error" not in rows.values()
+    assert rows["`TranslationBounds(bounds.to_dict())`"].startswith("TypeError: ")
+    assert "from_dict" in rows["`TranslationBounds(bounds.to_dict())`"]
+    assert "too few to refute any width" in rows["`certify_bounds` on 5 held-out transitions"]
+    page = (ROOT / "docs/reliability.md").read_text()
+    # The page shows this table: every row's input, and its words up to the first number,
+    # path or set (process ids, temporary paths and a set's order differ from run to run).
+    for what, got in rows.items():
+        assert f"| {what} | {re.split(r'[0-9/{]', got)[0]}" in page, what
