@@ -57,4 +57,4 @@ __all__ = [
     "symmetry_report",
     "uniform_offsets",
 ]
-__version__ = "0.2.0"
+__version__ = "0.3.0.dev0"

@@ -10,8 +10,8 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 
 from torchrl_edas.experiments.evaluation import (
     SUCCESS_DEFINITIONS,
-    GoalEvaluator,
     GoalEnvEvaluator,
+    GoalEvaluator,
     evaluate_splits,
     split_evaluators,
 )

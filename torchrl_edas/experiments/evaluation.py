@@ -32,8 +32,8 @@ from torchrl_edas.utils import make_generator
 
 __all__ = [
     "SUCCESS_DEFINITIONS",
-    "GoalEvaluator",
     "GoalEnvEvaluator",
+    "GoalEvaluator",
     "evaluate",
     "evaluate_splits",
     "split_evaluators",
