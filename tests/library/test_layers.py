@@ -248,7 +248,9 @@ def test_the_version_has_one_source():
     assert "version" in pyproject["project"]["dynamic"]
     dynamic = pyproject["tool"]["setuptools"]["dynamic"]["version"]
     assert dynamic == {"attr": "torchrl_edas.__version__"}, dynamic
-    assert re.fullmatch(r"\d+\.\d+\.\d+", torchrl_edas.__version__), torchrl_edas.__version__
+    # A PEP 440 release (0.2.0), pre-release (0.3.0rc1) or development release (0.3.0.dev0).
+    release = r"\d+\.\d+\.\d+((a|b|rc)\d+)?(\.dev\d+)?"
+    assert re.fullmatch(release, torchrl_edas.__version__), torchrl_edas.__version__
 
 
 # --- the library alone, in a fresh virtualenv -------------------------------------------------
