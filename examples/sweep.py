@@ -16,6 +16,11 @@ interrupted sweep resumes, a cell whose worker died is retried. Then rliable's a
 (IQM, stratified-bootstrap 95% CIs, probability of improvement, performance profiles) go to
 ``summary.md``, ``summary.json`` and figures in the output folder, and with
 ``--results-page docs/results.md`` into that page's sweep block. Results: docs/results.md.
+
+Every setting is checked before any work (one line naming the field and what it allows). The
+exit status is 0 only when every cell of the grid is done; else 1, after the summary of the
+cells that are, with one line per cell that is not: failed (the error) or busy (another run
+into the same folder holds it; rerun when that one ends).
 """
 
 from __future__ import annotations
@@ -45,14 +50,25 @@ class Config(SweepConfig):
     reps: int = 2000
     """Bootstrap resamples of every confidence interval."""
 
+    def check(self) -> None:
+        super().check()
+        if self.reps < 1:
+            raise ValueError(f"reps must be an integer >= 1, got {self.reps}")
+
 
 def main(cfg: Config) -> dict:
+    """The sweep and its summary; raises SystemExit(1) after them when a cell of the grid is
+    not done (run_sweep has printed each, with why)."""
     sweep = run_sweep(cfg)
-    command = "python examples/sweep.py " + shlex.join(sys.argv[1:])
-    summary = write_summary(cfg.output_dir, reps=cfg.reps, command=command.strip())
-    print(summary["markdown"])
-    if cfg.results_page is not None:
-        update_results_page(cfg.results_page, summary["markdown"], block=cfg.results_block)
+    summary = None
+    if len(sweep["not_done"]) < sweep["cells"]:  # no finished cell: nothing to summarize
+        command = "python examples/sweep.py " + shlex.join(sys.argv[1:])
+        summary = write_summary(cfg.output_dir, reps=cfg.reps, command=command.strip())
+        print(summary["markdown"])
+        if cfg.results_page is not None:
+            update_results_page(cfg.results_page, summary["markdown"], block=cfg.results_block)
+    if sweep["not_done"]:
+        raise SystemExit(1)
     return {"sweep": sweep, "summary": summary}
 
 

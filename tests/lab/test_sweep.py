@@ -337,12 +337,133 @@ def test_a_serial_sweep_resumes_reports_failures_and_writes_its_summary(tmp_path
         result = json.loads(path.read_text())
         del result["config"]["train.fast"], result["config"]["augment_p"]
         path.write_text(json.dumps(result))
+        (path.parent / "manifest.json").unlink()  # cells had none then
         folder_config = json.loads((path.parent / "config.json").read_text())
         del folder_config["train.fast"]
         (path.parent / "config.json").write_text(json.dumps(folder_config))
     third = run_sweep(dataclasses.replace(cfg, learners=("crr",)))
     assert third["runs"][-1]["computed"] == [] and len(third["runs"][-1]["found_done"]) == 3
     assert [r["grid"]["learners"] for r in third["runs"]] == [["crr", "bc_mse"]] * 2 + [["crr"]]
+
+
+ONE = {"learners": ("crr",), "variants": ("none",)}  # one task, one learner: one cell
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"seeds": (-1,)}, "seeds [-1] are negative; choose integers >= 0"),
+        ({"seeds": (0, 0)}, "seeds (0, 0) name 0 more than once; name each once"),
+        ({"seeds": ()}, "seeds is empty; name one or more, integers >= 0"),
+        ({"learners": ("crr", "crr")}, "learners ('crr', 'crr') name crr more than once"),
+        ({"train.steps": 0}, "train.steps must be an integer >= 1, got 0"),
+        ({"eval_episodes": 0}, "eval_episodes must be an integer >= 1, got 0"),
+        ({"train.num_cells": (16, 0)}, "train.num_cells must be one or more integers >= 1"),
+        ({"augment_p": 1.5}, "augment_p must be in [0, 1], got 1.5"),
+        (
+            {"tasks": ("noisy_point_mass",), "variants": ("oracle",)},
+            "the grid has no cell: variants ['oracle'] apply to none of tasks ['noisy_point_mass']",
+        ),
+    ],
+)
+def test_every_input_is_checked_in_one_line_before_any_work(tmp_path, values, message):
+    out = tmp_path / "sweep"
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}") as err:
+        run_sweep(quick(out, **{**ONE, **values}))
+    assert "\n" not in str(err.value)
+    assert not out.exists()  # refused before any stage ran
+
+
+def test_an_output_dir_that_is_a_file_is_named(tmp_path):
+    file = tmp_path / "taken"
+    file.write_text("")
+    for out, what in ((file, "is a file"), (file / "sweep", f"is below the file {file}")):
+        message = f"output_dir={str(out)!r} {what}, not a folder; choose another --output-dir"
+        with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+            run_sweep(quick(out, **ONE))
+
+
+def test_a_damaged_cell_result_is_named_and_computed_again(tmp_path, capsys):
+    cfg = quick(tmp_path, **ONE)
+    cell = Cell("point_mass", 0, "crr", "none")
+    path = cell.folder(tmp_path) / "result.json"
+    first = run_sweep(cfg)["runs"][-1]
+    assert first["computed"] == [cell.name] and (path.parent / "manifest.json").exists()
+    good = json.loads(path.read_text())
+    text = path.read_text()
+    damages = {
+        "truncated": (text[: len(text) // 2], "result.json has"),
+        "emptied": ("{}", "result.json has 2 bytes"),
+        "emptied, no manifest": ("{}", "result.json lacks ['cell', 'returns']"),
+        "cut, no manifest": (text[:10], "result.json does not parse (JSONDecodeError"),
+    }
+    for what, (damaged, problem) in damages.items():
+        path.write_text(damaged)
+        if "no manifest" in what:
+            (path.parent / "manifest.json").unlink()
+        capsys.readouterr()
+        run = run_sweep(cfg)
+        err = capsys.readouterr().err
+        assert f"cell {cell.name} at {path} is damaged: {problem}" in err, what
+        assert run["runs"][-1]["computed"] == [cell.name] and not run["not_done"], what
+        again = json.loads(path.read_text())  # the cell's stages load: the same numbers
+        assert again["returns"] == good["returns"] and again["config"] == good["config"], what
+    assert returns(tmp_path)  # the aggregates read it
+
+
+def _hold(folder: Path) -> subprocess.Popen:
+    """Another process holding ``folder``'s lock, as a second run computing there would."""
+    folder.mkdir(parents=True, exist_ok=True)
+    code = (
+        "import fcntl, os, sys, time\n"
+        f"f = open({str(folder / '.lock')!r}, 'a+')\n"
+        "fcntl.flock(f, fcntl.LOCK_EX); f.write(str(os.getpid())); f.flush()\n"
+        "print('held', flush=True); time.sleep(120)\n"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+def _example():
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import sweep as example  # examples/sweep.py
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    return example
+
+
+def test_a_cell_another_run_holds_is_busy_not_failed_and_the_exit_status_says_so(tmp_path, capsys):
+    example = _example()
+    base = quick(tmp_path, **{**ONE, "learners": ("crr", "bc_mse")})
+    fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
+    cfg = example.Config(**fields, reps=50)
+    held = Cell("point_mass", 0, "bc_mse", "none")
+    holder = _hold(held.folder(tmp_path))
+    try:
+        with pytest.raises(SystemExit) as code:
+            example.main(cfg)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert code.value.code == 1
+    sweep = json.loads((tmp_path / "sweep.json").read_text())
+    run = sweep["runs"][-1]
+    assert run["failures"] == {} and list(run["busy"]) == [held.name]
+    assert run["computed"] == ["point_mass/seed-0/crr-none"]
+    err = capsys.readouterr().err
+    assert f"1 of 2 cells not done:\n  {held.name}: busy: {held.folder(tmp_path)} is in use" in err
+    # The other run gone, a rerun computes the busy cell and exits 0.
+    assert example.main(cfg)["sweep"]["not_done"] == {}
+
+    # A cell that fails: exit 1, the cell and its error in one line.
+    failing = Cell("point_mass", 0, "crr", "edas")
+    Stages(failing.folder(tmp_path), {"something": "else"}).run("x", lambda: 1)
+    with pytest.raises(SystemExit):
+        example.main(dataclasses.replace(cfg, variants=("none", "edas")))
+    err = capsys.readouterr().err
+    assert f"  {failing.name}: failed: ValueError: {failing.folder(tmp_path)} holds stages" in err
 
 
 @pytest.mark.slow

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
 import time
+from pathlib import Path
 
 import torch
 from torchrl.record.loggers import get_logger
@@ -28,14 +28,23 @@ from torchrl_edas.experiments.pipeline import (
 )
 from torchrl_edas.experiments.recipes import RECIPES
 from torchrl_edas.experiments.seeds import Seeds
-from torchrl_edas.experiments.stages import Stages, load_stage, seed_everything
+from torchrl_edas.experiments.stages import (
+    MANIFEST,
+    Stages,
+    atomic_folder,
+    load_stage,
+    seed_everything,
+    write_manifest,
+)
 from torchrl_edas.experiments.sweep.config import (
     _IMITATION,
     RESULT,
+    Busy,
     Cell,
     SweepConfig,
     _cell_config,
     _defaults,
+    _read_result,
     _settings,
     _shared_folder,
 )
@@ -61,11 +70,8 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
     recipe = RECIPES[task]
     keys = list(recipe.state_keys)
     folder = _shared_folder(cfg.output_dir, task, seed)
-    stages = Stages(
-        folder,
-        {"task": task, **_settings(cfg, cfg.SHARED)},
-        seed=seed,
-        defaults=_defaults(cfg),
+    stages = _stages(
+        folder, {"task": task, **_settings(cfg, cfg.SHARED)}, seed=seed, defaults=_defaults(cfg)
     )
     data = stages.run(
         "dataset", lambda: recipe.dataset(cfg.num_trajectories, seed=seed), kind="tensordict"
@@ -102,15 +108,20 @@ def run_shared(cfg: SweepConfig, task: str, seed: int) -> float:
 
 def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
     """Trains and evaluates one cell (its shared stages must have finished: :func:`run_shared`)
-    and writes its ``result.json``; a cell that has one is returned as it is.
+    and writes its ``result.json`` with a ``manifest.json`` of it (:func:`_write_result`); a
+    cell whose result is whole is returned as it is, a damaged one is computed again (its
+    stages load: the same numbers).
+
+    Raises:
+        Busy: another run holds the cell's folder (or its shared stages' folder).
 
     Returns:
         ``{"cell", "returns": {split: {"success", "normalized_return"}}, "seconds",
         "timings", "pid", "config"}``.
     """
     folder = cell.folder(cfg.output_dir)
-    if (folder / RESULT).exists():
-        return json.loads((folder / RESULT).read_text())
+    if (done := _read_result(cell, cfg.output_dir)[0]) is not None:
+        return done
     start = time.perf_counter()
     torch.set_num_threads(cfg.num_threads)
     seed_everything(cell.seed)
@@ -136,7 +147,12 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         )  # fmt: skip
     ratio = 0.0 if cell.learner in _IMITATION else cfg.train.relabel_ratio
     config = _cell_config(cfg, cell)
-    stages = Stages(folder, config, seed=cell.seed, defaults=_defaults(cfg))
+    stages = _stages(folder, config, seed=cell.seed, defaults=_defaults(cfg))
+    # Under the lock: a run that held it may have finished the cell meanwhile.
+    if (done := _read_result(cell, cfg.output_dir)[0]) is not None:
+        return done
+    for name in (MANIFEST, RESULT):  # a damaged result goes before anything is recomputed
+        (folder / name).unlink(missing_ok=True)
     task = recipe.task()
     evaluators = recipe.evaluators(
         task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cell.seed
@@ -170,5 +186,28 @@ def run_cell(cfg: SweepConfig, cell: Cell) -> dict:
         "pid": os.getpid(),
         "config": config,
     }
-    write_json(folder / RESULT, result)  # whole or not at all: the mark of a finished cell
+    _write_result(folder, result)
     return result
+
+
+def _stages(folder: Path, config: dict, **kwargs) -> Stages:
+    """:class:`Stages` of ``folder``; a folder another run holds (the RuntimeError of its
+    lock, the only one Stages raises) is :class:`Busy`."""
+    try:
+        return Stages(folder, config, **kwargs)
+    except RuntimeError as err:
+        raise Busy(str(err)) from None
+
+
+def _write_result(folder: Path, result: dict) -> None:
+    """Writes ``folder/result.json`` and its ``manifest.json`` (the stages'
+    :func:`write_manifest`), made together in a temporary folder (:func:`atomic_folder`),
+    then moved in, the manifest last: each file is whole or absent, and a result that
+    lost its manifest still parses (read as a result from before cells had one)."""
+    staging = folder / ".result"
+    with atomic_folder(staging) as tmp:
+        write_json(tmp / RESULT, result)
+        write_manifest(tmp)
+    os.replace(staging / RESULT, folder / RESULT)
+    os.replace(staging / MANIFEST, folder / MANIFEST)
+    staging.rmdir()

@@ -6,12 +6,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import sys
 from pathlib import Path
 from typing import Any, ClassVar
 
 from torchrl_edas.experiments.config import CertifiedConfig, example_training
 from torchrl_edas.experiments.recipes import RECIPES
-from torchrl_edas.experiments.stages import config_differences
+from torchrl_edas.experiments.stages import MANIFEST, check_manifest, config_differences
 from torchrl_edas.experiments.training import LEARNERS, TrainConfig
 
 VARIANTS = ("none", "edas", "edas_learned", "edas_valid", "oracle")
@@ -20,7 +21,7 @@ VARIANTS = ("none", "edas", "edas_learned", "edas_valid", "oracle")
 _IMITATION = ("bc", "bc_mse")
 RESULT = "result.json"
 
-__all__ = ["REFUSED", "VARIANTS", "Cell", "SweepConfig", "grid", "sweep_training"]
+__all__ = ["REFUSED", "VARIANTS", "Busy", "Cell", "SweepConfig", "grid", "sweep_training"]
 
 
 def sweep_training(**changes: Any) -> TrainConfig:
@@ -124,8 +125,11 @@ class SweepConfig(CertifiedConfig):
     )
 
     def check(self) -> None:
-        """Raises a ValueError naming the first unknown task, variant, learner or engine, or
-        the first field of :data:`REFUSED` set away from its default.
+        """Raises a ValueError, in one line naming the field and what it allows, for the first
+        unknown, empty or repeated task, variant, learner or seed, a negative seed, a budget
+        below 1 (``train.steps``, ``eval_episodes``, ...), an ``augment_p`` outside [0, 1], an
+        unknown engine, a grid with no cell, an ``output_dir`` that cannot be a folder, or the
+        first field of :data:`REFUSED` set away from its default: before any work is done.
 
         Examples:
             >>> SweepConfig(learners=("crr", "ppo")).check()  # doctest: +ELLIPSIS
@@ -136,20 +140,35 @@ class SweepConfig(CertifiedConfig):
             Traceback (most recent call last):
             ...
             ValueError: train.learner='iql' means nothing in a sweep: the grid names ...
+            >>> SweepConfig(seeds=(0, 0)).check()
+            Traceback (most recent call last):
+            ...
+            ValueError: seeds (0, 0) name 0 more than once; name each once
         """
         for name, given, known in (
             ("tasks", self.tasks, tuple(RECIPES)),
             ("variants", self.variants, VARIANTS),
             ("learners", self.learners, LEARNERS),
+            ("seeds", self.seeds, None),
         ):
-            if unknown := [g for g in given if g not in known]:
-                raise ValueError(f"unknown {name} {unknown}; choose from {known}")
+            allowed = "integers >= 0" if known is None else f"from {known}"
+            if not given:
+                raise ValueError(f"{name} is empty; name one or more, {allowed}")
+            if twice := sorted({g for g in given if given.count(g) > 1}, key=given.index):
+                raise ValueError(
+                    f"{name} {tuple(given)} name {', '.join(map(str, twice))} more than once; "
+                    "name each once"
+                )
+            if known is None:
+                if negative := [g for g in given if g < 0]:
+                    raise ValueError(f"seeds {negative} are negative; choose {allowed}")
+            elif unknown := [g for g in given if g not in known]:
+                raise ValueError(f"unknown {name} {unknown}; choose {allowed}")
+        _check_budgets(self)
         if self.engine not in ("ray", "serial"):
             raise ValueError(f"engine must be 'ray' or 'serial', got {self.engine!r}")
         if self.engine == "serial" and self.address is not None:
             raise ValueError(f"address={self.address!r} needs engine='ray'")
-        if self.retries < 0:
-            raise ValueError(f"retries must be >= 0, got {self.retries}")
         default = type(self)()
         for name, why in REFUSED.items():
             if (value := _value(self, name)) != (was := _value(default, name)):
@@ -157,6 +176,51 @@ class SweepConfig(CertifiedConfig):
                     f"{name}={value!r} means nothing in a sweep: {why}; leave it at its "
                     f"default {was!r}"
                 )
+        if not _cells(self):
+            raise ValueError(
+                f"the grid has no cell: variants {list(self.variants)} apply to none of tasks "
+                f"{list(self.tasks)} (oracle: a task with a known symmetry; edas_learned: one "
+                "that certifies; edas_valid: a maze); add a variant or a task"
+            )
+        _check_output_dir(self.output_dir)
+
+
+class Busy(RuntimeError):
+    """A cell (or its shared stages) that another run holds (its folder's lock): skipped by
+    this run and reported as busy, not as a failure; a later run finds it done."""
+
+
+# The fields check bounds below, with their least value (None allowed where the field's
+# type allows it).
+_AT_LEAST = {
+    "num_trajectories": 1, "dynamics_steps": 1, "bound_steps": 1, "held_out": 1,
+    "ensemble": 1, "train.steps": 1, "train.batch_size": 1, "eval_episodes": 1,
+    "eval_steps": 1, "num_threads": 1, "workers": 0, "retries": 0,
+}  # fmt: skip
+
+
+def _check_budgets(cfg: SweepConfig) -> None:
+    for name, least in _AT_LEAST.items():
+        value = _value(cfg, name)
+        if value is not None and value < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {value}")
+    if not cfg.train.num_cells or min(cfg.train.num_cells) < 1:
+        raise ValueError(
+            f"train.num_cells must be one or more integers >= 1, got {cfg.train.num_cells}"
+        )
+    if not 0.0 <= cfg.augment_p <= 1.0:
+        raise ValueError(f"augment_p must be in [0, 1], got {cfg.augment_p}")
+
+
+def _check_output_dir(output_dir: str) -> None:
+    """Raises if ``output_dir``, or the nearest of its parents that exists, is not a folder."""
+    path = Path(output_dir)
+    at = next((p for p in (path, *path.parents) if p.exists()), None)
+    if at is not None and not at.is_dir():
+        what = "is a file" if at == path else f"is below the file {at}"
+        raise ValueError(
+            f"output_dir={output_dir!r} {what}, not a folder; choose another --output-dir"
+        )
 
 
 REFUSED: dict[str, str] = {
@@ -216,6 +280,10 @@ def grid(cfg: SweepConfig) -> list[Cell]:
         noisy_point_mass/seed-0/crr-none
     """
     cfg.check()
+    return _cells(cfg)
+
+
+def _cells(cfg: SweepConfig) -> list[Cell]:
     return [
         Cell(task, seed, learner, variant)
         for task in cfg.tasks
@@ -250,16 +318,52 @@ def _cell_config(cfg: SweepConfig, cell: Cell) -> dict:
     return json.loads(json.dumps(config))  # tuples as the lists a file gives back
 
 
-def _check_done(cfg: SweepConfig, cells: list[Cell]) -> list[Cell]:
-    """The cells of ``cells`` that have a ``result.json`` of this config; raises naming the
+def _read_result(cell: Cell, root: str | Path) -> tuple[dict | None, str | None]:
+    """``(result, None)`` for a cell whose ``result.json`` is whole, ``(None, what is wrong)``
+    for a damaged one, ``(None, None)`` where it has none.
+
+    Whole: its files match the cell's ``manifest.json`` (:func:`write_manifest`'s, made with
+    the result by :func:`_write_result`) and it is a result of this cell. A result from
+    before cells had a manifest is taken as whole when it parses and names this cell.
+    """
+    folder = cell.folder(root)
+    if not (folder / RESULT).exists():
+        return None, None
+    if (folder / MANIFEST).exists() and (problem := check_manifest(folder)) is not None:
+        return None, problem
+    try:
+        result = json.loads((folder / RESULT).read_text())
+    except (OSError, ValueError) as err:
+        return None, f"{RESULT} does not parse ({type(err).__name__}: {err})"
+    if not isinstance(result, dict) or (missing := [k for k in _KEYS if k not in result]):
+        return None, f"{RESULT} lacks {missing if isinstance(result, dict) else list(_KEYS)}"
+    if result["cell"] != dataclasses.asdict(cell):
+        return None, f"{RESULT} is the result of another cell ({result['cell']})"
+    return result, None
+
+
+# What the aggregates read of a result (the oldest results record no config).
+_KEYS = ("cell", "returns")
+
+
+def _check_done(cfg: SweepConfig, cells: list[Cell], *, quiet: bool = False) -> list[Cell]:
+    """The cells of ``cells`` that have a whole ``result.json`` of this config; a damaged one
+    is named (its path, what is wrong) unless ``quiet``, and is not done; raises naming the
     fields if one was made with other settings (a sweep never mixes two configs)."""
     done = []
     for cell in cells:
         path = cell.folder(cfg.output_dir) / RESULT
-        if not path.exists():
+        result, problem = _read_result(cell, cfg.output_dir)
+        if problem is not None and not quiet:
+            print(
+                f"cell {cell.name} at {path} is damaged: {problem}; computing it again",
+                file=sys.stderr,
+                flush=True,
+            )
+        if result is None:
             continue
         # Results written before the config was recorded in them carry none to compare.
-        old = json.loads(path.read_text()).get("config")
+        old = result.get("config")
         new = _cell_config(cfg, cell)
         if old is not None and (differ := config_differences(old, new, _defaults(cfg))):
             # A cell recorded when the training settings were flat fields (steps, not
