@@ -170,7 +170,8 @@ def test_a_sweep_folder_recorded_with_flat_training_fields_is_refused_by_field(t
     old |= {"num_trajectories": 4, "dynamics_steps": 20, "bound_steps": 10, "held_out": 2}
     old |= {"ensemble": 2, "steps": 5, "batch_size": 32, "num_cells": [16]}
     old |= {"relabel_ratio": 0.5, "eval_episodes": 2, "augment_p": 1.0, "fast": False}
-    path.write_text(json.dumps({"cell": {}, "returns": {}, "config": old | {"lr": 3e-4}}))
+    cell = {k: old[k] for k in ("task", "seed", "learner", "variant")}  # a result of this cell
+    path.write_text(json.dumps({"cell": cell, "returns": {}, "config": old | {"lr": 3e-4}}))
     # The flat names it has and the new ones it lacks at another value than their default
     flat = "'batch_size', 'fast', 'lr', 'num_cells', 'relabel_ratio', 'steps'"
     fields = f"[{flat}, 'train.batch_size', 'train.num_cells', 'train.steps']"
