@@ -1,20 +1,22 @@
 """A sweep's results as the field reports them: rliable's aggregates (Agarwal et al., 2021).
 
 Per task, learner and variant the interquartile mean (IQM) of the normalized returns over
-seeds, with a 95% stratified-bootstrap confidence interval; per task and learner the
+seeds (of fewer than 4 runs the plain mean, which the tables mark), with a 95%
+stratified-bootstrap confidence interval; per task and learner the
 probability that EDAS improves on no augmentation (a run of one beating a run of the other);
 the same over all tasks at once (tasks as the bootstrap's strata); and performance profiles
 (the share of runs above each return). Tables and figures for docs/results.md are written
-from these numbers (:func:`write_summary`), never typed by hand. Needs the ``sweep`` extra
-(rliable).
+from these numbers (:func:`write_summary`), never typed by hand. Each interval is drawn from
+its own seed, a hash of the row's name and ``seed``, so a row's interval does not move when
+cells are added to the grid or taken from it. Needs the ``sweep`` extra (rliable).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import re
-import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,6 +29,10 @@ __all__ = ["aggregate", "collect", "summary_markdown", "update_results_page", "w
 
 SPLITS = ("test", "train")
 TAUS = np.linspace(0.0, 1.0, 21)
+# rliable's IQM (scipy's trim_mean, 0.25) drops int(0.25 * n) of the n scores at each end:
+# none below 4, where the "IQM" is the mean.
+IQM_MIN_RUNS = 4
+MEAN_MARK = "\N{DAGGER}"
 
 
 def collect(output_dir: str | Path, grid: dict | None = None) -> list[dict]:
@@ -54,16 +60,28 @@ def _rliable():
 
 
 @contextlib.contextmanager
-def _numpy_seed(seed: int) -> Iterator[None]:
-    # rliable's performance profiles and its paired bootstrap (probability of improvement)
-    # draw from numpy's global generator whatever random_state says: seeded here, and given
-    # back as it was, so the same results give the same intervals.
+def _numpy_state() -> Iterator[None]:
+    """Gives numpy's global generator back as it was: the intervals reseed it."""
     state = np.random.get_state()  # noqa: NPY002
-    np.random.seed(seed)  # noqa: NPY002
     try:
         yield
     finally:
         np.random.set_state(state)  # noqa: NPY002
+
+
+def row_seed(seed: int, *name: str) -> int:
+    """The seed of the bootstrap of the row ``name`` (split, statistic, task, learner,
+    variant): a stable hash of both (Python's ``hash`` of a string changes from one process
+    to the next), so a row draws the same whatever other rows are computed.
+
+    Examples:
+        >>> row_seed(0, "test", "iqm", "a", "crr", "none") == row_seed(0, "test", "iqm", "a", "crr", "none")
+        True
+        >>> row_seed(0, "test", "iqm", "a", "crr", "none") == row_seed(1, "test", "iqm", "a", "crr", "none")
+        False
+    """  # noqa: E501
+    digest = hashlib.blake2b(json.dumps([seed, *name]).encode(), digest_size=4).digest()
+    return int.from_bytes(digest, "little")
 
 
 def _scores(results: Sequence[dict], split: str) -> dict[tuple[str, str, str], dict[int, float]]:
@@ -81,40 +99,52 @@ def aggregate(
 ) -> dict[str, Any]:
     """rliable's aggregates of ``results`` (:func:`collect`'s), for each split.
 
+    Every interval is rliable's bootstrap seeded with :func:`row_seed` of ``seed`` and the
+    row's name, so a row's interval depends on its own scores only, not on which other cells
+    the grid holds. rliable 1.2.0 draws its resamples from numpy's global generator whatever
+    ``random_state`` it is given: that generator is reseeded for each row and given back as it
+    was.
+
     Returns:
-        ``{split: {"cells": [{"task", "learner", "variant", "seeds", "iqm", "ci"}],
+        ``{split: {"cells": [{"task", "learner", "variant", "seeds", "runs", "iqm", "ci"}],
         "improvement": [{"task", "learner", "variant", "p", "ci"}], "overall": [...]
         (the same two over all tasks, ``task: "all"``), "profiles": {"taus", "<learner>/
-        <variant>": {"profile", "ci"}}}}``. ``improvement`` is P(variant > ``baseline``)
-        for every other variant; "overall" rows only use the seeds every task has.
+        <variant>": {"profile", "ci"}}}}``. ``runs`` counts the scores an IQM is over (seeds
+        x tasks); below ``IQM_MIN_RUNS`` (4) the IQM is their mean. ``improvement`` is
+        P(variant > ``baseline``) for every other variant; "overall" rows only use the seeds
+        every task has.
 
     Examples:
         >>> cells = [{"cell": {"task": "t", "learner": "crr", "variant": v, "seed": s},
         ...           "returns": {split: {"normalized_return": r + s / 10} for split in SPLITS}}
         ...          for v, r in (("none", 0.1), ("edas", 0.5)) for s in range(3)]
         >>> agg = aggregate(cells, reps=200)
-        >>> [(row["variant"], round(row["iqm"], 2)) for row in agg["test"]["cells"]]
-        [('edas', 0.6), ('none', 0.2)]
+        >>> [(row["variant"], round(row["iqm"], 2), row["runs"]) for row in agg["test"]["cells"]]
+        [('edas', 0.6, 3), ('none', 0.2, 3)]
         >>> agg["test"]["improvement"][0]["p"]
         1.0
+        >>> alone = aggregate(cells[:3], reps=200)  # the grid without edas: none's row is kept
+        >>> alone["test"]["cells"][0] == agg["test"]["cells"][1]
+        True
     """
-    with _numpy_seed(seed):
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(f"aggregate's seed must be an int, got {seed!r}")
+    with _numpy_state():
         return _aggregate(results, reps=reps, seed=seed, baseline=baseline)
 
 
 def _aggregate(results: Sequence[dict], *, reps: int, seed: int, baseline: str) -> dict:
     library, metrics = _rliable()
-    rng = np.random.RandomState(seed)
     out: dict[str, Any] = {}
 
     def iqm(x: np.ndarray) -> np.ndarray:
         return np.array([metrics.aggregate_iqm(x)])
 
-    def interval(arrays: dict[str, Any], func) -> tuple[dict, dict]:
-        with warnings.catch_warnings():
-            # arch deprecates the RandomState that rliable hands it; the numbers are the same.
-            warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-            return library.get_interval_estimates(arrays, func, reps=reps, random_state=rng)
+    def interval(arrays: dict[str, Any], func, *name: str) -> tuple[dict, dict]:
+        # rliable ignores random_state (its resamples call np.random.choice): the global
+        # generator is seeded here, per row, and none is passed (arch deprecates it).
+        np.random.seed(row_seed(seed, split, *name))  # noqa: NPY002
+        return library.get_interval_estimates(arrays, func, reps=reps)
 
     for split in SPLITS:
         scores = _scores(results, split)
@@ -124,8 +154,8 @@ def _aggregate(results: Sequence[dict], *, reps: int, seed: int, baseline: str) 
         for task, learner, variant in sorted(scores):
             by_seed = scores[(task, learner, variant)]
             arr = np.array([by_seed[s] for s in sorted(by_seed)])[:, None]
-            point, ci = interval({"x": arr}, iqm)
-            cells.append(_row(task, learner, variant, point["x"][0], ci["x"][:, 0], by_seed))
+            point, ci = interval({"x": arr}, iqm, "iqm", task, learner, variant)
+            cells.append(_row(task, learner, variant, point["x"][0], ci["x"][:, 0], arr, by_seed))
         for task in [*tasks, "all"]:
             for learner, variant in pairs:
                 if variant == baseline:
@@ -135,10 +165,11 @@ def _aggregate(results: Sequence[dict], *, reps: int, seed: int, baseline: str) 
                     continue
                 if task == "all":
                     for v in (variant, baseline):
-                        p, c = interval({"x": arrays[v]}, iqm)
-                        overall.append(_row("all", learner, v, p["x"][0], c["x"][:, 0]))
+                        p, c = interval({"x": arrays[v]}, iqm, "iqm", "all", learner, v)
+                        overall.append(_row("all", learner, v, p["x"][0], c["x"][:, 0], arrays[v]))
                 pair = {"p": (arrays[variant], arrays[baseline])}
-                point, ci = interval(pair, metrics.probability_of_improvement)
+                name = ("improvement", task, learner, variant, baseline)
+                point, ci = interval(pair, metrics.probability_of_improvement, *name)
                 improvement.append(
                     {"task": task, "learner": learner, "variant": variant,
                      "p": float(np.ravel(point["p"])[0]),
@@ -150,11 +181,12 @@ def _aggregate(results: Sequence[dict], *, reps: int, seed: int, baseline: str) 
             for arr in [_arrays(scores, tasks, learner).get(v)]
             if arr is not None
         }
-        profile, profile_ci = library.create_performance_profile(everything, TAUS, reps=reps)
-        profiles = {
-            name: {"profile": profile[name].tolist(), "ci": profile_ci[name].tolist()}
-            for name in everything
-        }
+        profiles = {}
+        for key, arr in everything.items():
+            # One profile per call: in one call each draws after the ones before it.
+            np.random.seed(row_seed(seed, split, "profile", key))  # noqa: NPY002
+            profile, profile_ci = library.create_performance_profile({key: arr}, TAUS, reps=reps)
+            profiles[key] = {"profile": profile[key].tolist(), "ci": profile_ci[key].tolist()}
         out[split] = {
             "cells": cells,
             "improvement": improvement,
@@ -164,9 +196,9 @@ def _aggregate(results: Sequence[dict], *, reps: int, seed: int, baseline: str) 
     return out
 
 
-def _row(task, learner, variant, iqm, ci, by_seed=None) -> dict:
-    row = {"task": task, "learner": learner, "variant": variant, "iqm": float(iqm)}
-    row["ci"] = [float(v) for v in ci]
+def _row(task, learner, variant, iqm, ci, scores, by_seed=None) -> dict:
+    row = {"task": task, "learner": learner, "variant": variant, "runs": int(np.size(scores))}
+    row["iqm"], row["ci"] = float(iqm), [float(v) for v in ci]
     if by_seed is not None:
         row["seeds"] = {str(s): by_seed[s] for s in sorted(by_seed)}
     return row
@@ -194,13 +226,36 @@ def _arrays(scores: dict, tasks: list[str], learner: str) -> dict[str, np.ndarra
 
 
 def _fmt(row: dict) -> str:
-    return f"{row['iqm']:.2f} [{row['ci'][0]:.2f}, {row['ci'][1]:.2f}]"
+    mark = MEAN_MARK if row["runs"] < IQM_MIN_RUNS else ""
+    return f"{row['iqm']:.2f}{mark} [{row['ci'][0]:.2f}, {row['ci'][1]:.2f}]"
+
+
+MEAN_NOTE = (
+    f"{MEAN_MARK} the mean of fewer than {IQM_MIN_RUNS} runs: an IQM drops a quarter of the "
+    f"runs at each end, none of fewer than {IQM_MIN_RUNS}."
+)
 
 
 def summary_markdown(agg: dict, *, sweep: dict | None = None, command: str = "") -> str:
     """The tables of ``agg`` (:func:`aggregate`'s) as markdown: per task, learner x variant
     IQM [95% CI] of the test and train returns and P(variant > none) on test; then the same
-    over all tasks."""
+    over all tasks. An IQM of fewer than 4 runs, their mean, is marked ``\N{DAGGER}`` and
+    the table says so below it.
+
+    Examples:
+        >>> cells = [{"cell": {"task": "t", "learner": "crr", "variant": "none", "seed": s},
+        ...           "returns": {split: {"normalized_return": s / 10} for split in SPLITS}}
+        ...          for s in range(3)]
+        >>> print(summary_markdown(aggregate(cells, reps=100)))
+        **`t`**: IQM of the normalized return over seeds [95% CI]
+        <BLANKLINE>
+        | learner | test none | train none |
+        |---|---|---|
+        | crr | 0.10\N{DAGGER} [0.00, 0.17] | 0.10\N{DAGGER} [0.03, 0.20] |
+        <BLANKLINE>
+        \N{DAGGER} the mean of fewer than 4 runs: an IQM drops a quarter of the runs at each end, none of fewer than 4.
+        <BLANKLINE>
+    """  # noqa: E501
     lines = []
     if command:
         lines += [f"Generated by `{command}` from the sweep's `result.json` files.", ""]
@@ -220,6 +275,7 @@ def summary_markdown(agg: dict, *, sweep: dict | None = None, command: str = "")
         title = "All tasks (tasks as strata)" if task == "all" else f"`{task}`"
         head = [f"test {v}" for v in variants] + [f"P({v} > none), test" for v in others]
         head += [f"train {v}" for v in variants]
+        start = len(lines)
         lines += [f"**{title}**: IQM of the normalized return over seeds [95% CI]", ""]
         lines += ["| learner | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
         learners = sorted({lr for t, lr, _ in index if t == task})
@@ -243,6 +299,8 @@ def summary_markdown(agg: dict, *, sweep: dict | None = None, command: str = "")
             ]
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
+        if MEAN_MARK in "".join(lines[start:]):
+            lines += [MEAN_NOTE, ""]
     return "\n".join(lines)
 
 
