@@ -25,7 +25,14 @@ import numpy as np
 
 from torchrl_edas.experiments.files import write_json
 
-__all__ = ["aggregate", "collect", "summary_markdown", "update_results_page", "write_summary"]
+__all__ = [
+    "aggregate",
+    "collect",
+    "row_seed",
+    "summary_markdown",
+    "update_results_page",
+    "write_summary",
+]
 
 SPLITS = ("test", "train")
 TAUS = np.linspace(0.0, 1.0, 21)
@@ -336,10 +343,13 @@ def _sweep_line(sweep: dict) -> str:
     )
 
 
-def write_summary(output_dir: str | Path, *, reps: int = 2000, command: str = "") -> dict:
+def write_summary(
+    output_dir: str | Path, *, reps: int = 2000, seed: int = 0, command: str = ""
+) -> dict:
     """Aggregates the sweep in ``output_dir`` (the cells of the grid its ``sweep.json`` names,
-    where there is one) and writes ``summary.json``, ``summary.md`` and the figures
-    (``iqm.png``, ``profiles.png``, each next to a JSON of its numbers) there.
+    where there is one; ``seed``: :func:`aggregate`'s) and writes ``summary.json``,
+    ``summary.md`` and the figures (``iqm.png``, ``profiles.png``, each next to a JSON of
+    its numbers) there.
 
     Returns:
         :func:`aggregate`'s dict, with ``"markdown"``.
@@ -352,7 +362,7 @@ def write_summary(output_dir: str | Path, *, reps: int = 2000, command: str = ""
     results = collect(output_dir, None if sweep is None else sweep["grid"])
     if not results:
         raise FileNotFoundError(f"no finished cell (result.json) below {output_dir}")
-    agg = aggregate(results, reps=reps)
+    agg = aggregate(results, reps=reps, seed=seed)
     markdown = summary_markdown(agg, sweep=sweep, command=command)
     write_json(output_dir / "summary.json", agg, indent=1)
     (output_dir / "summary.md").write_text(markdown)
