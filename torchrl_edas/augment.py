@@ -11,7 +11,13 @@ from torchrl.envs.transforms import Transform
 
 from torchrl_edas.bounds import TranslationBounds, uniform_offsets
 from torchrl_edas.data import flatten, unflatten
-from torchrl_edas.goals import check_goal_keys, checked_goal, dims_count, dims_list
+from torchrl_edas.goals import (
+    GOAL_CHECK_MIN_ROWS,
+    check_goal_keys,
+    checked_goal,
+    dims_count,
+    dims_list,
+)
 from torchrl_edas.utils import key_str
 from torchrl_edas.validity import ValidityCheck
 
@@ -41,8 +47,9 @@ class EquivariantAugment(Transform):
             where they are. Left unset, a batch with an entry whose name contains ``goal``
             is refused, naming it: translating the states of a goal-conditioned dataset
             and not its goals breaks it, so that takes an explicit ``{}``. The first batch
-            is checked for goals that track other coordinates than those they are mapped to
-            (a warning with the numbers: :func:`~torchrl_edas.goals.check_goal_keys`).
+            of 64 rows or more is checked for goals that track other coordinates than those
+            they are mapped to (a warning with the numbers:
+            :func:`~torchrl_edas.goals.check_goal_keys`).
         p: the probability that an element is translated; the others pass through unchanged.
         traj_key: when given, all elements of the batch that share a value of this key (a
             trajectory id, e.g. ``("collector", "traj_ids")`` for a ``SliceSampler``) share one
@@ -189,8 +196,8 @@ class EquivariantAugment(Transform):
         self.register_buffer("low", low)
         self.register_buffer("high", high)
         self._sequences_checked = False
-        # The first batch is checked for goals that do not track their state (once: a check
-        # reads every row it is given).
+        # The first batch of at least GOAL_CHECK_MIN_ROWS rows is checked for goals that do
+        # not track their state (once: a check reads every row it is given).
         self._goals_given, self._goals_checked = goal_keys_given, False
         # augment() translates whole datasets, stored trajectory after trajectory by nature.
         self._check_slices = True
@@ -321,7 +328,7 @@ class EquivariantAugment(Transform):
             self._refuse_unmapped_goals(tensordict)
         if self.traj_key is None and not self._sequences_checked:
             self._warn_if_sequences(tensordict)
-        if not self._goals_checked:
+        if not self._goals_checked and tensordict.numel() >= GOAL_CHECK_MIN_ROWS:
             check_goal_keys(tensordict.reshape(-1), self._goals_given)
             self._goals_checked = True
         kept = None

@@ -24,6 +24,9 @@ __all__ = [
     "goal_source",
 ]
 
+GOAL_CHECK_MIN_ROWS = 64
+"""Fewer transitions than this are not judged by :func:`check_goal_keys`: the 10% quantiles
+of a handful of distances are noise (random test data of 8 to 16 rows gave ratios of 0.13)."""
 GOAL_CHECK_ROWS = 4096
 """Transitions :func:`check_goal_keys` reads (evenly spaced)."""
 GOAL_TRACKING_RATIO = 0.5
@@ -99,7 +102,8 @@ def check_goal_keys(data: TensorDictBase | ReplayBuffer, goal_keys: Mapping | No
     A goal lives in the state it is mapped to (``{"goal": "position"}``, or ``{"goal":
     ("observation", [0, 1])}``): trajectories head for their goals and relabelled goals are
     states reached later, so the states of a transition come nearer its own goal than the
-    states of other transitions do. Over at most :data:`GOAL_CHECK_ROWS` evenly spaced
+    states of other transitions do. Over at most :data:`GOAL_CHECK_ROWS` evenly spaced (and at
+    least :data:`GOAL_CHECK_MIN_ROWS`: fewer are not judged)
     transitions ``i``, with ``d(i, j) = |goal_i - x_j|`` (Euclidean over the goal's
     coordinates), the *tracking ratio* of coordinates ``x`` is the 10% quantile of ``d(i,
     i)`` over that of ``d(i, j)`` for ``j`` half the rows away: near 0 when ``x`` reaches its
@@ -136,7 +140,7 @@ def check_goal_keys(data: TensorDictBase | ReplayBuffer, goal_keys: Mapping | No
         return
 
     data = stored(data)
-    if len(data) < 2:
+    if len(data) < GOAL_CHECK_MIN_ROWS:
         return
     index = torch.linspace(0, len(data) - 1, min(len(data), GOAL_CHECK_ROWS)).long()
     present = set(data.keys(include_nested=True, leaves_only=True))

@@ -59,9 +59,10 @@ def test_augment_overhead_prints_every_configuration():
         pairs = [(n, "identity") for n in ("draw", "arith", "naive", "edas")]
         pairs += [("edas", "naive"), ("edas", "arith")]
         for (num, den), ratio in zip(pairs, map(float, r[8:]), strict=True):
-            assert ratio == pytest.approx(
-                t[num] / t[den], rel=0.05 / t[den] + 0.05 / t[num], abs=2e-3
-            )
+            # Times printed to 0.1 us (relative errors add up in a ratio), ratios to 0.001.
+            expected = t[num] / t[den]
+            rounding = 0.05 / t[den] + 0.05 / t[num]
+            assert abs(ratio - expected) <= rounding * expected + 5e-4 + 1e-9
     assert "augment(copies=2) holds" in out and "(2.0x the dataset)" in out
 
 
@@ -77,10 +78,11 @@ def test_crr_throughput_times_every_loss_and_its_plain_reference():
     ratio = re.compile(r"^  CRRLoss (eager|loop): (.*)$")
     for m in filter(None, map(ratio.match, out.splitlines())):  # of the printed rates
         for value, other in re.findall(r"([\d.]+)x (\S.*?)(?:,|$)", m[2]):
+            # The rates are printed to 0.1 (each off by up to 0.05: relative errors add up in
+            # a ratio) and the ratio to 0.01 (off by up to 0.005): both bounds, summed.
+            expected = rates["CRRLoss", m[1]] / rates[other, m[1]]
             rounding = 0.05 / rates[other, m[1]] + 0.05 / rates["CRRLoss", m[1]]
-            assert float(value) == pytest.approx(
-                rates["CRRLoss", m[1]] / rates[other, m[1]], rel=rounding, abs=6e-3
-            ), m[0]
+            assert abs(float(value) - expected) <= rounding * expected + 0.005 + 1e-9, m[0]
     assert "CRRLoss / plain CRR eager: eager" in out
     assert "TD3BCLoss / plain TD3BC eager: eager" in out
 
