@@ -168,6 +168,23 @@ def cases(work: Path) -> dict[str, Callable[[], object]]:
         "`save_policy` of a policy that `goal_conditioned_actor` did not build": (
             lambda: save_policy(plain, example, work / "plain.pt")
         ),
+        "`TranslationBounds({'position': {'low': 0, 'high': 1}})` (a pair as a mapping)": (
+            lambda: TranslationBounds({"position": {"low": 0.0, "high": 1.0}})
+        ),
+        "`TranslationBounds.from_dict({'low': ...})` (no `high`)": (
+            lambda: TranslationBounds.from_dict({"low": {"position": [0.0]}})
+        ),
+        "`to_dict()` of bounds whose key holds a `.`": (
+            lambda: TranslationBounds({("a.b", "c"): (0.0, 1.0)}).to_dict()
+        ),
+        "`augment.untranslated()` on online rows whose `position` has 3 entries, not 2": (
+            lambda: EquivariantAugment(pm, goal_keys=goals).untranslated()(
+                walk(8).set("position", torch.zeros(8, 3))
+            )
+        ),
+        "`torchrl_edas.load_policy` of a dict that is no policy": (
+            lambda: load_policy({"weights": 1})
+        ),
         "`rb.dumps()`, then `rb.loads()` into a transform with other keys of the same size": (
             loads_into_other_keys
         ),
