@@ -39,12 +39,14 @@ from torchrl_edas import (
     augment,
     certify_bounds,
     export_policy,
+    exported_signature,
     goal_conditioned_actor,
     load_policy,
     save_policy,
     symmetry_report,
 )
 from torchrl_edas.experiments.stages import Stages
+from torchrl_edas.experiments.training import load_policy as lab_load_policy
 
 ROOT = Path(__file__).resolve().parents[2]  # the repository
 KEYS = ["position", "velocity"]
@@ -156,6 +158,11 @@ def cases(work: Path) -> dict[str, Callable[[], object]]:
         torch.nn.Linear(4, 2), in_keys=["position", "goal"], out_keys=["action"]
     )
 
+    def foreign_program():
+        program = torch.export.export(torch.nn.Linear(2, 2), (torch.zeros(1, 2),))
+        torch.export.save(program, work / "foreign.pt2")
+        exported_signature(work / "foreign.pt2")
+
     return {
         "`OfflineToOnlineReplayBuffer` with the transform on its offline half, without "
         "`transform.untranslated()` on `rb.online_buffer`": online_without_untranslated,
@@ -185,6 +192,13 @@ def cases(work: Path) -> dict[str, Callable[[], object]]:
         "`torchrl_edas.load_policy` of a dict that is no policy": (
             lambda: load_policy({"weights": 1})
         ),
+        "`save_policy(actor, example)` with an example lacking the policy's `goal`": (
+            lambda: save_policy(actor, example.exclude("goal"), work / "nogoal.pt")
+        ),
+        "the lab's `load_policy` of a checkpoint of an unknown format": (
+            lambda: lab_load_policy({"format": 7})
+        ),
+        "`exported_signature` of a program `export_policy` did not write": foreign_program,
         "`rb.dumps()`, then `rb.loads()` into a transform with other keys of the same size": (
             loads_into_other_keys
         ),
