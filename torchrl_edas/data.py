@@ -127,10 +127,10 @@ def transitions(data: TensorDictBase | ReplayBuffer, keys: Sequence[NestedKey]) 
     start = 0
     for part in chunks(out):
         for key in keys:
-            bad = ~torch.isfinite(part.get(key))
-            if bad.any():
-                row = start + int(torch.nonzero(bad.reshape(len(part), -1).any(-1))[0])
-                found.setdefault(key, [0, row])[0] += int(bad.sum())
+            row = first_nonfinite(part.get(key))
+            if row is not None:
+                bad = int((~torch.isfinite(part.get(key))).sum())
+                found.setdefault(key, [0, start + row])[0] += bad
         start += len(part)
     if found:
         key, (count, row) = next(iter(found.items()))
@@ -139,6 +139,21 @@ def transitions(data: TensorDictBase | ReplayBuffer, keys: Sequence[NestedKey]) 
             f"transition {row}"
         )
     return out
+
+
+def first_nonfinite(values: torch.Tensor) -> int | None:
+    """The first row of ``values`` (``[N, ...]``) holding a NaN or an inf, or ``None``.
+
+    Examples:
+        >>> first_nonfinite(torch.tensor([[0.0], [float("nan")], [float("inf")]]))
+        1
+        >>> first_nonfinite(torch.zeros(3, 2)) is None
+        True
+    """
+    bad = ~torch.isfinite(values)
+    if not bad.any():
+        return None
+    return int(torch.nonzero(bad.reshape(len(values), -1).any(-1))[0])
 
 
 def chunks(

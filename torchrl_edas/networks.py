@@ -16,7 +16,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
-from torchrl_edas.data import RunningMoments, chunks
+from torchrl_edas.data import RunningMoments, chunks, first_nonfinite
 from torchrl_edas.goals import check_goal_keys, goal_source
 from torchrl_edas.utils import key_str
 
@@ -98,6 +98,8 @@ def input_statistics(
             # The goal's coordinates are picked chunk by chunk: never a copy of all N.
             part = part if dims is None else part[..., dims]
             _check_finite(part, key if source is None else state, start)
+            if source is not None:  # the goal's own values, which its statistics do not read
+                _check_finite(data.get(key)[start : start + len(part)], key, start)
             moments.update(part.reshape(-1, part.shape[-1]))
             start += len(part)
         locs.append(moments.mean)
@@ -107,13 +109,13 @@ def input_statistics(
 
 
 def _check_finite(part: torch.Tensor, key: NestedKey, start: int) -> None:
-    """NaN or inf would reach the network as a NaN scale: named here, with the row."""
-    bad = ~torch.isfinite(part)
-    if bad.any():
-        row = start + int(torch.nonzero(bad.reshape(len(part), -1).any(-1))[0])
+    """NaN or inf would reach the network (as a NaN scale, or as an input): named here, with
+    the row (``part`` holds the rows from ``start`` on)."""
+    row = first_nonfinite(part)
+    if row is not None:
         raise ValueError(
             f"data[{key_str(key)!r}] holds non-finite values (NaN or inf), first in transition "
-            f"{row}: the inputs' statistics would be NaN"
+            f"{start + row}: the inputs' statistics would be NaN"
         )
 
 

@@ -392,3 +392,13 @@ def test_the_transform_warns_once_of_a_goal_mapped_to_the_wrong_state_key():
                 rb.sample()
         said = [str(w.message) for w in caught if "goal_keys maps" in str(w.message)]
         assert len(said) == expected, said
+
+
+def test_nan_in_a_goal_whose_statistics_are_its_states_is_named():
+    """With goal_keys the goal's statistics read the state, yet the network reads the goal."""
+    data = nan_at(3)
+    data["velocity"][3, 1] = 0.0  # the states are finite, the goal is not
+    data["goal"] = data["position"].clone()
+    data["goal"][5, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"data\['goal'\] holds .*first in transition 5"):
+        input_statistics(data, ["position", "goal"], goal_keys={"goal": "position"})
