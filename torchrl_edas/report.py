@@ -113,8 +113,6 @@ def _data_range(data: TensorDictBase, keys: Sequence[NestedKey]) -> tuple[dict, 
 
 
 def _reach_lines(bounds, lowest, highest, goals, goal_keys, min_reachable) -> list[str]:
-    # The parser of goal_keys lives with the transform that translates goals.
-
     if not 0 <= min_reachable <= 1:
         raise ValueError(f"min_reachable must be in [0, 1], got {min_reachable}")
     if not isinstance(goals, (Mapping, TensorDictBase)):
