@@ -167,15 +167,18 @@ def train_policy(
     meta |= {"goal_keys": {key_str(g): _plain(s) for g, s in (goal_keys or {}).items()}}
     meta |= {"shapes": shapes}
     try:  # the policy part, in the library's format, when the actor is one it rebuilds
-        policy_checkpoint(policy, data)
-        carries_policy = True
+        policy_part = policy_checkpoint(policy, data)  # its spec checked once, here
     except (TypeError, KeyError):  # a ready loss's own actor: load_policy rebuilds the loss
-        carries_policy = False
+        policy_part = None
 
     def state(step: int) -> dict:
+        part = {}
+        if policy_part is not None:  # the spec stays; the weights are this step's
+            weights = {k: v.detach().cpu() for k, v in policy.state_dict().items()}
+            part = {"policy": {**policy_part, "state_dict": weights}}
         return {
             **meta,
-            **({"policy": policy_checkpoint(policy, data)} if carries_policy else {}),
+            **part,
             "format": _CHECKPOINT_FORMAT,
             "step": step,
             "loss": loss.state_dict(),
