@@ -7,6 +7,7 @@ import functools
 
 import numpy as np
 import pytest
+from _cells import cell_result
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -16,15 +17,6 @@ pytest.importorskip("rliable")
 
 TASKS, LEARNERS, VARIANTS = ("a", "b"), ("bc", "crr"), ("edas", "none")
 KEYS = [(t, lr, v) for t in TASKS for lr in LEARNERS for v in VARIANTS]
-
-
-def cell_result(task, learner, variant, seed, test, train=None) -> dict:
-    train = test if train is None else train
-    splits = {"test": {"normalized_return": test}, "train": {"normalized_return": train}}
-    return {
-        "cell": {"task": task, "learner": learner, "variant": variant, "seed": seed},
-        "returns": splits,
-    }
 
 
 def grid_results(keys, seeds=6) -> list[dict]:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _cells import cell_result
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
@@ -212,15 +213,6 @@ def test_load_stage_reads_without_the_lock_and_names_damage(tmp_path):
         load_stage(tmp_path, "answer")
     with pytest.raises(FileNotFoundError, match="stage 'missing' has not finished"):
         load_stage(tmp_path, "missing")
-
-
-def cell_result(task, learner, variant, seed, test, train=None) -> dict:
-    train = test if train is None else train
-    splits = {"test": {"normalized_return": test}, "train": {"normalized_return": train}}
-    return {
-        "cell": {"task": task, "learner": learner, "variant": variant, "seed": seed},
-        "returns": splits,
-    }
 
 
 def test_aggregates_are_rliables_iqm_intervals_and_probability_of_improvement():
