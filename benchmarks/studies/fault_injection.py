@@ -64,7 +64,10 @@ def numbers(out: Path) -> dict:
 
 def finished(out: Path) -> set[str]:
     root = out / "stages"
-    return {p.parent.name for p in root.glob("*/manifest.json")} if root.exists() else set()
+    # A stage's temporary folder (".<name>.<random>") holds its manifest just before the
+    # rename: only the folders renamed into place are finished stages.
+    found = root.glob("*/manifest.json") if root.exists() else []
+    return {p.parent.name for p in found if not p.parent.name.startswith(".")}
 
 
 def kill_when(out: Path, stop) -> tuple[str, float]:
