@@ -27,6 +27,7 @@ Each task is built from its :class:`~torchrl_edas.experiments.recipes.TaskRecipe
 """
 
 from torchrl_edas.experiments.sweep.cells import run_cell, run_shared
+from torchrl_edas.experiments.sweep.cluster import ray_init
 from torchrl_edas.experiments.sweep.config import (
     REFUSED,
     VARIANTS,
@@ -35,7 +36,7 @@ from torchrl_edas.experiments.sweep.config import (
     grid,
     sweep_training,
 )
-from torchrl_edas.experiments.sweep.engines import ray_init, run_sweep
+from torchrl_edas.experiments.sweep.engines import run_sweep
 
 __all__ = [
     "REFUSED",

@@ -1,11 +1,10 @@
-"""How a sweep's cells run: one after another here, or as Ray tasks (:func:`run_sweep`,
-:func:`ray_init`), and the ``sweep.json`` record of each run."""
+"""How a sweep's cells run: one after another here, or as Ray tasks (:func:`run_sweep`),
+and the ``sweep.json`` record of each run."""
 
 from __future__ import annotations
 
 import contextlib
 import json
-import os
 import sys
 import time
 import traceback
@@ -17,9 +16,10 @@ from torchrl_edas.experiments.config import resolve_workers
 from torchrl_edas.experiments.files import write_json
 from torchrl_edas.experiments.stages import stage_seconds
 from torchrl_edas.experiments.sweep.cells import run_cell, run_shared
+from torchrl_edas.experiments.sweep.cluster import ray_init
 from torchrl_edas.experiments.sweep.config import Busy, Cell, SweepConfig, _check_done, grid
 
-__all__ = ["ray_init", "run_sweep"]
+__all__ = ["run_sweep"]
 
 
 def run_sweep(cfg: SweepConfig) -> dict:
@@ -119,36 +119,6 @@ def _serial(cfg: SweepConfig, todo: list[Cell]) -> tuple[dict, dict, dict, dict]
         except Exception:
             failures[cell.name] = traceback.format_exc()
     return results, {f"{t}/seed-{s}": v for (t, s), v in shared.items()}, failures, busy
-
-
-def ray_init(address: str | None = None, *, num_cpus: int | None = None) -> None:
-    """Starts (or joins, at ``address``) Ray the project's way: no usage statistics, no
-    dashboard, and a local instance listening on 127.0.0.1 only.
-
-    ``RAY_USAGE_STATS_ENABLED=0`` and ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` are set unless
-    the environment sets them (docs/design-notes.md, "Ray on loopback"): without them Ray
-    binds its services to the machine's network interface and reports usage to its servers.
-    """
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
-    try:
-        import ray
-        from ray._private import ray_constants
-    except ImportError as err:
-        raise ImportError(
-            'engine="ray" needs Ray: pip install "torchrl_edas[sweep]" (or engine="serial")'
-        ) from err
-    # Ray reads the second variable once, when it is imported, and torchrl imports Ray
-    # whenever it is installed: by now it holds what the environment said before torchrl was
-    # imported. What the variable says now is what Ray would have read had it come first.
-    flag = os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"].lower()
-    ray_constants.ENABLE_RAY_CLUSTER = flag in ("1", "true")  # Ray's own reading of it
-    if ray.is_initialized():
-        return
-    if address is None:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
-    else:
-        ray.init(address=address, log_to_driver=False)
 
 
 def _on_ray(cfg: SweepConfig, todo: list[Cell]) -> tuple[dict, dict, dict, dict]:
