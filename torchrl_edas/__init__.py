@@ -16,6 +16,7 @@ from torchrl_edas.checkpoint import load_policy, policy_checkpoint, save_policy
 from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.export import EXPORT_METADATA, export_policy, exported_inputs, exported_signature
 from torchrl_edas.learner import BoundLearner
+from torchrl_edas.mirror import Mirror
 from torchrl_edas.networks import (
     Standardized,
     goal_conditioned_actor,
@@ -37,6 +38,7 @@ __all__ = [
     "DynamicsModel",
     "EquivariantAugment",
     "HindsightRelabel",
+    "Mirror",
     "Standardized",
     "TranslationBounds",
     "ValidityCheck",
