@@ -129,8 +129,9 @@ class ValidityCheck(nn.Module):
       predicted steps, averaged over dimensions, in the same units) is at most
       ``max_disagreement``: where they disagree, the data never told them what happens;
     - and, with ``support_dims``, the translated state lies where the data have been: in a
-      cell, of a grid over those dimensions (``support_width`` standard deviations of each
-      wide), that holds a state of the support data (with ``support_next``, the translated
+      cell, of a grid over those dimensions (``support_cell`` wide in their own units, or
+      else ``support_width`` standard deviations of each), that holds a state of the support
+      data (with ``support_next``, the translated
       next state too; with ``support_goals``, each translated goal too). Models that agree
       can still both be wrong where no data ever was: inside a maze's walls, which free
       corridors surround, they interpolate free motion.
@@ -156,7 +157,16 @@ class ValidityCheck(nn.Module):
             wrapped into ``[-period / 2, period / 2)`` before the models see them.
         support_dims: flat indices of the state features whose occupied region a translated
             state must stay in (e.g. ``[0, 1]``, a maze's position); ``None``: no such test.
-        support_width: the grid's cell size, in standard deviations of each support feature.
+        support_width: the grid's cell size, in standard deviations of each support feature
+            (when ``support_cell`` is None). The data's spread is no length of the space:
+            in a maze it grows with the maze while the corridors do not.
+        support_cell: the grid's cell size in the support features' own units, one number
+            or one per support feature (e.g. a quarter of a maze's cell), instead of
+            ``support_width``.
+        support_anchor: a point ``[len(support_dims)]`` the grid's lines go through (e.g. a
+            corner of a maze's cells, whose walls then fall on cell boundaries, so no grid
+            cell straddles a wall's face); needs ``support_cell``. Default: the grid starts
+            one cell below the data's smallest value.
         support_next: test the translated next state ``s' + u`` against the support too.
             Default ``False`` (docs/design-notes.md, "The next state in the support").
         support_goals: ``{goal_key: dims}``, goals that must land in the support too: the
@@ -181,6 +191,11 @@ class ValidityCheck(nn.Module):
         ...                     "next": {"x": torch.full((2, 1), -0.4)}}, [2])
         >>> check(moves, torch.tensor([[0.2], [1.45]])).tolist()
         [True, False]
+        >>> # A support grid of cells 0.5 wide whose lines pass through 0 (the data: -1 to 1).
+        >>> grid = ValidityCheck(list(check.models), state_keys=["x"], support_dims=[0],
+        ...                      support_cell=0.5, support_anchor=[0.0]).calibrate(data)
+        >>> grid.support_cell.tolist(), grid.support_origin.tolist()
+        ([0.5], [-1.5])
     """
 
     def __init__(
@@ -195,6 +210,8 @@ class ValidityCheck(nn.Module):
         support_width: float = 0.25,
         support_next: bool = False,
         support_goals: Mapping[NestedKey, Sequence[int]] | None = None,
+        support_cell: float | Sequence[float] | None = None,
+        support_anchor: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         models = list(models)
@@ -228,6 +245,9 @@ class ValidityCheck(nn.Module):
         if not support_width > 0:
             raise ValueError(f"support_width must be > 0, got {support_width}")
         self.support_dims, self.support_width = support_dims, float(support_width)
+        self.support_cell_size, self.support_anchor = _grid(
+            support_dims, support_cell, support_anchor
+        )
         self.support_next = bool(support_next)
         self.support_goals = {
             unravel_key(k): [int(d) for d in v] for k, v in (support_goals or {}).items()
@@ -378,6 +398,42 @@ class ValidityCheck(nn.Module):
                 valid &= self._occupied(as_state)
         return valid
 
+    @torch.no_grad()
+    def accepts(self, data: TensorDictBase) -> torch.Tensor:
+        """``[N]`` bool: which transitions of ``data``, as they stand, the check accepts: the
+        same tests as :meth:`forward` (model error, disagreement, support grid) with no
+        offset. For transitions that another map moved, its states, next states, actions
+        and goals together (a :class:`~torchrl_edas.Mirror`): the models are asked for the
+        moved step, and the moved states (and goals) must lie in the support.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl_edas import DynamicsModel, Mirror
+            >>> g = torch.Generator().manual_seed(0)
+            >>> x, a = torch.rand(2000, 1, generator=g) * 2 - 1, torch.rand(2000, 1, generator=g)
+            >>> # A wall at x = 1: the mass moves by 0.1 * a, but never beyond it.
+            >>> data = TensorDict({"x": x, "action": a,
+            ...                    "next": {"x": (x + 0.1 * a).clamp(max=1.0)}}, [2000])
+            >>> check = ValidityCheck.fit(data, state_keys=["x"], size=2, steps=800, seed=0)
+            >>> check = check.calibrate(data)
+            >>> # A move left at x = 0.5, mirrored about 0 (a move right at -0.5: free) and
+            >>> # about 0.95 (a move right at 1.4: into the wall).
+            >>> move = TensorDict({"x": torch.full((1, 1), 0.5), "action": torch.ones(1, 1),
+            ...                    "next": {"x": torch.full((1, 1), 0.6)}}, [1])
+            >>> def mirrored(c):
+            ...     m = Mirror.reflection(1, 1, [0], c, [0])
+            ...     return TensorDict({"x": m.apply_state(move["x"]),
+            ...                        "action": m.apply_action(move["action"]),
+            ...                        "next": {"x": m.apply_state(move["next", "x"])}}, [1])
+            >>> check.accepts(mirrored(0.0)).item(), check.accepts(mirrored(0.95)).item()
+            (True, False)
+        """
+        n = data.batch_size
+        width = sum(data.get(k).reshape(*n, -1).shape[-1] for k in self.state_keys)
+        dtype = data.get(self.state_keys[0]).dtype
+        return self(data, torch.zeros(*n, width, dtype=dtype, device=data.device))
+
     def _cell_ids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = states[..., self.support_dims].double()
         index = ((x - self.support_origin) / self.support_cell).floor().long()
@@ -396,15 +452,24 @@ class ValidityCheck(nn.Module):
                 f"{states.shape[-1]}"
             )
         x = states[..., self.support_dims].double()
-        cell = (x.std(0) * self.support_width).clamp_min(torch.finfo(torch.float64).tiny)
-        self.support_origin = x.amin(0) - cell
+        if self.support_cell_size is None:
+            cell = (x.std(0) * self.support_width).clamp_min(torch.finfo(torch.float64).tiny)
+            self.support_origin = x.amin(0) - cell
+        else:
+            cell = self.support_cell_size.expand(len(self.support_dims))
+            low = x.amin(0) - cell
+            if self.support_anchor is not None:
+                # The grid line at or below ``low`` that the anchor's lines include.
+                anchor = self.support_anchor
+                low = anchor + ((low - anchor) / cell).floor() * cell
+            self.support_origin = low
         self.support_cell = cell
         self.support_shape = ((x.amax(0) + cell - self.support_origin) / cell).ceil().long() + 1
         if math.prod(self.support_shape.tolist()) >= 2**62:
             raise ValueError(
                 f"a grid of {self.support_shape.tolist()} cells over support_dims "
                 f"{self.support_dims} is too large: choose fewer dimensions or a wider "
-                "support_width"
+                "support_width (support_cell)"
             )
         ids, _ = self._cell_ids(states)
         self.support_cells = torch.unique(ids)
@@ -421,3 +486,33 @@ class ValidityCheck(nn.Module):
             f"quantile={self.quantile}, max_error={self.max_error.item():.3g}, "
             f"max_disagreement={self.max_disagreement.item():.3g}"
         )
+
+
+def _grid(
+    dims: list[int] | None,
+    cell: float | Sequence[float] | None,
+    anchor: Sequence[float] | None,
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """``support_cell`` and ``support_anchor`` checked against ``support_dims``, as float64
+    tensors (``[1]`` or ``[len(dims)]``, and ``[len(dims)]``), or None where not given."""
+    if cell is None:
+        if anchor is not None:
+            raise ValueError("support_anchor needs support_cell: the grid's lines it places")
+        return None, None
+    if dims is None:
+        raise ValueError("support_cell needs support_dims: the features the grid covers")
+    size = torch.as_tensor(cell, dtype=torch.float64).reshape(-1)
+    if len(size) not in (1, len(dims)) or not (torch.isfinite(size) & (size > 0)).all():
+        raise ValueError(
+            f"support_cell must be one number > 0 or one per support dimension "
+            f"({len(dims)}: {dims}), got {cell!r}"
+        )
+    if anchor is None:
+        return size, None
+    point = torch.as_tensor(anchor, dtype=torch.float64).reshape(-1)
+    if len(point) != len(dims) or not torch.isfinite(point).all():
+        raise ValueError(
+            f"support_anchor must be a finite point with one coordinate per support "
+            f"dimension ({len(dims)}: {dims}), got {anchor!r}"
+        )
+    return size, point

@@ -282,3 +282,80 @@ def test_certify_rejects_bad_arguments(integrator):
         certify_bounds({"position": 1}, held_out, models)
     with pytest.raises(KeyError, match="data has no entry"):
         certify_bounds(learned, held_out.exclude("action"), models)
+
+
+def _corridors(count: int, n: int = 4000, seed: int = 0) -> TensorDict:
+    """States in ``count`` corridors along x, ``2j <= y < 2j + 1``, with walls 1 wide between
+    them, over ``0 <= x < 2 * count``: the more corridors, the wider the data's spread, while
+    the corridors and the walls stay as they are."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, generator=g, dtype=torch.float64) * 2 * count
+    y = torch.rand(n, generator=g, dtype=torch.float64)
+    y = y + 2 * torch.randint(count, (n,), generator=g).double()
+    p = torch.stack([x, y], -1)
+    return TensorDict({"position": p, "next": {"position": p}}, batch_size=[n])
+
+
+_STILL = TensorDictModule(lambda p: p, in_keys=["position"], out_keys=[("next", "position")])
+
+
+def test_support_cell_sizes_the_grid_in_the_data_units_as_the_maze_grows():
+    """A grid in standard deviations widens with the maze, until its cells reach across
+    the walls between the corridors (1 wide); one of ``support_cell`` stays a quarter of a
+    wall and keeps every wall out however many corridors there are."""
+    g = torch.Generator().manual_seed(1)
+    kw = {"state_keys": ["position"], "support_dims": [0, 1]}
+    for count in (2, 16):
+        data = _corridors(count)
+        # Points inside the walls, y in (2j + 1, 2j + 2), away from the maze's ends.
+        wall = torch.rand(500, 2, generator=g, dtype=torch.float64)
+        wall[:, 0] = 1 + wall[:, 0] * (2 * count - 2)
+        wall[:, 1] = 1.01 + 0.98 * wall[:, 1] + 2 * torch.randint(count - 1, (500,), generator=g)
+        spread = ValidityCheck([_STILL], support_width=0.25, **kw).calibrate(data)
+        cell = ValidityCheck([_STILL], support_cell=0.25, support_anchor=[0.0, 0.0], **kw)
+        cell.calibrate(data)
+        assert cell.support_cell.tolist() == [0.25, 0.25]
+        assert cell._occupied(data["position"]).all()
+        assert not cell._occupied(wall).any()
+        # The walls' faces are grid lines: just inside a corridor is in, just past it out.
+        edge = torch.tensor([[count, 0.999], [count, 1.001]], dtype=torch.float64)
+        assert cell._occupied(edge).tolist() == [True, False]
+        inside = spread._occupied(wall).double().mean()
+        assert inside < 0.6 if count == 2 else inside > 0.9, (count, inside)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    cell=st.floats(0.01, 2.0),
+    anchor=st.floats(-5.0, 5.0),
+    shift=st.floats(-50.0, 50.0),
+    seed=st.integers(0, 2**16),
+)
+def test_support_cell_grid_holds_every_support_state_on_the_anchors_lines(
+    cell, anchor, shift, seed
+):
+    data = _corridors(2, n=200, seed=seed)
+    data["position"] = data["position"] + shift
+    check = ValidityCheck(
+        [_STILL], state_keys=["position"], support_dims=[0, 1], support_cell=[cell, 2 * cell],
+        support_anchor=[anchor, anchor],
+    ).calibrate(data)  # fmt: skip
+    assert check._occupied(data["position"]).all()
+    assert torch.equal(check.support_cell, torch.tensor([cell, 2 * cell], dtype=torch.float64))
+    lines = (check.support_origin - anchor) / check.support_cell
+    assert torch.allclose(lines, lines.round(), atol=1e-6)
+    assert (check.support_origin <= data["position"].amin(0) - check.support_cell).all()
+
+
+def test_support_cell_errors_name_the_value_at_fault():
+    kw = {"state_keys": ["position"], "support_dims": [0, 1]}
+    with pytest.raises(ValueError, match=r"support_cell must be one number > 0 or one per "):
+        ValidityCheck([_STILL], support_cell=[0.1, 0.2, 0.3], **kw)
+    with pytest.raises(ValueError, match=r"support_cell must be .*got -1.0"):
+        ValidityCheck([_STILL], support_cell=-1.0, **kw)
+    with pytest.raises(ValueError, match="support_cell needs support_dims"):
+        ValidityCheck([_STILL], state_keys=["position"], support_cell=0.1)
+    with pytest.raises(ValueError, match="support_anchor needs support_cell"):
+        ValidityCheck([_STILL], support_anchor=[0.0, 0.0], **kw)
+    with pytest.raises(ValueError, match=r"support_anchor must be a finite point .*\(2: \[0, 1\]"):
+        ValidityCheck([_STILL], support_cell=0.1, support_anchor=[0.0], **kw)
