@@ -409,25 +409,24 @@ class ValidityCheck(nn.Module):
         Examples:
             >>> import torch
             >>> from tensordict import TensorDict
-            >>> from torchrl_edas import DynamicsModel, Mirror
+            >>> from torchrl_edas import Mirror
             >>> g = torch.Generator().manual_seed(0)
             >>> x, a = torch.rand(2000, 1, generator=g) * 2 - 1, torch.rand(2000, 1, generator=g)
+            >>> a = 2 * a - 1  # pushes both ways, so a mirrored action is one the data hold
             >>> # A wall at x = 1: the mass moves by 0.1 * a, but never beyond it.
             >>> data = TensorDict({"x": x, "action": a,
             ...                    "next": {"x": (x + 0.1 * a).clamp(max=1.0)}}, [2000])
             >>> check = ValidityCheck.fit(data, state_keys=["x"], size=2, steps=800, seed=0)
             >>> check = check.calibrate(data)
-            >>> # A move left at x = 0.5, mirrored about 0 (a move right at -0.5: free) and
-            >>> # about 0.95 (a move right at 1.4: into the wall).
-            >>> move = TensorDict({"x": torch.full((1, 1), 0.5), "action": torch.ones(1, 1),
-            ...                    "next": {"x": torch.full((1, 1), 0.6)}}, [1])
-            >>> def mirrored(c):
-            ...     m = Mirror.reflection(1, 1, [0], c, [0])
-            ...     return TensorDict({"x": m.apply_state(move["x"]),
-            ...                        "action": m.apply_action(move["action"]),
-            ...                        "next": {"x": m.apply_state(move["next", "x"])}}, [1])
-            >>> check.accepts(mirrored(0.0)).item(), check.accepts(mirrored(0.95)).item()
-            (True, False)
+            >>> # Two moves left, mirrored about 0.5: from 0.3 to 0.2 becomes 0.7 to 0.8 (free),
+            >>> # from 0.05 to -0.05 becomes 0.95 to 1.05 (through the wall).
+            >>> m = Mirror.reflection(1, 1, state_dims=[0], centre=0.5, action_dims=[0])
+            >>> x = torch.tensor([[0.3], [0.05]])
+            >>> left = -torch.ones(2, 1)
+            >>> moves = TensorDict({"x": m.apply_state(x), "action": m.apply_action(left),
+            ...                     "next": {"x": m.apply_state(x - 0.1)}}, [2])
+            >>> check.accepts(moves).tolist()
+            [True, False]
         """
         n = data.batch_size
         width = sum(data.get(k).reshape(*n, -1).shape[-1] for k in self.state_keys)
