@@ -87,6 +87,27 @@ def test_bad_settings_are_named():
         MazeTask("PointMaze_Open-v3", start_region="test")
 
 
+def test_a_maze_too_small_for_distinct_train_and_test_goals_is_refused():
+    """Two free cells: the train and test goal cells would be neighbours, which the goals'
+    noise nearly spans. Three in a row leave one cell between them, as Open does."""
+    import gymnasium as gym
+
+    rows = {2: [[1] * 4, [1, 0, 0, 1], [1] * 4], 3: [[1] * 5, [1, 0, 0, 0, 1], [1] * 5]}
+    for cells, maze_map in rows.items():
+        env_id = f"PointMaze_TestRow{cells}-v3"
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point="gymnasium_robotics.envs.maze.point_maze:PointMazeEnv",
+                         kwargs={"maze_map": maze_map}, max_episode_steps=100)  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"'PointMaze_TestRow2-v3': its 2 free cells leave the "
+        r"train and test goal cells neighbours \(1 train, 1 test, 1 cell apart\)",
+    ):
+        MazeTask("PointMaze_TestRow2-v3")
+    task = MazeTask("PointMaze_TestRow3-v3")
+    assert task.train_cells.tolist() == [[1, 1]] and task.test_cells.tolist() == [[1, 3]]
+
+
 def test_the_env_leaves_no_maze_file_behind(tasks):
     """gymnasium-robotics writes each env's maze to a temp file it never deletes; we do."""
     env = tasks["PointMaze_UMaze-v3"].make_env()
@@ -357,6 +378,32 @@ def test_ground_truth_velocity_offsets_are_not_valid(tasks, umaze_data):
     # Damping and the position update both see the offset: the error is about dt * du.
     error = translation_error(task, umaze_data, offsets)
     assert error.median() > 5e-4
+
+
+def test_ground_truth_judges_velocity_offsets_alike_where_the_speed_clip_binds(tasks):
+    """Where the env's speed clip binds, a small velocity offset is erased by the env itself:
+    the truth accepts it as it accepts the same offset on a free step, and still rejects
+    0.05 to 0.1 m/s offsets, and walls, there."""
+    from torchrl_edas.experiments.tasks.maze import GYMNASIUM_VELOCITY_LIMIT, clip_erased
+
+    task = tasks["PointMaze_Medium-v3"]
+    data = maze_dataset("PointMaze_Medium-v3", 20, steps=300, task=task)
+    fast = data[(data["observation"][:, 2:].abs() > GYMNASIUM_VELOCITY_LIMIT + 1e-3).any(-1)]
+    n = len(fast)
+    assert n > 20
+    r = torch.rand(n, 2, generator=make_generator(seed=0), dtype=torch.float64) * 2 - 1
+    small = torch.zeros(n, 4, dtype=torch.float64)
+    small[:, 2:] = 1e-4 * r.sign()
+    assert clip_erased(task, fast, small).max() == pytest.approx(1e-4)
+    # The plain 1e-5 rejects them: the next velocity misses s' + u by the erased offset.
+    assert (translation_error(task, fast, small) > 1e-5).double().mean() > 0.9
+    assert translation_validity(task, fast, small).double().mean() > 0.95
+    large = small.clone()
+    large[:, 2:] = 0.05 * (r.sign() + r)
+    assert translation_validity(task, fast, large).double().mean() < 0.001
+    assert not translation_validity(task, fast, _wall_offsets(task, fast) + small).any()
+    ogbench = maze_dataset(OGBENCH, 1, steps=20, task=tasks[OGBENCH])
+    assert clip_erased(tasks[OGBENCH], ogbench, torch.ones(20, 2)).eq(0).all()
 
 
 def test_ground_truth_small_shifts_in_the_open_arena_are_valid(tasks):

@@ -37,6 +37,7 @@ from torchrl_edas.experiments.tasks.maze.evaluation import (
 from torchrl_edas.experiments.tasks.maze.task import MazeTask, maze_expert_policy
 from torchrl_edas.experiments.tasks.maze.validity import (
     TranslationReplay,
+    clip_erased,
     replay_translations,
     translation_admissible,
     translation_error,
@@ -51,6 +52,7 @@ __all__ = [
     "MazeEvaluator",
     "MazeTask",
     "TranslationReplay",
+    "clip_erased",
     "maze_dataset",
     "maze_expert_policy",
     "maze_split_evaluators",

@@ -194,6 +194,16 @@ class MazeTask:
             raise ValueError(f"{env_id!r} has {n} free cells: too few for both splits")
         self.train_cells = self.free_cells[order[:n_train]]
         self.test_cells = self.free_cells[order[n - n_test :]]
+        # A test goal next to a train goal cell is reached by the train trajectories' last
+        # steps (the goals' noise alone nearly spans a cell): no coverage split is left.
+        gap = self.cell_distance[order[:n_train]][:, order[n - n_test :]].min().item()
+        if gap < 2:
+            raise ValueError(
+                f"{env_id!r}: its {n} free cells leave the train and test goal cells "
+                f"neighbours ({n_train} train, {n_test} test, {gap} cell apart): too small "
+                "for distinct train and test goals; a maze needs test goal cells at least 2 "
+                "cells from the train ones"
+            )
 
     def __repr__(self) -> str:
         settings = ", ".join(f"{k}={v!r}" for k, v in self.settings().items())
@@ -375,6 +385,23 @@ class MazeTask:
         position, velocity = self.split_observation(observation)
         check_last_dim(goal, 2, "goal")
         return self.scripted_action(position, velocity, goal)
+
+    def support_grid(self, cells: float) -> dict:
+        """The :class:`~torchrl_edas.ValidityCheck` arguments of a support grid over the
+        positions in the maze's own units: ``support_cell``, ``cells`` maze cells wide (the
+        env's cell size, Gymnasium's ``maze_size_scaling`` or OGBench's ``maze_unit``), and
+        ``support_anchor``, a corner of the maze's cells, so that with ``1 / cells`` a whole
+        number every wall's face is a grid line and no grid cell holds both free space and
+        wall.
+
+        Examples:
+            >>> MazeTask("PointMaze_UMaze-v3").support_grid(0.25)
+            {'support_cell': 0.25, 'support_anchor': [-2.5, 2.5]}
+        """
+        if not (isinstance(cells, (int, float)) and 0 < cells <= 1):
+            raise ValueError(f"support grid width must be in (0, 1] maze cells, got {cells!r}")
+        corner = self._origin - self._step / 2
+        return {"support_cell": float(cells) * self.cell_size, "support_anchor": corner.tolist()}
 
     def make_env(self, **kwargs) -> gym.Env:
         """``gym.make`` of the env (``kwargs`` go to it)."""

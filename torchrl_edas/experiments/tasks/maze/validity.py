@@ -16,11 +16,13 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from torchrl_edas.experiments.tasks.maze.envs import GYMNASIUM_VELOCITY_LIMIT
 from torchrl_edas.experiments.tasks.maze.physics import cold_step
 from torchrl_edas.experiments.tasks.maze.task import MazeTask, check_last_dim
 
 __all__ = [
     "TranslationReplay",
+    "clip_erased",
     "replay_translations",
     "translation_admissible",
     "translation_error",
@@ -101,6 +103,32 @@ def translation_admissible(
     return free[0] & free[1]
 
 
+def clip_erased(task: MazeTask, data: TensorDictBase, offsets: torch.Tensor) -> torch.Tensor:
+    """The part of each velocity offset the env's speed clip erases: float64 ``[N]``, the
+    largest over the velocity's coordinates of ``|clip(v + du) - clip(v) - du|`` (zero for
+    OGBench's point, which has no velocity, and wherever the clip does not bind).
+
+    Gymnasium's PointMaze clips the velocity to [-5, 5] before each step, and a step can
+    end faster than that: from such a state the env steps from the clipped velocity, so an
+    offset of it changes nothing and ``s' + u`` differs from the env's next state by the
+    offset itself, which no wall did.
+
+    Examples:
+        >>> task = MazeTask("PointMaze_Open-v3")
+        >>> from tensordict import TensorDict
+        >>> data = TensorDict({"observation": torch.tensor([[0.0, 0.0, 5.5, 1.0]])}, [1])
+        >>> clip_erased(task, data, torch.tensor([[0.0, 0.0, 0.125, 0.125]])).tolist()
+        [0.125]
+    """
+    offsets = _offsets(task, data, offsets)
+    if task.backend != "gymnasium":
+        return offsets.new_zeros(len(offsets))
+    v = data.get("observation").to(torch.float64)[:, 2:4]
+    du, limit = offsets[:, 2:4], GYMNASIUM_VELOCITY_LIMIT
+    kept = (v + du).clamp(-limit, limit) - v.clamp(-limit, limit)
+    return (kept - du).abs().amax(-1)
+
+
 def translation_validity(
     task: MazeTask, data: TensorDictBase, offsets: torch.Tensor, *, atol: float = 1e-5
 ) -> torch.Tensor:
@@ -122,6 +150,13 @@ def translation_validity(
     ``dt * du``: damping and the position update both see it. ``1e-5`` sits in the gap
     (tests/lab/test_maze.py checks both sides of it).
 
+    Where the env's speed clip binds (Gymnasium's ball ends some steps faster than 5, 5-6% of
+    a large maze's data), the clip erases a velocity offset (:func:`clip_erased`, ``e``): the
+    next velocity then misses ``s' + u`` by about ``e`` where a free step misses it by ``dt *
+    e``. The tolerance grows by ``(1 - dt) * e`` there (``dt`` the env's step time), so
+    both are judged alike: the certified box's ~1e-4 velocity offsets pass where the clip
+    binds as where it does not, and a velocity offset of 0.1 fails on both.
+
     Examples:
         >>> task = MazeTask("PointMaze_Open-v3")
         >>> from torchrl_edas.experiments.tasks import maze_dataset
@@ -136,7 +171,9 @@ def translation_validity(
         raise ValueError(f"atol must be > 0, got {atol}")
     offsets = _offsets(task, data, offsets)
     admissible = translation_admissible(task, data, offsets)
-    return (translation_error(task, data, offsets) <= atol) & admissible
+    dt = task._model.opt.timestep * task._frame_skip
+    tolerance = atol + (1 - dt) * clip_erased(task, data, offsets)
+    return (translation_error(task, data, offsets) <= tolerance) & admissible
 
 
 @dataclasses.dataclass
