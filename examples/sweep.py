@@ -2,7 +2,8 @@
 
     pip install -e ".[examples,sweep]"
     python examples/sweep.py                          # the full grid, a local Ray instance
-    python examples/sweep.py --address 127.0.0.1:6379 # the cells on a running Ray cluster
+    python examples/sweep.py --address 127.0.0.1:6379 # the cells on a Ray head on loopback
+    python examples/sweep.py --address 10.0.0.5:6379 --allow-remote  # a cluster off this machine
     python examples/sweep.py --engine serial          # one process, no Ray
     python examples/sweep.py --train.steps 3000 --train.num-cells 256 256  # every cell's training
     python examples/sweep.py --help                   # every setting
@@ -17,6 +18,10 @@ interrupted sweep resumes, a cell whose worker died is retried. Then rliable's a
 ``summary.md``, ``summary.json`` and figures in the output folder, and with
 ``--results-page docs/results.md`` into that page's sweep block. Results: docs/results.md.
 
+An ``--address`` off this machine (not 127.0.0.0/8, ::1 or localhost; ``auto`` unless
+RAY_ADDRESS or the last ``ray start`` is on loopback) is refused unless ``--allow-remote``,
+which prints a warning of what it exposes (docs/how-to/sweeps.md, "On a cluster").
+
 Every setting is checked before any work (one line naming the field and what it allows). The
 exit status is 0 only when every cell of the grid is done; else 1, after the summary of the
 cells that are, with one line per cell that is not: failed (the error) or busy (another run
@@ -30,8 +35,8 @@ import shlex
 import sys
 
 from torchrl_edas.experiments.aggregate import update_results_page, write_summary
-from torchrl_edas.experiments.config import parse_config
-from torchrl_edas.experiments.sweep import SweepConfig, run_sweep
+from torchrl_edas.experiments.config import parse_config, resolve_workers
+from torchrl_edas.experiments.sweep import SweepConfig, ray_init, run_sweep
 
 
 @dataclasses.dataclass
@@ -59,6 +64,11 @@ class Config(SweepConfig):
 def main(cfg: Config) -> dict:
     """The sweep and its summary; raises SystemExit(1) after them when a cell of the grid is
     not done (run_sweep has printed each, with why)."""
+    cfg.check()
+    if cfg.engine == "ray" and cfg.allow_remote:
+        # Joined here, told so: run_sweep's ray_init, not told, finds Ray initialized.
+        workers = None if cfg.address else resolve_workers(cfg.workers)
+        ray_init(cfg.address, num_cpus=workers, allow_remote=True)
     sweep = run_sweep(cfg)
     summary = None
     if len(sweep["not_done"]) < sweep["cells"]:  # no finished cell: nothing to summarize

@@ -13,6 +13,7 @@ from typing import Any, ClassVar
 from torchrl_edas.experiments.config import CertifiedConfig, example_training
 from torchrl_edas.experiments.recipes import RECIPES
 from torchrl_edas.experiments.stages import MANIFEST, check_manifest, config_differences
+from torchrl_edas.experiments.sweep.cluster import check_address
 from torchrl_edas.experiments.training import LEARNERS, TrainConfig
 
 VARIANTS = ("none", "edas", "edas_learned", "edas_valid", "oracle")
@@ -76,8 +77,14 @@ class SweepConfig(CertifiedConfig):
     engine: str = "ray"
     """ray (cells as Ray tasks, in parallel) or serial (one after another, here; no Ray)."""
     address: str | None = None
-    """A running Ray cluster to use (ray.init's address, e.g. 127.0.0.1:6379); None: a
-    local Ray instance of `workers` CPUs, bound to 127.0.0.1, started and stopped here."""
+    """A running Ray cluster to use (ray.init's address, e.g. 127.0.0.1:6379): one on
+    loopback (127.0.0.0/8, ::1, localhost; ``auto`` where RAY_ADDRESS or the last `ray start`
+    is one) unless --allow-remote; None: a local Ray instance of `workers` CPUs, bound to
+    127.0.0.1, started and stopped here."""
+    allow_remote: bool = False
+    """Join a Ray off this machine (an --address that is not loopback, or
+    RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=1): refused without it; with it, a warning says what
+    that exposes."""
     workers: int = 0
     """CPUs of the local Ray instance, one cell each (0: the CPU cores this process may use)."""
     retries: int = 3
@@ -128,8 +135,10 @@ class SweepConfig(CertifiedConfig):
         """Raises a ValueError, in one line naming the field and what it allows, for the first
         unknown, empty or repeated task, variant, learner or seed, a negative seed, a budget
         below 1 (``train.steps``, ``eval_episodes``, ...), an ``augment_p`` outside [0, 1], an
-        unknown engine, a grid with no cell, an ``output_dir`` that cannot be a folder, or the
-        first field of :data:`REFUSED` set away from its default: before any work is done.
+        unknown engine, an ``address`` off this machine without ``allow_remote``
+        (:func:`~torchrl_edas.experiments.sweep.cluster.check_address`), a grid with no cell,
+        an ``output_dir`` that cannot be a folder, or the first field of :data:`REFUSED` set
+        away from its default: before any work is done.
 
         Examples:
             >>> SweepConfig(learners=("crr", "ppo")).check()  # doctest: +ELLIPSIS
@@ -144,6 +153,10 @@ class SweepConfig(CertifiedConfig):
             Traceback (most recent call last):
             ...
             ValueError: seeds (0, 0) name 0 more than once; name each once
+            >>> SweepConfig(address="ray://10.1.2.3:10001").check()  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+            ...
+            ValueError: address='ray://10.1.2.3:10001' is off this machine (10.1.2.3 is not ...
         """
         for name, given, known in (
             ("tasks", self.tasks, tuple(RECIPES)),
@@ -169,6 +182,8 @@ class SweepConfig(CertifiedConfig):
             raise ValueError(f"engine must be 'ray' or 'serial', got {self.engine!r}")
         if self.engine == "serial" and self.address is not None:
             raise ValueError(f"address={self.address!r} needs engine='ray'")
+        if self.engine == "ray":
+            check_address(self.address, allow_remote=self.allow_remote)
         default = type(self)()
         for name, why in REFUSED.items():
             if (value := _value(self, name)) != (was := _value(default, name)):
