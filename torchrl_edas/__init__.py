@@ -17,6 +17,7 @@ from torchrl_edas.dynamics import DynamicsModel
 from torchrl_edas.export import EXPORT_METADATA, export_policy, exported_inputs, exported_signature
 from torchrl_edas.learner import BoundLearner
 from torchrl_edas.mirror import Mirror
+from torchrl_edas.mirror_augment import MirrorAugment
 from torchrl_edas.networks import (
     Standardized,
     goal_conditioned_actor,
@@ -39,6 +40,7 @@ __all__ = [
     "EquivariantAugment",
     "HindsightRelabel",
     "Mirror",
+    "MirrorAugment",
     "Standardized",
     "TranslationBounds",
     "ValidityCheck",

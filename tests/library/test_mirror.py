@@ -6,8 +6,18 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.transforms import Compose
 
-from torchrl_edas import Mirror
+from torchrl_edas import (
+    DynamicsModel,
+    EquivariantAugment,
+    Mirror,
+    MirrorAugment,
+    TranslationBounds,
+    ValidityCheck,
+)
 
 
 @st.composite
@@ -120,3 +130,184 @@ def test_then_is_composition(data):
     ab = a.then(b)
     assert torch.allclose(ab.apply_state(x), b.apply_state(a.apply_state(x)))
     assert torch.allclose(ab.apply_action(act), b.apply_action(a.apply_action(act)))
+
+
+# --- MirrorAugment -------------------------------------------------------------------------
+
+FLIP_X = Mirror.reflection(4, 2, state_dims=[0, 2], centre=0.0, action_dims=[0])
+SWAP = Mirror((1, 0, 3, 2), (1.0,) * 4, (0.0,) * 4, (1, 0), (1.0, 1.0))
+KEYS = ["position", "velocity"]
+GOALS = {"goal": "position"}
+
+
+def transitions(n=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pos, vel = torch.rand(n, 2, generator=g), torch.randn(n, 2, generator=g)
+    act = torch.rand(n, 2, generator=g) * 2 - 1
+    return TensorDict(
+        {
+            "position": pos, "velocity": vel, "action": act, "goal": torch.rand(n, 2, generator=g),
+            "next": {"position": pos + 0.02 * vel, "velocity": vel + 0.1 * act},
+        },
+        [n],
+    )  # fmt: skip
+
+
+def sampled(transform, data, batch=32):
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=batch)
+    rb.extend(data)
+    rb.append_transform(transform)
+    return rb
+
+
+@st.composite
+def point_mass_mirrors(draw):
+    """Signed permutations that keep the position's coordinates (where the goal lives)
+    among themselves, and the velocity's."""
+    pos, vel = draw(st.permutations([0, 1])), draw(st.permutations([2, 3]))
+    m = draw(mirrors(n=4, m=2))
+    return Mirror(tuple(pos) + tuple(vel), m.state_sign, m.centre, m.action_perm, m.action_sign)
+
+
+@settings(max_examples=25, deadline=None)
+@given(point_mass_mirrors(), st.floats(0.0, 1.0), st.integers(0, 1000))
+def test_links_kept_and_storage_untouched(m, p, seed):
+    data = transitions()
+    raw = data.clone()
+    t = MirrorAugment(m, state_keys=KEYS, goal_keys=GOALS, p=p,
+                      generator=torch.Generator().manual_seed(seed))  # fmt: skip
+    rb = sampled(t, data)
+    batch = rb.sample()
+    assert (rb.storage[:].select(*raw.keys(True, True)) == raw).all()
+    idx = batch["edas", "mirror"]
+    assert idx.shape == (32,) and set(idx.tolist()) <= {0, 1}
+    # Recover each row's source by inverting its element: links map as the element says.
+    el = t.elements
+    for row in range(32):
+        e = el[int(idx[row])]
+        s = torch.cat([batch["position"][row], batch["velocity"][row]])
+        s2 = torch.cat([batch["next", "position"][row], batch["next", "velocity"][row]])
+        back = e.inverse().apply_state(s)
+        back_next = e.inverse().apply_state(s2)
+        match = ((raw["position"] - back[:2]).abs().sum(-1) < 1e-5) & (
+            (raw["velocity"] - back[2:]).abs().sum(-1) < 1e-5
+        )
+        src = int(match.nonzero()[0])
+        raw_next = torch.cat([raw["next", "position"][src], raw["next", "velocity"][src]])
+        assert torch.allclose(back_next, raw_next, atol=1e-5)
+        back_action = e.inverse().apply_action(batch["action"][row])
+        assert torch.allclose(back_action, raw["action"][src], atol=1e-6)
+        goal_delta = batch["goal"][row] - batch["position"][row]
+        raw_delta = torch.cat([raw["goal"][src] - raw["position"][src], torch.zeros(2)])
+        assert torch.allclose(goal_delta, e.apply_state_delta(raw_delta)[:2], atol=1e-5)
+
+
+def test_replay_and_involution():
+    data = transitions()
+    t = MirrorAugment([FLIP_X, SWAP], state_keys=KEYS, goal_keys=GOALS,
+                      generator=torch.Generator().manual_seed(0))  # fmt: skip
+    out = t(data.clone())
+    assert set(out["edas", "mirror"].tolist()) == {1, 2}
+    again = t(data.clone(), elements=out["edas", "mirror"])
+    assert (again.exclude("edas") == out.exclude("edas")).all()
+    # Both elements are involutions: mirroring the mirrored batch by the same indices
+    # gives the data back.
+    replay = MirrorAugment([FLIP_X, SWAP], state_keys=KEYS, goal_keys=GOALS, mirror_key=None)
+    back = replay(out.exclude("edas"), elements=out["edas", "mirror"])
+    for key in (
+        "position",
+        "velocity",
+        "action",
+        "goal",
+        ("next", "position"),
+        ("next", "velocity"),
+    ):
+        assert torch.allclose(back[key], data[key]), key
+
+
+def test_traj_key_shares_one_element():
+    data = transitions()
+    data["traj"] = torch.arange(64) // 8
+    t = MirrorAugment(FLIP_X, state_keys=KEYS, goal_keys=GOALS, p=0.5, traj_key="traj",
+                      generator=torch.Generator().manual_seed(1))  # fmt: skip
+    idx = t(data.clone())["edas", "mirror"].reshape(8, 8)
+    assert (idx == idx[:, :1]).all() and 0 < idx[:, 0].sum() < 8
+
+
+def test_composes_with_translation_mirror_first():
+    data = transitions()
+    bounds = TranslationBounds({"position": ([-0.3, -0.3], [0.3, 0.3]),
+                                "velocity": ([0.0, 0.0], [0.0, 0.0])})  # fmt: skip
+    g = torch.Generator().manual_seed(0)
+    t = Compose(
+        MirrorAugment(FLIP_X, state_keys=KEYS, goal_keys=GOALS, generator=g),
+        EquivariantAugment(bounds, goal_keys=GOALS, generator=g),
+    )
+    out = t(data.clone())
+    u = out["edas", "offset", "position"]
+    mirrored_x = -data["position"][:, 0]
+    assert torch.allclose(out["position"][:, 0], mirrored_x + u[:, 0])
+    flipped = (data["goal"] - data["position"]) * torch.tensor([-1.0, 1.0])
+    assert torch.allclose(out["goal"] - out["position"], flipped)
+
+
+def test_validity_rejected_rows_left_unmirrored():
+    class OnlyRight(ValidityCheck):
+        """Accepts transitions whose (mirrored) x is positive."""
+
+        def accepts(self, data):
+            return data["position"][:, 0] > 0
+
+    check = OnlyRight([DynamicsModel(state_keys=KEYS)], state_keys=KEYS)
+    data = transitions()
+    data["position"][:32, 0] -= 2.0  # negative x: mirrored, positive
+    t = MirrorAugment(FLIP_X, state_keys=KEYS, goal_keys=GOALS, validity=check)
+    out = t(data.clone())
+    assert out["edas", "mirror"].tolist() == [1] * 32 + [0] * 32
+    assert torch.equal(out["position"][32:], data["position"][32:])
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(goal_keys=None), ValueError, r"goal-like entries \['goal'\] and goal_keys is not"),
+        (dict(state_keys=["position"]), ValueError, "hold 2 features, the mirrors act on 4"),
+        (dict(action_key="goal"), None, None),
+    ],
+)
+def test_bad_batches(kwargs, error, match):
+    args = dict(state_keys=KEYS, goal_keys=GOALS) | kwargs
+    t = MirrorAugment(FLIP_X, **args)
+    if error is None:
+        t(transitions())
+        return
+    with pytest.raises(error, match=match):
+        t(transitions())
+
+
+def test_goal_that_cannot_follow():
+    cross = Mirror((2, 1, 0, 3), (1.0,) * 4, (0.0,) * 4, (0, 1), (1.0, 1.0))
+    t = MirrorAugment(cross, state_keys=KEYS, goal_keys=GOALS)
+    with pytest.raises(ValueError, match="fills state coordinate 0, where goal 'goal' lives"):
+        t(transitions())
+
+
+def test_bad_elements_and_mirrored_twice():
+    t = MirrorAugment(FLIP_X, state_keys=KEYS, goal_keys=GOALS)
+    with pytest.raises(ValueError, match=r"elements holds 2, outside 0\.\.1"):
+        t(transitions(), elements=torch.full((64,), 2))
+    out = t(transitions())
+    with pytest.raises(ValueError, match="already records mirrors"):
+        t(out)
+    with pytest.raises(ValueError, match=r"different \(state, action\) sizes"):
+        MirrorAugment([FLIP_X, Mirror.identity(2, 2)], state_keys=KEYS)
+
+
+def test_state_dict_roundtrip():
+    t = MirrorAugment([FLIP_X, SWAP], state_keys=KEYS, goal_keys=GOALS)
+    u = MirrorAugment(FLIP_X, state_keys=KEYS, goal_keys=GOALS)
+    u.load_state_dict(t.state_dict())
+    assert u.mirrors == [FLIP_X, SWAP]
+    other = MirrorAugment(FLIP_X, state_keys=["position", "velocity"], action_key="a")
+    with pytest.raises(ValueError, match="action 'action', this transform"):
+        other.load_state_dict(t.state_dict())

@@ -1,0 +1,78 @@
+"""Point Mass with its data in one half of the arena: does a mirror carry a policy across?
+
+The train starts and goals lie in ``x > margin``, the test goals in ``x < -margin``: no
+transition of the data reaches the test half (up to the controller's noise), so only an
+augmentation that maps the data there (the mirror ``x -> -x``) can help a policy reach them.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_edas.experiments.seeds import Seeds
+from torchrl_edas.experiments.tasks.datasets import collect
+from torchrl_edas.experiments.tasks.point_mass import PointMassTask
+
+__all__ = ["HalfArenaPointMass", "half_arena_dataset"]
+
+
+class HalfArenaPointMass(PointMassTask):
+    """Point Mass whose train starts and goals lie in ``x >= margin``, test goals in
+    ``x <= -margin`` (``y`` anywhere within the ranges).
+
+    Examples:
+        >>> task = HalfArenaPointMass()
+        >>> g = torch.Generator().manual_seed(0)
+        >>> train, test = task.sample_goals(50, generator=g), task.sample_goals(50, split="test")
+        >>> bool((train[:, 0] >= 0.05).all()), bool((test[:, 0] <= -0.05).all())
+        (True, True)
+        >>> bool((task.sample_starts(50, generator=g)[0][:, 0] >= 0.05).all())
+        True
+    """
+
+    def __init__(self, *, margin: float = 0.05, **kwargs) -> None:
+        super().__init__(**kwargs)
+        if not 0 <= margin < self.goal_range:
+            raise ValueError(f"margin must be in [0, goal_range={self.goal_range}), got {margin}")
+        self.margin = margin
+
+    def sample_starts(self, n, *, generator=None):
+        r = self.start_range
+        position = self._uniform([self.margin, -r], [r, r], n, generator)
+        return position, torch.zeros_like(position)
+
+    def sample_goals(self, n, *, split="train", generator=None):
+        """Train goals in the right half (``x >= margin``), test goals their mirror half."""
+        self._check_split(split)
+        g = self.goal_range
+        goals = self._uniform([self.margin, -g], [g, g], n, generator)
+        if split != "train":
+            goals[:, 0] = -goals[:, 0]
+        return goals
+
+
+def half_arena_dataset(
+    num_trajectories: int = 100,
+    *,
+    seed: int = 0,
+    steps: int = 300,
+    noise_std: float = 0.5,
+    task: HalfArenaPointMass | None = None,
+    progress: bool = False,
+) -> TensorDictBase:
+    """Noisy scripted trajectories from right-half starts to right-half goals (each its own).
+
+    The layout of :func:`~torchrl_edas.experiments.tasks.datasets.point_mass_dataset`.
+
+    Examples:
+        >>> data = half_arena_dataset(3, steps=200)
+        >>> final = data["next", "position"].reshape(3, 200, 2)[:, -1]
+        >>> bool((final[:, 0] > 0).all()), data.batch_size
+        (True, torch.Size([600]))
+    """
+    task = task or HalfArenaPointMass()
+    goals = task.sample_goals(
+        num_trajectories, split="train", generator=Seeds(seed).generator("data/goals")
+    )
+    return collect(task, goals, steps=steps, seed=seed, noise_std=noise_std, progress=progress)
