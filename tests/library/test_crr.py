@@ -364,14 +364,28 @@ def test_critic_with_dropout_runs_under_vmap():
     torch.manual_seed(0)
     mlp = MLP(in_features=OBS + ACT, out_features=1, num_cells=[16], dropout=0.5)
     qvalue = ValueOperator(mlp, in_keys=["observation", "action"])
-    loss = CRRLoss(make_actor(["observation"], OBS, ACT), qvalue)
+    loss = CRRLoss(make_actor(["observation"], OBS, ACT), qvalue, deactivate_vmap=False)
     assert loss.vmap_randomness == "different"
     out = loss(_batch())
     assert torch.isfinite(out["loss_qvalue"])
 
 
+def test_the_critics_run_in_a_loop_by_default_and_under_vmap_one_flag_away(monkeypatch):
+    """The loop is the faster path on a CPU; ``deactivate_vmap=False`` is TorchRL's vmap."""
+    assert _loss().deactivate_vmap and not _loss(deactivate_vmap=False).deactivate_vmap
+    calls = []
+    for flag in (None, False):
+        loss = _loss() if flag is None else _loss(deactivate_vmap=flag)
+        vmapped = loss._vmap_qvalue_networkN0
+        monkeypatch.setattr(
+            loss, "_vmap_qvalue_networkN0", lambda *a, f=vmapped, g=flag: calls.append(g) or f(*a)
+        )
+        loss(_batch())
+    assert calls and set(calls) == {False}  # the default never went through vmap
+
+
 def test_loop_over_critics_matches_vmap_in_values_and_gradients():
-    vmapped, looped = _loss(), _loss(deactivate_vmap=True)
+    vmapped, looped = _loss(deactivate_vmap=False), _loss()
     looped.load_state_dict(vmapped.state_dict())
     outs, grads = [], []
     for loss in (vmapped, looped):

@@ -65,9 +65,11 @@ class CRRLoss(LossModule):
     the networks' dtype on entry (dm_control data is float64). Dataset actions of a
     :class:`~torchrl.modules.TanhNormal` policy are scored at most ``action_eps`` (relative to
     the half-width) inside the bounds, where ``atanh`` is finite; actions outside the bounds
-    raise. The critic ensemble runs under :func:`torch.vmap` with the loss's
-    ``vmap_randomness`` (``"different"`` when a critic has dropout); ``deactivate_vmap=True``
-    loops over the critics instead, which is faster on CPU (``benchmarks/speed/crr_throughput.py``).
+    raise. The critics are evaluated one after the other in a Python loop, faster on a CPU
+    than :func:`torch.vmap` over the ensemble (``benchmarks/speed/vs_d3rlpy.py``);
+    ``deactivate_vmap=False`` runs them under ``vmap`` with the loss's ``vmap_randomness``
+    (``"different"`` when a critic has dropout), TorchRL's default for its losses. Both
+    compute the same loss, rounded differently (float32 rounding, not bit for bit).
 
     The exp weight is only as informative as A is large against ``beta`` and accurate against
     the critic's error. With ``beta = 1`` and values of tens to hundreds, a one-step action gap
@@ -104,7 +106,8 @@ class CRRLoss(LossModule):
         separate_losses (bool): parameters shared by actor and critic are trained by the
             actor loss only. Defaults to ``False``.
         reduction (str): ``"mean"``, ``"sum"`` or ``"none"``. Defaults to ``"mean"``.
-        deactivate_vmap (bool): loop over the critics instead of vmap. Defaults to ``False``.
+        deactivate_vmap (bool): loop over the critics instead of vmap. Defaults to ``True``
+            (the faster on a CPU); ``False`` is TorchRL's vmap path.
 
     References:
         Z. Wang, A. Novikov, K. Zolna, et al. "Critic Regularized Regression". NeurIPS 2020,
@@ -140,6 +143,8 @@ class CRRLoss(LossModule):
         ['loss_actor', 'loss_qvalue']
         >>> data["td_error"].shape
         torch.Size([5])
+        >>> loss.deactivate_vmap, CRRLoss(actor, qvalue, deactivate_vmap=False).deactivate_vmap
+        (True, False)
     """
 
     @dataclass
@@ -208,7 +213,7 @@ class CRRLoss(LossModule):
         action_eps: float = 1e-6,
         separate_losses: bool = False,
         reduction: str = "mean",
-        deactivate_vmap: bool = False,
+        deactivate_vmap: bool = True,
     ) -> None:
         _check_hyperparameters(
             num_qvalue_nets=num_qvalue_nets,
