@@ -247,9 +247,9 @@ def run(args: argparse.Namespace) -> dict:
                 if done.returncode != 0:
                     raise RuntimeError(f"{shlex.join(argv)} failed:\n{done.stderr[-3000:]}")
             elif argv[0] == "python":
-                out_dir = Path(tempfile.mkdtemp(prefix="sweep"))
+                out_dir = args.sweep_out or tempfile.mkdtemp(prefix="sweep")
                 argv = [sys.executable, *argv[1:], *shlex.split(args.sweep_args)]
-                argv += ["--output-dir", str(out_dir)]
+                argv += ["--output-dir", out_dir]
                 driver = subprocess.Popen(
                     argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                     text=True, start_new_session=True,
@@ -331,6 +331,7 @@ def main() -> int:
     parser.add_argument("--interval", type=float, default=0.5, help="seconds between samples")
     parser.add_argument("--sweep-args", default=TINY, help="added to the recipe's sweep line")
     parser.add_argument("--temp-dir", default=None, help="the head's --temp-dir (default: new)")
+    parser.add_argument("--sweep-out", default=None, help="the sweep's --output-dir (default: new)")
     parser.add_argument("--timeout", type=float, default=900, help="seconds the sweep may take")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = parser.parse_args()

@@ -248,6 +248,7 @@ def test_a_head_started_as_the_docs_say_and_its_sweep_listen_on_loopback_only(tm
     temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
     cmd = [sys.executable, str(ROOT / STUDY), "--out", str(tmp_path), "--temp-dir", temp_dir]
+    cmd += ["--sweep-out", str(tmp_path / "cluster")]
     proc = subprocess.Popen(
         cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         start_new_session=True,
@@ -273,3 +274,13 @@ def test_a_head_started_as_the_docs_say_and_its_sweep_listen_on_loopback_only(tm
     assert any("ray start --head --node-ip-address=127.0.0.1" in r for r in result["ran"])
     assert result["auth_token"]["written"] and result["auth_token"]["chars"] == 64
     assert not study.head_pids(temp_dir)
+    # the numbers of the same grid in one process, no Ray
+    serial = [sys.executable, "examples/sweep.py", *study.TINY.split(), "--engine", "serial"]
+    serial += ["--output-dir", str(tmp_path / "serial")]
+    done = subprocess.run(serial, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    cell = "point_mass/seed-0/bc-none/result.json"
+    returns = [
+        json.loads((tmp_path / d / cell).read_text())["returns"] for d in ("cluster", "serial")
+    ]
+    assert returns[0] == returns[1]
