@@ -106,3 +106,20 @@ def test_a_table_marks_the_iqm_of_fewer_than_4_runs_as_a_mean():
 def test_a_seed_that_is_not_an_int_is_refused_in_one_line():
     with pytest.raises(TypeError, match=r"aggregate's seed must be an int, got 0\.5"):
         aggregate(grid_results(KEYS[:1]), seed=0.5)
+
+
+def test_a_run_whose_cells_were_all_busy_is_listed_in_the_sweeps_line():
+    results = [cell_result("a", "crr", "none", s, 0.1 * s) for s in range(2)]
+    grid = {"tasks": ["a"], "variants": ["none"], "learners": ["crr"], "seeds": [0, 1]}
+    run = {"engine": "serial", "address": None, "workers": None, "grid": grid, "failures": {},
+           "busy": {}, "wall_seconds": 20.0, "single_process_seconds": 18.0}  # fmt: skip
+    sweep = {"grid": grid, "cells": 2, "stage_seconds": 18.0, "runs": [
+        {**run, "computed": ["a/seed-0/crr-none", "a/seed-1/crr-none"]},
+        {**run, "computed": [], "wall_seconds": 3.0, "single_process_seconds": 0.0,
+         "busy": {"a/seed-1/crr-none": "in use by another run"}},
+        {**run, "computed": [], "wall_seconds": 1.0, "single_process_seconds": 0.0},
+    ]}  # fmt: skip
+    line = summary_markdown(aggregate(results, reps=20), sweep=sweep).splitlines()[0]
+    assert "2 runs: 2 computed in 20 s wall" in line
+    assert "0 computed in 3 s wall on one process (0 s of" in line
+    assert line.endswith("0 failed, 1 busy (held by another run).")

@@ -105,3 +105,41 @@ def test_noisy_point_mass_plot(tmp_path, data):
     assert numbers["noisy_fraction"] == numbers["x_positive_fraction"] == right
     assert 0 < numbers["noise_norm_max"] <= 0.01 * math.sqrt(2)
     assert (tmp_path / "n.png").exists() and (tmp_path / "n.json").exists()
+
+
+def _iqm_figure(monkeypatch, tmp_path, rows):
+    """plot_iqm's numbers and the figure it saves."""
+    from torchrl_edas.experiments import plots
+    from torchrl_edas.experiments.plots import plot_iqm
+
+    saved, save = [], plots.save_figure
+    monkeypatch.setattr(plots, "save_figure", lambda fig, *a: saved.append(fig) or save(fig, *a))
+    numbers = plot_iqm(rows, tmp_path / "iqm")
+    return numbers, saved[0]
+
+
+def test_plot_iqm_marks_a_bar_whose_iqm_is_a_mean_of_fewer_than_4_runs(monkeypatch, tmp_path):
+    from torchrl_edas.experiments.aggregate import MEAN_MARK, MEAN_NOTE
+
+    rows = [
+        {"task": "t", "learner": lr, "variant": v, "iqm": 0.5, "ci": [0.4, 0.6], "runs": n}
+        for lr, v, n in (("crr", "none", 3), ("crr", "edas", 4), ("bc", "none", 6))
+    ]
+    numbers, fig = _iqm_figure(monkeypatch, tmp_path, rows)
+    assert numbers["t"]["crr"]["none"] == {"iqm": 0.5, "ci": [0.4, 0.6], "runs": 3, "mean": True}
+    assert not numbers["t"]["crr"]["edas"]["mean"] and not numbers["t"]["bc"]["none"]["mean"]
+    assert json.loads((tmp_path / "iqm.json").read_text()) == numbers
+    (ax,) = fig.axes
+    marks = [t for t in ax.texts if t.get_text() == MEAN_MARK]
+    assert len(marks) == 1  # above crr's none bar, the first learner's left bar
+    bars = [b for c in ax.containers for b in getattr(c, "patches", [])]
+    none_crr = min(bars, key=lambda b: b.get_x())
+    assert marks[0].get_position()[0] == pytest.approx(none_crr.get_x() + none_crr.get_width() / 2)
+    assert fig.get_supxlabel() == MEAN_NOTE
+    # Four runs or more everywhere: no mark, no note.
+    _, fig = _iqm_figure(monkeypatch, tmp_path, [{**r, "runs": 4} for r in rows])
+    assert not fig.axes[0].texts and fig.get_supxlabel() == ""
+    with pytest.raises(ValueError, match=r"rows\[1\] has no 'runs'"):
+        _iqm_figure(
+            monkeypatch, tmp_path, [rows[0], {k: v for k, v in rows[1].items() if k != "runs"}]
+        )

@@ -28,6 +28,8 @@ from torchrl_edas.experiments.files import write_json
 __all__ = [
     "aggregate",
     "collect",
+    "plot_iqm",
+    "plot_profiles",
     "row_seed",
     "summary_markdown",
     "update_results_page",
@@ -317,8 +319,10 @@ def _count(n: int, noun: str) -> str:
 
 def _sweep_line(sweep: dict) -> str:
     grid = sweep["grid"]
-    # A run that found every cell done (one that only rebuilt the tables) adds nothing.
-    runs = [r for r in sweep["runs"] if r["computed"] or r["failures"]] or sweep["runs"][-1:]
+    # A run that found every cell done (one that only rebuilt the tables) adds nothing; one
+    # that found its cells busy (another run held them) says so.
+    runs = [r for r in sweep["runs"] if r["computed"] or r["failures"] or r.get("busy")]
+    runs = runs or sweep["runs"][-1:]
     where = []
     for run in runs:
         engine = f"Ray at {run['address']}" if run["address"] else (
@@ -332,6 +336,8 @@ def _sweep_line(sweep: dict) -> str:
             f"{engine} "
             f"({run['single_process_seconds']:.0f} s of cell and shared-stage time: what one "
             f"process would take), {len(run['failures'])} failed"
+            + (f", {len(run['busy'])} busy (held by another run)" if run.get("busy") else "")
+            + (f", {run['status']}" if run.get("status", "finished") != "finished" else "")
         )
     sizes = " x ".join(
         _count(len(grid[f"{k}s"]), k) for k in ("task", "learner", "variant", "seed")
@@ -341,6 +347,104 @@ def _sweep_line(sweep: dict) -> str:
         f"{sweep['stage_seconds']:.0f} s of compute in all (one process, one after another); "
         f"{_count(len(runs), 'run')}: " + "; ".join(where) + "."
     )
+
+
+def plot_iqm(rows: list[dict], path: str | Path) -> dict:
+    """A sweep's IQM test returns with their 95% CIs: one panel per task, learners along x,
+    one bar per variant (``rows``: :func:`aggregate`'s ``"cells"``), saved as ``path``.png
+    and .json. A bar whose IQM is the mean of fewer than 4 runs (``runs``) is marked
+    ``\N{DAGGER}`` above it, as the tables mark it, with the tables' note below the panels;
+    its numbers say ``"mean": true``.
+
+    Examples:
+        >>> import tempfile
+        >>> rows = [{"task": "t", "learner": "crr", "variant": v, "iqm": m, "ci": [m - 0.1, m],
+        ...          "runs": n} for v, m, n in (("none", 0.2, 3), ("edas", 0.6, 5))]
+        >>> numbers = plot_iqm(rows, Path(tempfile.mkdtemp()) / "iqm")["t"]["crr"]
+        >>> numbers["edas"]["iqm"], numbers["edas"]["mean"], numbers["none"]["mean"]
+        (0.6, False, True)
+    """
+    from matplotlib.figure import Figure
+
+    from torchrl_edas.experiments.plots import save_figure
+
+    if not rows:
+        raise ValueError("rows is empty")
+    numbers: dict = {}
+    for i, r in enumerate(rows):
+        if "runs" not in r:
+            raise ValueError(f"rows[{i}] has no 'runs' (aggregate's rows count them): {r}")
+        numbers.setdefault(r["task"], {}).setdefault(r["learner"], {})[r["variant"]] = {
+            "iqm": r["iqm"], "ci": r["ci"], "runs": r["runs"], "mean": r["runs"] < IQM_MIN_RUNS,
+        }  # fmt: skip
+    variants = sorted({r["variant"] for r in rows}, key=lambda v: (v != "none", v))
+    fig = Figure(figsize=(4.5 * len(numbers), 3.5), layout="constrained")
+    axes = fig.subplots(1, len(numbers), squeeze=False)[0]
+    width = 0.8 / len(variants)
+    for ax, (task, learners) in zip(axes, numbers.items()):
+        names = list(learners)
+        for i, variant in enumerate(variants):
+            xs, ys, errs, marks = [], [], [[], []], []
+            for j, learner in enumerate(names):
+                if variant in learners[learner]:
+                    cell = learners[learner][variant]
+                    xs.append(j + (i - (len(variants) - 1) / 2) * width)
+                    ys.append(cell["iqm"])
+                    errs[0].append(cell["iqm"] - cell["ci"][0])
+                    errs[1].append(cell["ci"][1] - cell["iqm"])
+                    marks.append(cell["mean"])
+            ax.bar(xs, ys, width=width, yerr=errs, capsize=2, label=variant)
+            for x, mean, top in zip(xs, marks, (y + e for y, e in zip(ys, errs[1]))):
+                if mean:
+                    ax.text(x, min(top, 1.02) + 0.01, MEAN_MARK, ha="center", fontsize=8)
+        ax.set_xticks(range(len(names)), names, rotation=30, fontsize=8)
+        ax.set_ylim(0, 1.1)
+        ax.set_title(f"{task}: test goals", fontsize=9)
+        ax.set_ylabel("IQM normalized return (95% CI)")
+        ax.legend(fontsize=7)
+    if any(r["runs"] < IQM_MIN_RUNS for r in rows):
+        fig.supxlabel(MEAN_NOTE, fontsize=7)
+    save_figure(fig, path, numbers)
+    return numbers
+
+
+def plot_profiles(profiles: dict, path: str | Path) -> dict:
+    """Performance profiles of a sweep's runs (the share of runs whose test return exceeds
+    each threshold, with 95% CIs), one panel per learner, one curve per variant
+    (``profiles``: :func:`~torchrl_edas.experiments.aggregate.aggregate`'s ``"profiles"``).
+
+    Examples:
+        >>> import tempfile
+        >>> prof = {"taus": [0.0, 1.0], "crr/none": {"profile": [1.0, 0.0],
+        ...         "ci": [[1.0, 0.0], [1.0, 0.0]]}}
+        >>> list(plot_profiles(prof, Path(tempfile.mkdtemp()) / "profiles"))
+        ['taus', 'crr/none']
+    """
+    from matplotlib.figure import Figure
+
+    from torchrl_edas.experiments.plots import save_figure
+
+    taus = profiles["taus"]
+    curves = {k: v for k, v in profiles.items() if k != "taus"}
+    if not curves:
+        raise ValueError("profiles holds no curve")
+    learners = sorted({k.split("/")[0] for k in curves})
+    fig = Figure(figsize=(3.2 * len(learners), 3.0))
+    axes = fig.subplots(1, len(learners), squeeze=False)[0]
+    for ax, learner in zip(axes, learners):
+        for name, curve in curves.items():
+            if name.split("/")[0] != learner:
+                continue
+            line = ax.plot(taus, curve["profile"], label=name.split("/")[1])[0]
+            low, high = curve["ci"]
+            ax.fill_between(taus, low, high, color=line.get_color(), alpha=0.2)
+        ax.set_title(learner, fontsize=9)
+        ax.set_xlabel("normalized return threshold")
+        ax.set_ylim(0, 1.05)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("share of runs above (test)")
+    save_figure(fig, path, profiles)
+    return profiles
 
 
 def write_summary(
@@ -354,8 +458,6 @@ def write_summary(
     Returns:
         :func:`aggregate`'s dict, with ``"markdown"``.
     """
-    from torchrl_edas.experiments.plots import plot_iqm, plot_profiles
-
     output_dir = Path(output_dir)
     sweep_file = output_dir / "sweep.json"
     sweep = json.loads(sweep_file.read_text()) if sweep_file.exists() else None

@@ -13,6 +13,7 @@ from tensordict import NestedKey, TensorDictBase
 
 from torchrl_edas.augment import augment
 from torchrl_edas.bounds import TranslationBounds, key_str
+from torchrl_edas.experiments.aggregate import plot_iqm, plot_profiles  # a sweep's figures
 from torchrl_edas.experiments.files import write_json
 
 if TYPE_CHECKING:
@@ -510,83 +511,3 @@ def plot_maze(
     }
     save_figure(fig, path, numbers)
     return numbers
-
-
-def plot_iqm(rows: list[dict], path: str | Path) -> dict:
-    """A sweep's IQM test returns with their 95% CIs: one panel per task, learners along x,
-    one bar per variant (``rows``: :func:`~torchrl_edas.experiments.aggregate.aggregate`'s
-    ``"cells"``).
-
-    Examples:
-        >>> import tempfile
-        >>> rows = [{"task": "t", "learner": "crr", "variant": v, "iqm": m, "ci": [m - 0.1, m]}
-        ...         for v, m in (("none", 0.2), ("edas", 0.6))]
-        >>> plot_iqm(rows, Path(tempfile.mkdtemp()) / "iqm")["t"]["crr"]["edas"]["iqm"]
-        0.6
-    """
-    if not rows:
-        raise ValueError("rows is empty")
-    numbers: dict = {}
-    for r in rows:
-        numbers.setdefault(r["task"], {}).setdefault(r["learner"], {})[r["variant"]] = {
-            "iqm": r["iqm"],
-            "ci": r["ci"],
-        }
-    variants = sorted({r["variant"] for r in rows}, key=lambda v: (v != "none", v))
-    fig = Figure(figsize=(4.5 * len(numbers), 3.5))
-    axes = fig.subplots(1, len(numbers), squeeze=False)[0]
-    width = 0.8 / len(variants)
-    for ax, (task, learners) in zip(axes, numbers.items()):
-        names = list(learners)
-        for i, variant in enumerate(variants):
-            xs, ys, errs = [], [], [[], []]
-            for j, learner in enumerate(names):
-                if variant in learners[learner]:
-                    cell = learners[learner][variant]
-                    xs.append(j + (i - (len(variants) - 1) / 2) * width)
-                    ys.append(cell["iqm"])
-                    errs[0].append(cell["iqm"] - cell["ci"][0])
-                    errs[1].append(cell["ci"][1] - cell["iqm"])
-            ax.bar(xs, ys, width=width, yerr=errs, capsize=2, label=variant)
-        ax.set_xticks(range(len(names)), names, rotation=30, fontsize=8)
-        ax.set_ylim(0, 1.1)
-        ax.set_title(f"{task}: test goals", fontsize=9)
-        ax.set_ylabel("IQM normalized return (95% CI)")
-        ax.legend(fontsize=7)
-    save_figure(fig, path, numbers)
-    return numbers
-
-
-def plot_profiles(profiles: dict, path: str | Path) -> dict:
-    """Performance profiles of a sweep's runs (the share of runs whose test return exceeds
-    each threshold, with 95% CIs), one panel per learner, one curve per variant
-    (``profiles``: :func:`~torchrl_edas.experiments.aggregate.aggregate`'s ``"profiles"``).
-
-    Examples:
-        >>> import tempfile
-        >>> prof = {"taus": [0.0, 1.0], "crr/none": {"profile": [1.0, 0.0],
-        ...         "ci": [[1.0, 0.0], [1.0, 0.0]]}}
-        >>> list(plot_profiles(prof, Path(tempfile.mkdtemp()) / "profiles"))
-        ['taus', 'crr/none']
-    """
-    taus = profiles["taus"]
-    curves = {k: v for k, v in profiles.items() if k != "taus"}
-    if not curves:
-        raise ValueError("profiles holds no curve")
-    learners = sorted({k.split("/")[0] for k in curves})
-    fig = Figure(figsize=(3.2 * len(learners), 3.0))
-    axes = fig.subplots(1, len(learners), squeeze=False)[0]
-    for ax, learner in zip(axes, learners):
-        for name, curve in curves.items():
-            if name.split("/")[0] != learner:
-                continue
-            line = ax.plot(taus, curve["profile"], label=name.split("/")[1])[0]
-            low, high = curve["ci"]
-            ax.fill_between(taus, low, high, color=line.get_color(), alpha=0.2)
-        ax.set_title(learner, fontsize=9)
-        ax.set_xlabel("normalized return threshold")
-        ax.set_ylim(0, 1.05)
-        ax.legend(fontsize=7)
-    axes[0].set_ylabel("share of runs above (test)")
-    save_figure(fig, path, profiles)
-    return profiles
