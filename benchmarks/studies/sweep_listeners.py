@@ -154,6 +154,8 @@ def process_name(pid: int) -> str:
     process's script (``agent.py``)."""
     try:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="ignore").split("\0")
+        if not argv[0]:  # a process on its way out has no command line left: its name
+            return Path(f"/proc/{pid}/comm").read_text().strip() or "?"
     except OSError:
         return "?"
     if argv[0].startswith("ray::"):
