@@ -459,6 +459,97 @@ def test_a_cell_another_run_holds_is_busy_not_failed_and_the_exit_status_says_so
     assert f"  {failing.name}: failed: ValueError: {failing.folder(tmp_path)} holds stages" in err
 
 
+def _identity_of(pid: int) -> dict:
+    """A process as a run records it: its pid, start time (clock ticks since boot), boot id
+    and command line, read here from /proc."""
+    start = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
+    args = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+    boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    return {"pid": pid, "start": start, "boot": boot, "cmdline": [a for a in args if a]}
+
+
+def _sleeper() -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", "ray::IDLE"])
+
+
+def _records(root: Path) -> list[dict]:
+    out = []
+    for path in sorted((root / "runs").glob("*.json")):
+        with contextlib.suppress(ValueError, OSError):
+            out.append(json.loads(path.read_text()))
+    return out
+
+
+RECORDED = {**ONE, "learners": ("crr", "bc_mse")}
+
+
+def test_a_killed_run_leaves_its_record_and_the_next_ends_its_leftover_processes(tmp_path, capsys):
+    # A serial sweep killed once its record names a finished cell.
+    cmd = [sys.executable, str(ROOT / "examples" / "sweep.py"), "--quick", "--no-progress"]
+    cmd += ["--engine", "serial", "--output-dir", str(tmp_path), "--tasks", "point_mass"]
+    cmd += ["--seeds", "0", "--learners", "crr", "bc_mse", "--variants", "none"]
+    cmd += ["--reps", "50"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "MPLBACKEND": "Agg"}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.monotonic() + 240
+    while proc.poll() is None and time.monotonic() < deadline:
+        if any(r["computed"] for r in _records(tmp_path)):
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stderr.read()[-3000:]
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=60)
+    proc.stderr.close()
+    (record,) = _records(tmp_path)
+    first, second = "point_mass/seed-0/crr-none", "point_mass/seed-0/bc_mse-none"
+    assert record["status"] == "running" and record["pid"] == proc.pid
+    assert record["host"] == socket.gethostname() and record["started"]
+    assert record["computed"] == [first] and record["to_compute"] == sorted([first, second])
+    assert 0 < record["cell_seconds"][first] < record["wall_seconds"]
+    assert record["attempts"][first] == 1 and record["attempts"]["point_mass/seed-0/shared"] == 1
+    # sweep.json, written when the run started, names it and where its record is.
+    listed = json.loads((tmp_path / "sweep.json").read_text())["runs"][-1]
+    assert listed["run_id"] == record["run_id"] and listed["status"] == "running"
+    path = tmp_path / listed["record"]
+    assert json.loads(path.read_text())["computed"] == [first]
+
+    # What a local Ray instance would have left behind: its processes, recorded with their
+    # start times. One still that process; one pid now another process (another start
+    # time), one another command line: those two are not its to end.
+    left, reused, other = _sleeper(), _sleeper(), _sleeper()
+    try:
+        for p in (left, reused, other):
+            while len(_identity_of(p.pid)["cmdline"]) < 4:  # until python has exec'd
+                time.sleep(0.01)
+        moved = {**_identity_of(reused.pid)}
+        moved["start"] -= 1
+        renamed = {**_identity_of(other.pid), "cmdline": ["ray::raylet"]}
+        record["ray_processes"] = [_identity_of(left.pid), moved, renamed]
+        path.write_text(json.dumps(record))
+        capsys.readouterr()
+        summary = run_sweep(quick(tmp_path, **RECORDED))
+        err = capsys.readouterr().err
+        assert left.wait(timeout=30) == -signal.SIGTERM
+        assert reused.poll() is None and other.poll() is None
+    finally:
+        for p in (left, reused, other):
+            p.kill()
+            p.wait()
+    said = (
+        f"run {record['run_id']} (process {proc.pid}, started {record['started']}) was "
+        f"interrupted with 1 of its 2 cells computed, after {record['wall_seconds']:.0f} s; "
+        f"ended 1 of its Ray processes left running [{left.pid}]"
+    )
+    assert said in err
+    killed, now = summary["runs"]
+    assert killed["run_id"] == record["run_id"] and killed["status"] == "interrupted"
+    assert killed["computed"] == [first] and killed["ray_processes_ended"] == [left.pid]
+    assert now["status"] == "finished" and now["computed"] == [second]
+    assert now["found_done"] == [first] and not summary["not_done"]
+    assert json.loads(path.read_text())["status"] == "interrupted"
+
+
 @pytest.mark.slow
 def test_a_maze_sweep_translates_its_wide_box_through_the_validity_check(tmp_path):
     from torchrl_edas import TranslationBounds
@@ -680,6 +771,49 @@ def _session(sid: int) -> set[int]:
         except OSError:
             continue
     return pids
+
+
+def _still(recorded: dict) -> bool:
+    """Whether the process ``recorded`` (a run record's) still runs: its pid, not a zombie,
+    with its recorded start time."""
+    try:
+        fields = Path(f"/proc/{recorded['pid']}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return False
+    return fields[0] not in ("Z", "X") and int(fields[19]) == recorded["start"]
+
+
+@pytest.mark.slow
+def test_the_ray_processes_of_a_killed_driver_are_ended_by_the_next_run(tmp_path, capsys):
+    proc = _start(tmp_path)
+    try:
+        deadline, record = time.monotonic() + 240, None
+        while time.monotonic() < deadline and proc.poll() is None:
+            records = _records(tmp_path)
+            names = {Path(p["cmdline"][0]).name for r in records for p in r["ray_processes"]}
+            if {"raylet", "gcs_server"} <= names:
+                (record,) = records
+                break
+            time.sleep(0.05)
+        assert record is not None, proc.stdout.read()[-3000:]
+        os.kill(proc.pid, signal.SIGKILL)  # the driver only: its Ray instance is left
+        proc.wait(timeout=60)
+        left = [p for p in record["ray_processes"] if _still(p)]
+        assert left, record["ray_processes"]
+        capsys.readouterr()
+        summary = run_sweep(quick(tmp_path, **{**ONE, "train.steps": 200}))
+        assert not any(_still(p) for p in left), [p for p in left if _still(p)]
+        assert f"run {record['run_id']} (process {proc.pid}" in capsys.readouterr().err
+        killed = summary["runs"][0]
+        assert killed["status"] == "interrupted"
+        # Those that had not exited by themselves meanwhile, each one it had recorded.
+        ended = killed["ray_processes_ended"]
+        assert ended and set(ended) <= {p["pid"] for p in record["ray_processes"]}
+        assert summary["runs"][-1]["status"] == "finished"
+    finally:
+        for pid in _descendants(_session(proc.pid)):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
 
 
 @pytest.mark.slow
