@@ -1,0 +1,667 @@
+"""Discovery of mirror symmetries: which signed permutations of the state does the model allow?
+
+:func:`discover_mirrors` proposes mirrors of the state from a fitted dynamics model (or an
+ensemble), finds for each its centre and the action map under which the model is
+equivariant, ``f(M s, A a) = M f(s, a)``, and certifies each on held-out transitions with
+the share test of :func:`~torchrl_edas.certify_bounds`. What it found, what it rejected and
+the evidence come back as a :class:`MirrorReport`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import ReplayBuffer
+
+from torchrl_edas.certify import refuting_samples
+from torchrl_edas.data import flatten, transitions, unflatten
+from torchrl_edas.mirror import Mirror
+from torchrl_edas.utils import key_str, make_generator
+from torchrl_edas.validity import ValidityCheck
+
+__all__ = ["MirrorCandidate", "MirrorReport", "coupled_groups", "discover_mirrors"]
+
+# Central differences of the models, in standard deviations of each input: small next to
+# the data's spread, large next to float32's rounding of the networks' outputs.
+_FD_STEP = 1e-2
+
+
+@dataclasses.dataclass
+class MirrorCandidate:
+    """One tested mirror and its evidence (an entry of :class:`MirrorReport`).
+
+    Attributes:
+        name: the candidate, e.g. ``"negate position[0], velocity[0]"``.
+        mirror: the state map with the centre found and the action map found.
+        action_fit: the largest entry of ``|A - P|``, ``A`` the linear action map the models
+            ask for (least squares on their action Jacobians), ``P`` the signed permutation
+            nearest to it (the one kept): 0 when a signed permutation is exactly what they ask.
+        search_error: the models' equivariance error ``f(M s, P a) - M f(s, a)`` on the
+            search states, mean square in units of the step's spread (0: equivariant).
+        moved: the largest change the mirror makes to a held-out state, in standard
+            deviations of its coordinate (0: it moves nothing there).
+        worse, upper: the share of held-out transitions the mirror made worse and its upper
+            ``confidence`` bound (the share test of :func:`~torchrl_edas.certify_bounds`).
+        unknown, unknown_upper: the share of mirrored transitions on which the models
+            disagree beyond the 99% of the held-out data, and its upper bound.
+        accepted: whether the mirror passed. reason: why it was accepted or rejected.
+    """
+
+    name: str
+    mirror: Mirror
+    action_fit: float
+    search_error: float
+    moved: float
+    worse: float
+    upper: float
+    unknown: float
+    unknown_upper: float
+    accepted: bool
+    reason: str
+
+    def to_dict(self) -> dict:
+        """JSON-ready fields (the mirror as :meth:`Mirror.to_dict`)."""
+        out = dataclasses.asdict(self)
+        out["mirror"] = self.mirror.to_dict()
+        return out
+
+
+@dataclasses.dataclass
+class MirrorReport:
+    """Every candidate :func:`discover_mirrors` tested, with its evidence; ``str()`` is a table.
+
+    Attributes:
+        candidates: the :class:`MirrorCandidate` s in the order tested.
+        groups: the coordinates that mirror together (flat names), as found or given.
+        state_names, action_names: the flat coordinates' names.
+        confidence, tolerance: the share test's settings.
+        samples, search_samples: held-out transitions certified on, and searched on.
+        seconds: the search's wall-clock time.
+    """
+
+    candidates: list[MirrorCandidate]
+    groups: list[list[str]]
+    state_names: list[str]
+    action_names: list[str]
+    confidence: float
+    tolerance: float
+    samples: int
+    search_samples: int
+    seconds: float
+
+    @property
+    def accepted(self) -> list[MirrorCandidate]:
+        """The candidates that passed."""
+        return [c for c in self.candidates if c.accepted]
+
+    @property
+    def mirrors(self) -> list[Mirror]:
+        """The accepted mirrors."""
+        return [c.mirror for c in self.accepted]
+
+    def to_dict(self) -> dict:
+        """JSON-ready lists and numbers; :meth:`from_dict` is the inverse."""
+        out = dataclasses.asdict(self)
+        out["candidates"] = [c.to_dict() for c in self.candidates]
+        return out
+
+    @classmethod
+    def from_dict(cls, state: Mapping) -> MirrorReport:
+        """The report :meth:`to_dict` wrote."""
+        missing = {f.name for f in dataclasses.fields(cls)} - set(state)
+        if missing:
+            raise ValueError(f"a mirror report needs the entries {sorted(missing)}")
+        fields = {f.name: state[f.name] for f in dataclasses.fields(cls)}
+        fields["candidates"] = [
+            MirrorCandidate(**{**c, "mirror": Mirror.from_dict(c["mirror"])})
+            for c in state["candidates"]
+        ]
+        return cls(**fields)
+
+    def __str__(self) -> str:
+        rows = [("candidate", "state map", "action map", "worse (upper)", "unknown", "verdict")]
+        for c in self.candidates:
+            rows.append(
+                (
+                    c.name,
+                    describe_state(c.mirror, self.state_names),
+                    describe_action(c.mirror, self.action_names),
+                    f"{c.worse:.1%} ({c.upper:.1%})",
+                    f"{c.unknown:.1%}",
+                    "accepted" if c.accepted else f"rejected: {c.reason}",
+                )
+            )
+        widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+        lines = [" | ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)) for r in rows]
+        lines.insert(1, "-+-".join("-" * w for w in widths))
+        lines.append(
+            f"{len(self.accepted)} of {len(self.candidates)} accepted: a mirror passes when at "
+            f"most {0.5 + self.tolerance:.0%} of {self.samples} held-out transitions are worse "
+            f"mirrored, at {self.confidence:.0%} one-sided confidence; searched on "
+            f"{self.search_samples} in {self.seconds:.1f} s"
+        )
+        return "\n".join(lines)
+
+
+def describe_state(mirror: Mirror, names: Sequence[str]) -> str:
+    """The coordinates a mirror moves, e.g. ``"x -> 0.1 - (x - 0.1)"``, written short:
+    ``"x -> -x @0.1"`` (``@``: the centre of a negated coordinate, shown when not 0)."""
+    parts = []
+    for i, (p, s) in enumerate(zip(mirror.state_perm, mirror.state_sign, strict=True)):
+        if p == i and s == 1.0:
+            continue
+        at = f" @{mirror.centre[p]:.3g}" if mirror.centre[p] != 0.0 and p == i else ""
+        parts.append(f"{names[i]} -> {'-' if s < 0 else ''}{names[p]}{at}")
+    return ", ".join(parts) or "identity"
+
+
+def describe_action(mirror: Mirror, names: Sequence[str]) -> str:
+    """The action map, e.g. ``"action[0] -> -action[0]"`` (``"identity"`` if it keeps all)."""
+    parts = [
+        f"{names[j]} -> {'-' if s < 0 else ''}{names[p]}"
+        for j, (p, s) in enumerate(zip(mirror.action_perm, mirror.action_sign, strict=True))
+        if not (p == j and s == 1.0)
+    ]
+    return ", ".join(parts) or "identity"
+
+
+class _Models:
+    """The ensemble as a function of flat states and actions: steps ``f(s, a) - s`` in units
+    of the held-out data's step spread (``[M, N, D]``), angles wrapped first."""
+
+    def __init__(self, models, check: ValidityCheck, state_keys, action_key, shapes, like):
+        self.models, self.state_keys, self.action_key = models, state_keys, action_key
+        self.shapes, self.like = shapes, like
+        self.next_keys = check.next_keys
+        self.scale = check.delta_scale.to(like.dtype)
+        periods = check.periods.to(like.dtype)
+        self.periods = periods if torch.isfinite(periods).any() else None
+
+    def wrap(self, s: torch.Tensor) -> torch.Tensor:
+        if self.periods is None:
+            return s
+        wrapped = torch.remainder(s + self.periods / 2, self.periods) - self.periods / 2
+        return torch.where(torch.isfinite(self.periods), wrapped, s)
+
+    @torch.no_grad()
+    def steps(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        s = self.wrap(s)
+        td = TensorDict(
+            dict(zip(self.state_keys, unflatten(s, self.shapes), strict=True)), [len(s)]
+        )
+        td.set(self.action_key, a)
+        out = []
+        for model in self.models:
+            pred = model(td.clone(False))
+            nxt = flatten([pred.get(k) for k in self.next_keys], (len(s),)).to(s.dtype)
+            out.append((nxt - s) / self.scale)
+        return torch.stack(out)
+
+    def mean_step(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return self.steps(s, a).mean(0)
+
+    def jacobian(self, s, a, wrt: str, h: torch.Tensor) -> torch.Tensor:
+        """``[N, D, K]``: d(mean step, in step units)/d(input), by central differences of
+        width ``h [K]`` in the input's own units (``wrt``: ``"state"`` or ``"action"``)."""
+        x = s if wrt == "state" else a
+        k = x.shape[-1]
+        eye = torch.eye(k, dtype=x.dtype) * h
+        xs = torch.cat([x[None] + eye[:, None], x[None] - eye[:, None]]).reshape(-1, k)
+        other = (a if wrt == "state" else s).repeat(2 * k, 1)
+        args = (xs, other) if wrt == "state" else (other, xs)
+        out = self.mean_step(*args).reshape(2, k, len(x), -1)
+        return ((out[0] - out[1]) / (2 * h[:, None, None])).permute(1, 2, 0)
+
+
+def coupled_groups(
+    jacobian: torch.Tensor, coupling: float = 0.1, *, action_jacobian: torch.Tensor | None = None
+) -> list[list[int]]:
+    """The coordinates that must mirror together: connected components of the coupling graph.
+
+    ``jacobian[j, i]`` is how much coordinate ``i`` moves the step of coordinate ``j``
+    (nonnegative, in comparable units: step spreads per input standard deviation), and
+    ``action_jacobian[j, k]`` how much action ``k`` does. ``i`` and ``j`` are linked when
+    either moves the other's step by at least ``coupling`` of the largest influence of any
+    input, state or action, on that step. Why: under a mirror that negates ``i`` but keeps
+    ``j``, a linear coupling ``J[j, i]`` changes sign, so it must vanish; a position whose
+    step is its velocity (``x' = x + dt v``) mirrors with that velocity. The action counts in
+    the scale because it is what drives a velocity: next to it, the faint cross-terms a
+    fitted model makes up between free axes stay below the threshold.
+
+    Examples:
+        >>> import torch
+        >>> # x' = x + v, v' = v + a, y alone: x and v together, y apart.
+        >>> coupled_groups(torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.5]]))
+        [[0, 1], [2]]
+    """
+    if jacobian.ndim != 2 or jacobian.shape[0] != jacobian.shape[1]:
+        raise ValueError(f"jacobian must be square [D, D], got {tuple(jacobian.shape)}")
+    if not 0 < coupling < 1:
+        raise ValueError(f"coupling must be in (0, 1), got {coupling}")
+    d = len(jacobian)
+    top = jacobian.amax(1, keepdim=True)
+    if action_jacobian is not None:
+        if action_jacobian.ndim != 2 or len(action_jacobian) != d:
+            raise ValueError(
+                f"action_jacobian must be [{d}, a], got {tuple(action_jacobian.shape)}"
+            )
+        if action_jacobian.shape[1]:
+            top = torch.maximum(top, action_jacobian.amax(1, keepdim=True))
+    # A step nothing moves (a constant coordinate) links to nothing.
+    linked = (jacobian >= coupling * top) & (top > 0)
+    linked = linked | linked.T
+    parent = list(range(d))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for j, i in linked.nonzero().tolist():
+        parent[root(i)] = root(j)
+    groups: dict[int, list[int]] = {}
+    for i in range(d):
+        groups.setdefault(root(i), []).append(i)
+    return sorted(groups.values())
+
+
+def _candidates(groups: list[list[int]], d: int) -> list[tuple[str, list[int], list[float]]]:
+    """Per group: negate it; per pair of groups: negate both, and (equal sizes) the swaps with
+    each pair of signs (``+ +``, ``- -``: the diagonal reflections, ``+ -``, ``- +``: the
+    quarter turns), the k-th coordinate of one paired with the k-th of the other."""
+    out = []
+    for g in groups:
+        perm, sign = list(range(d)), [1.0] * d
+        for i in g:
+            sign[i] = -1.0
+        out.append((g, None, perm, sign))
+    for g, h in itertools.combinations(groups, 2):
+        perm, sign = list(range(d)), [1.0] * d
+        for i in g + h:
+            sign[i] = -1.0
+        out.append((g, h, perm, sign))
+        if len(g) != len(h):
+            continue
+        for sg, sh in ((1.0, 1.0), (-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0)):
+            perm, sign = list(range(d)), [1.0] * d
+            for i, j in zip(g, h, strict=True):
+                perm[i], perm[j], sign[i], sign[j] = j, i, sg, sh
+            out.append((g, h, perm, sign))
+    return out
+
+
+def _name(g, h, perm, sign, names) -> str:
+    def grp(x):
+        return ", ".join(names[i] for i in x)
+
+    if h is None:
+        return f"negate {grp(g)}"
+    if all(perm[i] == i for i in g):
+        return f"negate {grp(g)} and {grp(h)}"
+    sg, sh = ("+" if sign[g[0]] > 0 else "-"), ("+" if sign[h[0]] > 0 else "-")
+    return f"swap ({grp(g)}) <-> ({grp(h)}), signs {sg}{sh}"
+
+
+def _nearest_signed_permutation(a: torch.Tensor) -> tuple[list[int], list[float], float]:
+    """The signed permutation ``P`` (``P[j, perm[j]] = sign[j]``) nearest to ``a`` and the
+    largest entry of ``|a - P|``; every permutation tried up to 7 actions, greedy beyond."""
+    m = len(a)
+    mag = a.abs()
+    if m <= 7:
+        perm = max(
+            itertools.permutations(range(m)),
+            key=lambda p: float(sum(mag[j, p[j]] for j in range(m))),
+        )
+    else:
+        perm, free = [0] * m, set(range(m))
+        for j in mag.amax(1).argsort(descending=True).tolist():
+            perm[j] = max(free, key=lambda i: float(mag[j, i]))
+            free.remove(perm[j])
+    perm = list(perm)
+    sign = [1.0 if a[j, perm[j]] >= 0 else -1.0 for j in range(m)]
+    p = torch.zeros_like(a)
+    for j in range(m):
+        p[j, perm[j]] = sign[j]
+    return perm, sign, float((a - p).abs().max()) if m else 0.0
+
+
+def _share(flags: torch.Tensor, z: float) -> tuple[float, float]:
+    """A share of transitions (ties as 0.5) and its upper one-sided bound, as
+    :func:`~torchrl_edas.certify_bounds` computes them (normal approximation)."""
+    n = len(flags)
+    share = flags.double().mean().item()
+    return share, share + z * math.sqrt(max(share * (1 - share), 0.25 / n) / n)
+
+
+def discover_mirrors(
+    models: ValidityCheck | Sequence[TensorDictModuleBase] | TensorDictModuleBase,
+    data: TensorDictBase | ReplayBuffer,
+    *,
+    state_keys: Sequence[NestedKey] | None = None,
+    action_key: NestedKey | None = None,
+    next_key: str = "next",
+    groups: Sequence[Sequence[int]] | None = None,
+    coupling: float = 0.1,
+    confidence: float = 0.95,
+    tolerance: float = 0.05,
+    search_samples: int = 1024,
+    centre_steps: int = 3,
+    periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
+    generator: torch.Generator | None = None,
+    seed: int | None = None,
+) -> MirrorReport:
+    r"""Finds the mirrors of the state a fitted model allows, with their action maps.
+
+    **Candidates.** The flat state's coordinates are grouped by the models' Jacobian
+    (:func:`coupled_groups`, or ``groups`` given): a position moves with the velocity that
+    integrates it. Each group is negated alone, each pair of groups together, and each pair
+    of equal size swapped with each of the four pairs of signs (a diagonal reflection or a
+    quarter turn).
+
+    **Centre and action map, from the models.** On ``search_samples`` held-out states, for
+    the state map ``M_c s = c + S (s - c)``: the action map ``A`` solves, in least squares,
+    the action Jacobians' equivariance ``B(M_c s) A = S B(s)`` and is rounded to the nearest
+    signed permutation; the centre starts at the middle of the data's range and takes
+    Gauss-Newton steps (``centre_steps``) on the equivariance error ``f(M_c s, A a) - M_c
+    f(s, a)``, a pseudo-inverse leaving the coordinates the error does not depend on where
+    they are (a translation-invariant position keeps the middle, whose mirror maps the data
+    onto itself; a velocity goes to 0, which its position's integration demands).
+
+    **Certificate.** On the other held-out transitions, transition ``i`` is *worse* mirrored
+    when ``e_i(M) - v_i(M) > e_i - v_i`` (``e``: the error of the models' mean prediction
+    against the mirrored next state ``M s'_i``, ``v``: their disagreement;
+    :meth:`ValidityCheck.statistics`), and a mirror is accepted when the upper
+    ``confidence`` bound of the worse share is at most ``0.5 + tolerance``, the test
+    :func:`~torchrl_edas.certify_bounds` runs on widths. It is rejected if it moves no
+    held-out state (nothing tested), and, though not refuted, if more than ``0.01 +
+    tolerance`` of the mirrored transitions (upper bound) fall where the models disagree
+    beyond the 99% quantile of the held-out data: the models do not know what happens
+    there, so their agreement elsewhere is no evidence.
+
+    Args:
+        models: fitted dynamics models (two or more: their disagreement excuses what they
+            cannot know), one model, or a :class:`ValidityCheck` (its models and periods).
+        data: held-out transitions ``[N]`` (not those the models were fitted on) with the
+            state keys, the action and ``(next_key, k)``.
+
+    Keyword Args:
+        state_keys, action_key: default: the first model's (a :class:`DynamicsModel`'s).
+        next_key: where next states live.
+        groups: flat coordinate indices that mirror together, a partition of the state;
+            ``None``: from the models' Jacobian.
+        coupling: the link threshold of :func:`coupled_groups`.
+        confidence, tolerance: of each candidate's share test.
+        search_samples: held-out transitions used for the search (the rest certify).
+        centre_steps: Gauss-Newton steps of the centre.
+        periods: angles' periods, as for :class:`ValidityCheck`.
+        generator, seed: for the split between search and certificate.
+
+    Returns:
+        a :class:`MirrorReport`; ``report.mirrors`` are the accepted mirrors.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> g = torch.Generator().manual_seed(0)
+        >>> x, v, a = (torch.rand(2000, 1, generator=g) * 2 - 1 for _ in range(3))
+        >>> def step(x, v, a):  # a damped mass: mirror x and v about 0, the push flips
+        ...     return x + 0.1 * v, v + 0.1 * (a - v)
+        >>> nx, nv = step(x, v, a)
+        >>> noise = 1e-4 * torch.randn(2000, 2, generator=g)
+        >>> data = TensorDict({"x": x, "v": v, "action": a,
+        ...                    "next": {"x": nx + noise[:, :1], "v": nv + noise[:, 1:]}}, [2000])
+        >>> model = TensorDictModule(step, ["x", "v", "action"], [("next", "x"), ("next", "v")])
+        >>> report = discover_mirrors([model, model], data, state_keys=["x", "v"], seed=0)
+        >>> [(c.name, c.accepted) for c in report.candidates]
+        [('negate x[0], v[0]', True)]
+        >>> report.mirrors[0].action_sign
+        (-1.0,)
+    """
+    start = time.perf_counter()
+    check_periods = None
+    if isinstance(models, ValidityCheck):
+        check_periods = models.periods_by_key
+        models = list(models.models)
+    elif isinstance(models, TensorDictModuleBase):
+        models = [models]
+    else:
+        models = list(models)
+    if not models or not all(isinstance(m, TensorDictModuleBase) for m in models):
+        raise TypeError(
+            "models must be TensorDictModules (dynamics models) or a ValidityCheck, got "
+            f"{[type(m).__name__ for m in models]}"
+        )
+    periods = periods if periods is not None else check_periods
+    if state_keys is None:
+        state_keys = getattr(models[0], "state_keys", None)
+        if state_keys is None:
+            raise ValueError(
+                f"state_keys is needed: model 0 ({type(models[0]).__name__}) does not say its own"
+            )
+    if action_key is None:
+        action_key = getattr(models[0], "action_key", "action")
+    state_keys, action_key = [unravel_key(k) for k in state_keys], unravel_key(action_key)
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    if not 0 < tolerance < 0.5:
+        raise ValueError(f"tolerance must be in (0, 0.5), got {tolerance}")
+    for name, value in (("search_samples", search_samples), ("centre_steps", centre_steps)):
+        if not isinstance(value, int) or value < (1 if name == "search_samples" else 0):
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if not 0 < coupling < 1:
+        raise ValueError(f"coupling must be in (0, 1), got {coupling}")
+    if len(models) == 1:
+        warnings.warn(
+            "discover_mirrors got 1 dynamics model: one model has no disagreement, so a mirror "
+            "into states it never saw is judged on its extrapolation alone; give two or more",
+            UserWarning,
+            stacklevel=2,
+        )
+    next_keys = [unravel_key((next_key, k)) for k in state_keys]
+    inputs = [unravel_key(k) for m in models for k in m.in_keys]
+    data = transitions(data, list(dict.fromkeys([*inputs, *state_keys, action_key, *next_keys])))
+    n = data.batch_size[0]
+    action = data.get(action_key)
+    if action.ndim != 2:
+        raise ValueError(
+            f"data[{key_str(action_key)!r}] must have shape [N, a], got {tuple(action.shape)}"
+        )
+    n_search = min(search_samples, n // 2)
+    needed = refuting_samples(confidence, tolerance)
+    if n - n_search < max(needed, 2):
+        raise ValueError(
+            f"discover_mirrors got {n} held-out transitions; after {n_search} for the search, "
+            f"{n - n_search} are left to certify, fewer than the {max(needed, 2)} a share "
+            f"test at {confidence:.0%} confidence needs"
+        )
+    gen = make_generator(generator, seed)
+    order = torch.randperm(n, generator=gen)
+    search, cert = data[order[:n_search]], data[order[n_search:]]
+    check = ValidityCheck(models, state_keys=state_keys, next_key=next_key, periods=periods)
+    check.calibrate(cert)
+
+    shapes = [data.get(k).shape[1:] for k in state_keys]
+    names = _flat_names(state_keys, shapes)
+    action_names = [f"{key_str(action_key)}[{j}]" for j in range(action.shape[1])]
+    s_all = flatten([data.get(k) for k in state_keys], (n,))
+    d, dtype = s_all.shape[-1], s_all.dtype
+    f = _Models(models, check, state_keys, action_key, shapes, s_all)
+    sigma = s_all.std(0).clamp_min(1e-12)
+    middle = (s_all.amax(0) + s_all.amin(0)) / 2
+    s = flatten([search.get(k) for k in state_keys], (n_search,))
+    a = search.get(action_key).to(dtype)
+    a_sigma = a.std(0).clamp_min(1e-12)
+
+    base_step = f.mean_step(s, a)
+    b_base = f.jacobian(s, a, "action", _FD_STEP * a_sigma)
+    if groups is None:
+        jac = f.jacobian(s, a, "state", _FD_STEP * sigma).abs().mean(0) * sigma
+        groups = coupled_groups(jac, coupling, action_jacobian=b_base.abs().mean(0) * a_sigma)
+    else:
+        groups = _check_groups(groups, d)
+
+    s_cert = flatten([cert.get(k) for k in state_keys], (len(cert),))
+    z = torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor(confidence)).item()
+    base_error, base_spread = check.statistics(cert, torch.zeros_like(s_cert))
+    zeros = torch.zeros_like(s_cert)
+    out = []
+    for g, h, perm, sign in _candidates(groups, d):
+        mirror, action_fit = _fit(
+            f, s, a, base_step, b_base, perm, sign, middle, sigma, a_sigma, centre_steps
+        )
+        m_state = mirror.apply_state(s_cert)
+        m_next = mirror.apply_state(flatten([cert.get(k) for k in next_keys], (len(cert),)))
+        moved = float(((m_state - s_cert).abs() / sigma).amax())
+        mirrored = cert.clone(False)
+        for key, v in zip(state_keys, unflatten(m_state, shapes), strict=True):
+            mirrored.set(key, v)
+        for key, v in zip(next_keys, unflatten(m_next, shapes), strict=True):
+            mirrored.set(key, v)
+        mirrored.set(action_key, mirror.apply_action(cert.get(action_key)))
+        error, spread = check.statistics(mirrored, zeros)
+        change = (error - spread) - (base_error - base_spread)
+        worse, upper = _share((change > 0).double() + 0.5 * (change == 0).double(), z)
+        unknown, unknown_upper = _share(spread > check.max_disagreement, z)
+        allowed = 1 - check.quantile + tolerance
+        if moved < 1e-6:
+            accepted, reason = False, "moves no held-out state: nothing to test"
+        elif upper > 0.5 + tolerance:
+            accepted, reason = (
+                False,
+                (f"refuted: {worse:.1%} worse (upper {upper:.1%} > {0.5 + tolerance:.0%})"),
+            )
+        elif unknown_upper > allowed:
+            accepted, reason = (
+                False,
+                (
+                    f"unsupported: the models disagree beyond the data's {check.quantile:.0%} on "
+                    f"{unknown:.1%} of the mirrored transitions (upper {unknown_upper:.1%} > "
+                    f"{allowed:.0%})"
+                ),
+            )
+        else:
+            accepted, reason = True, f"{worse:.1%} worse (upper {upper:.1%})"
+        residual = _residual(f, s, a, base_step, mirror)
+        out.append(
+            MirrorCandidate(
+                name=_name(g, h, perm, sign, names),
+                mirror=mirror,
+                action_fit=action_fit,
+                search_error=float(residual.pow(2).mean()),
+                moved=moved,
+                worse=worse,
+                upper=upper,
+                unknown=unknown,
+                unknown_upper=unknown_upper,
+                accepted=accepted,
+                reason=reason,
+            )
+        )
+    return MirrorReport(
+        candidates=out,
+        groups=[[names[i] for i in g] for g in groups],
+        state_names=names,
+        action_names=action_names,
+        confidence=confidence,
+        tolerance=tolerance,
+        samples=len(cert),
+        search_samples=n_search,
+        seconds=time.perf_counter() - start,
+    )
+
+
+def _signed(step: torch.Tensor, mirror: Mirror, scale: torch.Tensor) -> torch.Tensor:
+    """A step ``[..., D]`` in units of ``scale`` mirrored: the signed permutation acts on
+    the step in the state's own units."""
+    return mirror.apply_state_delta(step * scale) / scale
+
+
+def _residual(f: _Models, s, a, base_step, mirror: Mirror) -> torch.Tensor:
+    """``f(M s, A a) - M f(s, a)`` as steps: ``step(M s, A a) - S step(s, a)``, ``[N, D]``."""
+    return f.mean_step(mirror.apply_state(s), mirror.apply_action(a)) - _signed(
+        base_step, mirror, f.scale
+    )
+
+
+def _fit(f: _Models, s, a, base_step, b_base, perm, sign, middle, sigma, a_sigma, steps):
+    """The candidate's centre and action map, from the models (see :func:`discover_mirrors`):
+    returns the mirror and the action map's distance to its signed permutation."""
+    d, k = len(perm), a.shape[-1]
+    moved = [i for i in range(d) if perm[i] != i or sign[i] < 0]
+    flip = torch.zeros(d, d, dtype=s.dtype)
+    flip[range(d), perm] = torch.tensor(sign, dtype=s.dtype)
+    dcentre = (torch.eye(d, dtype=s.dtype) - flip)[:, moved]  # d(M_c s)/dc on the moved
+    centre = torch.zeros(d, dtype=s.dtype)
+    centre[moved] = middle[moved]
+    action_map = (list(range(k)), [1.0] * k)
+
+    def make(centre, action_map) -> Mirror:
+        return Mirror(
+            state_perm=tuple(perm),
+            state_sign=tuple(sign),
+            centre=tuple(centre.tolist()),
+            action_perm=tuple(action_map[0]),
+            action_sign=tuple(action_map[1]),
+        )
+
+    def solve_action(mirror: Mirror):
+        if k == 0:
+            return ([], []), 0.0
+        ms, ma = mirror.apply_state(s), mirror.apply_action(a)
+        b_m = f.jacobian(ms, ma, "action", _FD_STEP * a_sigma)
+        rhs = _signed(b_base.transpose(1, 2), mirror, f.scale).transpose(1, 2)
+        solved = torch.linalg.lstsq(b_m.reshape(-1, k), rhs.reshape(-1, k)).solution
+        p, sg, dist = _nearest_signed_permutation(solved)
+        return (p, sg), dist
+
+    mirror = make(centre, action_map)
+    action_map, dist = solve_action(mirror)
+    mirror = make(centre, action_map)
+    loss = _residual(f, s, a, base_step, mirror).pow(2).mean()
+    for _ in range(steps):
+        ms, ma = mirror.apply_state(s), mirror.apply_action(a)
+        r = _residual(f, s, a, base_step, mirror)
+        jac = f.jacobian(ms, ma, "state", _FD_STEP * sigma)
+        grad = (jac @ dcentre) * sigma[moved]  # per standard deviation of each centre
+        # The pseudo-inverse leaves alone the directions the error does not depend on.
+        delta = -torch.linalg.pinv(grad.reshape(-1, len(moved)), rtol=0.05) @ r.reshape(-1)
+        trial = centre.clone()
+        trial[moved] += delta * sigma[moved]
+        candidate = make(trial, action_map)
+        trial_loss = _residual(f, s, a, base_step, candidate).pow(2).mean()
+        if not trial_loss < loss:
+            break
+        centre, mirror, loss = trial, candidate, trial_loss
+    action_map, dist = solve_action(mirror)
+    return make(centre, action_map), dist
+
+
+def _flat_names(keys, shapes) -> list[str]:
+    names = []
+    for key, shape in zip(keys, shapes, strict=True):
+        names += [f"{key_str(key)}[{i}]" for i in range(math.prod(shape))]
+    return names
+
+
+def _check_groups(groups: Sequence[Sequence[int]], d: int) -> list[list[int]]:
+    try:
+        out = [sorted(int(i) for i in g) for g in groups]
+    except (TypeError, ValueError):
+        raise TypeError(f"groups must be lists of flat state indices, got {groups!r}") from None
+    flat = [i for g in out for i in g]
+    if any(not g for g in out) or sorted(flat) != list(range(d)):
+        raise ValueError(
+            f"groups must split the {d} flat state coordinates 0..{d - 1} into non-empty "
+            f"groups, each coordinate in one, got {[list(g) for g in groups]}"
+        )
+    return sorted(out)
