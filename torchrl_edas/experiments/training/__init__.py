@@ -11,10 +11,12 @@ The parts: :mod:`.learners` (:data:`LEARNERS`, :class:`TrainConfig`, :func:`make
 :mod:`.buffer` (:func:`offline_buffer`), :mod:`.loop` (:func:`adam`,
 :class:`ForeachSoftUpdate`, :func:`soft_update`, :func:`train_offline`), :mod:`.checkpoints`
 (the checkpoint format, :func:`load_policy`; the policy a checkpoint carries also reloads with
-the library alone, :func:`torchrl_edas.load_policy`) and :mod:`.policy` (:func:`train_policy`,
-:class:`TrainResult`).
+the library alone, :func:`torchrl_edas.load_policy`), :mod:`.policy` (:func:`train_policy`,
+:class:`TrainResult`) and :mod:`.batched` (:func:`train_policies`: K seeds of the same shapes
+as one stacked model).
 """
 
+from torchrl_edas.experiments.training.batched import BATCHED_LEARNERS, train_policies
 from torchrl_edas.experiments.training.buffer import offline_buffer
 from torchrl_edas.experiments.training.checkpoints import load_policy
 from torchrl_edas.experiments.training.learners import (
@@ -33,6 +35,7 @@ from torchrl_edas.experiments.training.loop import (
 from torchrl_edas.experiments.training.policy import TrainResult, train_policy
 
 __all__ = [
+    "BATCHED_LEARNERS",
     "DETERMINISTIC",
     "LEARNERS",
     "ForeachSoftUpdate",
@@ -45,5 +48,6 @@ __all__ = [
     "offline_buffer",
     "soft_update",
     "train_offline",
+    "train_policies",
     "train_policy",
 ]
