@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from functools import partial
 from typing import Any, ClassVar
 
@@ -32,6 +33,7 @@ from torchrl_edas import (
     CRRLoss,
     DynamicsModel,
     EquivariantAugment,
+    ValidityCheck,
     certify_bounds,
     symmetry_report,
 )
@@ -67,9 +69,14 @@ class Config(CertifiedConfig):
     """Trajectories in the dataset (one goal each, in the train goal cells)."""
     redraws: int = TaskRecipe.redraws
     """Fresh offsets a translation the check rejects gets before it stays untranslated."""
+    support_cell: float | None = 0.25
+    """Cell size of the check's grid of visited positions, in the maze's cells (a fraction
+    1 / k puts every wall's face on a grid line; benchmarks/studies/maze_grid_curve.py
+    measures the trade-off); None: ``support_width`` standard deviations of the data's
+    positions instead, which widen against the corridors as the maze grows."""
     support_width: float = TaskRecipe.support_width
-    """Cell size of the check's grid of visited positions, in standard deviations of the data's
-    positions (docs/results.md, "Point Maze", measures wider grids)."""
+    """With ``support_cell`` None: the grid's cell size in standard deviations of the data's
+    positions."""
     goal_support: bool = False
     """The check also keeps each translated goal in the grid of visited positions (a state
     translated into a corridor can carry its goal into a wall; docs/results.md, "Point
@@ -92,13 +99,35 @@ class Config(CertifiedConfig):
         "num_trajectories": 6,
         "validity_batches": 2,
         "eval_episodes": 3,
+        # The maze's own episode length: the expert needs 300 steps on Medium's longest
+        # paths and OGBench's giant maze nearly 1,000, so no one constant fits every maze.
+        "eval_steps": None,
     }
 
 
-def main(cfg: Config) -> dict:
-    run = Run(cfg, "point_maze", known=VARIANTS)  # threads, seeds, cached stages, logger
+def prepare(cfg: Config) -> tuple:
+    """``(recipe, task, evaluators)``: every check of the settings that needs no data (the env
+    id, the maze's split, the evaluation's horizon against the expert), run before the output
+    folder exists, so that a refused run leaves none behind."""
     recipe = maze_recipe(cfg.env_id)  # keys, data, support, evaluation of the maze
-    task, state_keys = MazeTask(cfg.env_id), list(recipe.state_keys)
+    task = MazeTask(cfg.env_id)
+    if cfg.support_cell is not None:
+        task.support_grid(cfg.support_cell)  # refuses a width outside (0, 1] cells
+    evaluators = recipe.evaluators(
+        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
+    )
+    if task.backend == "ogbench":  # its own 5 evaluation tasks, success as OGBench counts it
+        evaluators["ogbench_tasks"] = ogbench_task_evaluator(
+            task, episodes_per_task=max(1, cfg.eval_episodes // 5), steps=cfg.eval_steps,
+            seed=cfg.seed,
+        )  # fmt: skip
+    return recipe, task, evaluators
+
+
+def main(cfg: Config, prepared: tuple | None = None) -> dict:
+    recipe, task, evaluators = prepare(cfg) if prepared is None else prepared
+    run = Run(cfg, "point_maze", known=VARIANTS)  # threads, seeds, cached stages, logger
+    state_keys = list(recipe.state_keys)
     data = run.dataset(lambda: recipe.dataset(cfg.num_trajectories, seed=cfg.seed, task=task,
                                               progress=cfg.progress))  # fmt: skip
 
@@ -117,10 +146,13 @@ def main(cfg: Config) -> dict:
         model, data, size=cfg.ensemble or recipe.ensemble, steps=cfg.dynamics_steps
     )
     positions = list(recipe.support_dims)
-    check = recipe.validity_check(
-        models, held_out, data, support_width=cfg.support_width,
+    grid = {"support_width": cfg.support_width}
+    if cfg.support_cell is not None:  # in the maze's units, on its cells' boundaries
+        grid = task.support_grid(cfg.support_cell)
+    check = ValidityCheck(
+        models, state_keys=state_keys, support_dims=positions, **grid,
         support_goals={"desired_goal": positions} if cfg.goal_support else None,
-    )  # fmt: skip
+    ).calibrate(held_out, support=data)  # fmt: skip
     certificate = run.certify(
         lambda: certify_bounds(learned.bounds, held_out, check, seed=cfg.seed)
     )
@@ -152,9 +184,6 @@ def main(cfg: Config) -> dict:
         "iql_edas": Variant(IQLLoss, augment=edas),
         "iql_edas_valid": Variant(IQLLoss, augment=valid),
     }
-    evaluators = recipe.evaluators(
-        task, episodes=cfg.eval_episodes, steps=cfg.eval_steps, seed=cfg.seed
-    )
     # How many test goals can the translations carry the data to (the data's range moved by
     # the bounds, per dimension)? symmetry_report warns when few.
     report = symmetry_report(
@@ -162,11 +191,6 @@ def main(cfg: Config) -> dict:
         goal_keys=recipe.goal_keys,
     )  # fmt: skip
     print(report)
-    if task.backend == "ogbench":  # its own 5 evaluation tasks, success as OGBench counts it
-        evaluators["ogbench_tasks"] = ogbench_task_evaluator(
-            task, episodes_per_task=max(1, cfg.eval_episodes // 5), steps=cfg.eval_steps,
-            seed=cfg.seed,
-        )  # fmt: skip
     trained = run.train(data, variants, evaluators, recipe, reward_fn=task.reward)
     returns = {name: t.evaluation for name, t in trained.items()}
     for evaluator in evaluators.values():
@@ -230,5 +254,16 @@ def ground_truth(task: MazeTask, data, boxes, check, cfg: Config) -> dict:
     return {"rates": rates, "samples": samples}
 
 
+def refused(cfg: Config) -> tuple:
+    """:func:`prepare`, with a refusal (a setting the maze or its expert cannot run) as one
+    line on stderr and exit status 2, no traceback, no folder."""
+    try:
+        return prepare(cfg)
+    except (ValueError, ImportError) as error:
+        print(f"point_maze.py: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 if __name__ == "__main__":
-    print(json.dumps(main(parse_config(Config))["claims"], indent=2))
+    config = parse_config(Config)
+    print(json.dumps(main(config, refused(config))["claims"], indent=2))
