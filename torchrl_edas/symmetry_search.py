@@ -67,12 +67,6 @@ class MirrorCandidate:
     accepted: bool
     reason: str
 
-    def to_dict(self) -> dict:
-        """JSON-ready fields (the mirror as :meth:`Mirror.to_dict`)."""
-        out = dataclasses.asdict(self)
-        out["mirror"] = self.mirror.to_dict()
-        return out
-
 
 @dataclasses.dataclass
 class MirrorReport:
@@ -109,9 +103,7 @@ class MirrorReport:
 
     def to_dict(self) -> dict:
         """JSON-ready lists and numbers; :meth:`from_dict` is the inverse."""
-        out = dataclasses.asdict(self)
-        out["candidates"] = [c.to_dict() for c in self.candidates]
-        return out
+        return dataclasses.asdict(self)  # a Mirror's fields as tuples, which JSON writes as lists
 
     @classmethod
     def from_dict(cls, state: Mapping) -> MirrorReport:
@@ -152,8 +144,8 @@ class MirrorReport:
 
 
 def describe_state(mirror: Mirror, names: Sequence[str]) -> str:
-    """The coordinates a mirror moves, e.g. ``"x -> 0.1 - (x - 0.1)"``, written short:
-    ``"x -> -x @0.1"`` (``@``: the centre of a negated coordinate, shown when not 0)."""
+    """The coordinates a mirror moves, e.g. ``"x -> -x @0.1"`` (``x -> 0.2 - x``: ``@``, the
+    centre of a negated coordinate, shown when not 0) or ``"x -> y, y -> x"``."""
     parts = []
     for i, (p, s) in enumerate(zip(mirror.state_perm, mirror.state_sign, strict=True)):
         if p == i and s == 1.0:
@@ -179,7 +171,7 @@ class _Models:
 
     def __init__(self, models, check: ValidityCheck, state_keys, action_key, shapes, like):
         self.models, self.state_keys, self.action_key = models, state_keys, action_key
-        self.shapes, self.like = shapes, like
+        self.shapes = shapes
         self.next_keys = check.next_keys
         self.scale = check.delta_scale.to(like.dtype)
         periods = check.periods.to(like.dtype)
@@ -428,36 +420,17 @@ def discover_mirrors(
         (-1.0,)
     """
     start = time.perf_counter()
-    check_periods = None
-    if isinstance(models, ValidityCheck):
-        check_periods = models.periods_by_key
-        models = list(models.models)
-    elif isinstance(models, TensorDictModuleBase):
-        models = [models]
-    else:
-        models = list(models)
-    if not models or not all(isinstance(m, TensorDictModuleBase) for m in models):
-        raise TypeError(
-            "models must be TensorDictModules (dynamics models) or a ValidityCheck, got "
-            f"{[type(m).__name__ for m in models]}"
-        )
-    periods = periods if periods is not None else check_periods
-    if state_keys is None:
-        state_keys = getattr(models[0], "state_keys", None)
-        if state_keys is None:
-            raise ValueError(
-                f"state_keys is needed: model 0 ({type(models[0]).__name__}) does not say its own"
-            )
-    if action_key is None:
-        action_key = getattr(models[0], "action_key", "action")
-    state_keys, action_key = [unravel_key(k) for k in state_keys], unravel_key(action_key)
+    models, state_keys, action_key, periods = _resolve(models, state_keys, action_key, periods)
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     if not 0 < tolerance < 0.5:
         raise ValueError(f"tolerance must be in (0, 0.5), got {tolerance}")
-    for name, value in (("search_samples", search_samples), ("centre_steps", centre_steps)):
-        if not isinstance(value, int) or value < (1 if name == "search_samples" else 0):
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    for name, value, least in (
+        ("search_samples", search_samples, 1),
+        ("centre_steps", centre_steps, 0),
+    ):
+        if not isinstance(value, int) or value < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
     if not 0 < coupling < 1:
         raise ValueError(f"coupling must be in (0, 1), got {coupling}")
     if len(models) == 1:
@@ -519,38 +492,21 @@ def discover_mirrors(
         mirror, action_fit = _fit(
             f, s, a, base_step, b_base, perm, sign, middle, sigma, a_sigma, centre_steps
         )
+        mirrored = cert.clone(False)
         m_state = mirror.apply_state(s_cert)
         m_next = mirror.apply_state(flatten([cert.get(k) for k in next_keys], (len(cert),)))
-        moved = float(((m_state - s_cert).abs() / sigma).amax())
-        mirrored = cert.clone(False)
-        for key, v in zip(state_keys, unflatten(m_state, shapes), strict=True):
-            mirrored.set(key, v)
-        for key, v in zip(next_keys, unflatten(m_next, shapes), strict=True):
-            mirrored.set(key, v)
+        for keys, value in ((state_keys, m_state), (next_keys, m_next)):
+            for key, v in zip(keys, unflatten(value, shapes), strict=True):
+                mirrored.set(key, v)
         mirrored.set(action_key, mirror.apply_action(cert.get(action_key)))
+        moved = float(((m_state - s_cert).abs() / sigma).amax())
         error, spread = check.statistics(mirrored, zeros)
         change = (error - spread) - (base_error - base_spread)
         worse, upper = _share((change > 0).double() + 0.5 * (change == 0).double(), z)
         unknown, unknown_upper = _share(spread > check.max_disagreement, z)
-        allowed = 1 - check.quantile + tolerance
-        if moved < 1e-6:
-            accepted, reason = False, "moves no held-out state: nothing to test"
-        elif upper > 0.5 + tolerance:
-            accepted, reason = (
-                False,
-                (f"refuted: {worse:.1%} worse (upper {upper:.1%} > {0.5 + tolerance:.0%})"),
-            )
-        elif unknown_upper > allowed:
-            accepted, reason = (
-                False,
-                (
-                    f"unsupported: the models disagree beyond the data's {check.quantile:.0%} on "
-                    f"{unknown:.1%} of the mirrored transitions (upper {unknown_upper:.1%} > "
-                    f"{allowed:.0%})"
-                ),
-            )
-        else:
-            accepted, reason = True, f"{worse:.1%} worse (upper {upper:.1%})"
+        accepted, reason = _verdict(
+            moved, worse, upper, unknown, unknown_upper, tolerance, check.quantile
+        )
         residual = _residual(f, s, a, base_step, mirror)
         out.append(
             MirrorCandidate(
@@ -578,6 +534,47 @@ def discover_mirrors(
         search_samples=n_search,
         seconds=time.perf_counter() - start,
     )
+
+
+def _resolve(models, state_keys, action_key, periods):
+    """The models as a list, their state keys, action key and periods, checked."""
+    if isinstance(models, ValidityCheck):
+        periods = periods if periods is not None else models.periods_by_key
+        models = list(models.models)
+    elif isinstance(models, TensorDictModuleBase):
+        models = [models]
+    else:
+        models = list(models)
+    if not models or not all(isinstance(m, TensorDictModuleBase) for m in models):
+        raise TypeError(
+            "models must be TensorDictModules (dynamics models) or a ValidityCheck, got "
+            f"{[type(m).__name__ for m in models]}"
+        )
+    if state_keys is None:
+        state_keys = getattr(models[0], "state_keys", None)
+        if state_keys is None:
+            raise ValueError(
+                f"state_keys is needed: model 0 ({type(models[0]).__name__}) does not say its own"
+            )
+    if action_key is None:
+        action_key = getattr(models[0], "action_key", "action")
+    return models, [unravel_key(k) for k in state_keys], unravel_key(action_key), periods
+
+
+def _verdict(moved, worse, upper, unknown, unknown_upper, tolerance, quantile):
+    """``(accepted, reason)``: see :func:`discover_mirrors`, "Certificate"."""
+    allowed = 1 - quantile + tolerance
+    if moved < 1e-6:
+        return False, "moves no held-out state: nothing to test"
+    if upper > 0.5 + tolerance:
+        return False, f"refuted: {worse:.1%} worse (upper {upper:.1%} > {0.5 + tolerance:.0%})"
+    if unknown_upper > allowed:
+        return False, (
+            f"unsupported: the models disagree beyond the data's {quantile:.0%} on "
+            f"{unknown:.1%} of the mirrored transitions (upper {unknown_upper:.1%} > "
+            f"{allowed:.0%})"
+        )
+    return True, f"{worse:.1%} worse (upper {upper:.1%})"
 
 
 def _signed(step: torch.Tensor, mirror: Mirror, scale: torch.Tensor) -> torch.Tensor:
