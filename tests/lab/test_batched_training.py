@@ -106,6 +106,23 @@ def test_variants_differ_per_member(data):
         _assert_same_run(_single(data, config, 0, **_kwargs(augment=augment)), member)
 
 
+def test_each_member_its_own_data(data):
+    """Members may train on datasets of their own (a sweep's seeds have one each)."""
+    other = point_mass_dataset(2, steps=40)
+    config = _config()
+    runs = train_policies([data, other], config, seeds=[0, 1], **_kwargs(augment=_edas()))
+    for seed, dataset, member in zip((0, 1), (data, other), runs):
+        _assert_same_run(_single(dataset, config, seed, **_kwargs(augment=_edas())), member)
+
+
+def test_members_of_other_shapes_are_refused(data):
+    wider = data.clone()
+    wider["velocity"] = torch.cat([wider["velocity"], wider["velocity"]], -1)
+    wider["next", "velocity"] = torch.cat([wider["next", "velocity"]] * 2, -1)
+    with pytest.raises(ValueError, match="member 1's networks differ from member 0's at"):
+        train_policies([data, wider], _config(), seeds=[0, 1], **_kwargs())
+
+
 def test_given_generators_are_each_members_own(data):
     config = _config()
     gens = [torch.Generator().manual_seed(s) for s in (10, 11)]

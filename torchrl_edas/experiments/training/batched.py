@@ -121,7 +121,7 @@ def _per_member(value, members: int, name: str) -> list:
 
 
 def train_policies(
-    data: TensorDictBase | ReplayBuffer,
+    data: TensorDictBase | ReplayBuffer | Sequence[TensorDictBase | ReplayBuffer],
     config: TrainConfig | Sequence[TrainConfig],
     *,
     seeds: Sequence[int],
@@ -138,18 +138,19 @@ def train_policies(
 ) -> list[TrainResult]:
     """Trains one policy per seed in ``seeds``, all at once, as one stacked model.
 
-    Member ``k`` is ``torch.manual_seed(seeds[k])`` followed by :func:`train_policy` with
-    ``config[k]`` (one config for all, or one each, differing only in ``relabel_ratio``),
-    ``augment[k]`` and ``generator=generators[k]``: its networks, batches, translations
-    and policy samples are drawn as that run draws them (each member its own generators),
-    and its result is that run's: a :class:`TrainResult` with the member's own loss,
-    policy, an Adam holding its share of the state, the metrics of the last logged interval
-    (``sample_ms`` and ``update_ms``: the stacked step's, divided by the members) and a
-    checkpoint that :func:`load_policy` (or the library's
-    :func:`torchrl_edas.load_policy`) reads and that ``train_policy(resume=...)`` continues.
-    How close to that run: docs/design-notes.md, "Many seeds in one model" (the stacked
-    matrix products may round differently from one member's). torch's global generator is
-    left as it was.
+    Member ``k`` is ``torch.manual_seed(seeds[k])`` followed by :func:`train_policy` on
+    ``data`` (or ``data[k]``) with ``config[k]`` (one config for all, or one each,
+    differing only in ``relabel_ratio``), ``augment[k]`` and ``generator=generators[k]``
+    (an eager run: ``compile`` False or ``"auto"``): its networks, batches, translations and
+    policy samples are drawn as that run draws them, each member from its own generators,
+    which end bit for bit where that run's end. Its numbers equal that run's to float32
+    rounding, not bit for bit: the stacked weight gradients are batched matrix products,
+    which sum in another order than one member's. Its result is a :class:`TrainResult`
+    with the member's own loss, policy, an Adam holding its share of the state, the metrics
+    of the last logged interval (``sample_ms`` and ``update_ms``: the stacked step's,
+    divided by the members) and a checkpoint that :func:`load_policy` (or the library's
+    :func:`torchrl_edas.load_policy`) reads and ``train_policy(resume=...)`` continues.
+    torch's global generator is left as it was.
 
     Each step samples every member's batch from its own buffer, stacks them ``[K, B]``,
     and runs the loss once under :func:`torch.vmap` over the stacked parameters
@@ -158,7 +159,8 @@ def train_policies(
     :class:`~.loop.ForeachSoftUpdate` of the single run). The stacked model runs eager.
 
     Args:
-        data: the transitions, as :func:`train_policy` takes them.
+        data: the transitions, as :func:`train_policy` takes them, or one dataset per
+            member (each seed's own, say), with the same entries and feature shapes.
         config: the training settings; ``learner`` one of :data:`BATCHED_LEARNERS`.
 
     Keyword Args:
@@ -211,11 +213,11 @@ def train_policies(
     paths = None if checkpoints is None else _per_member(checkpoints, members, "checkpoints")
     if paths is not None and len(checkpoints) != members:
         raise ValueError(f"checkpoints: one per seed ({members}), got {len(checkpoints)}")
-    data = stored(data)
+    datas = [stored(d) for d in _per_member(data, members, "data")]
     outer_rng = torch.get_rng_state()
     try:
         built = [
-            _member(data, configs[k], seeds[k], augments[k], None if gens is None else gens[k],
+            _member(datas[k], configs[k], seeds[k], augments[k], None if gens is None else gens[k],
                     in_keys=in_keys, goal_keys=goal_keys, reward_fn=reward_fn,
                     achieved_key=achieved_key, goal_key=goal_key)
             for k in range(members)
@@ -226,7 +228,16 @@ def train_policies(
     template = losses[0]
     # The stacked state of every member's loss: parameters (trained), targets and the
     # input statistics; its leaves are the optimizer's.
-    stacked = torch.stack([TensorDict.from_module(loss, as_module=False) for loss in losses])
+    states = [TensorDict.from_module(loss, as_module=False) for loss in losses]
+    shapes = [{key: v.shape for key, v in state.items(True, True)} for state in states]
+    for k, other in enumerate(shapes[1:], 1):
+        if other != shapes[0]:
+            key = next(key for key in shapes[0] if other.get(key) != shapes[0][key])
+            raise ValueError(
+                f"member {k}'s networks differ from member 0's at {key_str(key)}: shape "
+                f"{tuple(other.get(key, ()))} against {tuple(shapes[0][key])} (its data's shapes?)"
+            )
+    stacked = torch.stack(states)
     stacked = stacked.detach().clone()
     trained = {
         key for key, p in TensorDict.from_module(template).items(True, True) if p.requires_grad
@@ -301,7 +312,7 @@ def train_policies(
     order = list(leaves)
     results = []
     for m, b in enumerate(built):
-        result = _unstack(m, b, stacked, state, order, configs[m], metrics[m], data, in_keys,
+        result = _unstack(m, b, stacked, state, order, configs[m], metrics[m], datas[m], in_keys,
                           goal_keys)  # fmt: skip
         if paths is not None:
             _save(result.checkpoint, paths[m])
