@@ -46,14 +46,21 @@ from torchrl_edas.experiments.example import Run
 from torchrl_edas.experiments.pipeline import Variant
 from torchrl_edas.experiments.plots import save_figure
 from torchrl_edas.experiments.recipes import RECIPES
-from torchrl_edas.experiments.tasks.half_arena import HalfArenaPointMass, half_arena_dataset
+from torchrl_edas.experiments.tasks.half_arena import (
+    HalfArenaPointMass,
+    half_arena_dataset,
+    mirrored_evaluators,
+)
 
 VARIANTS = ("none", "edas", "mirror", "mirror_edas")
 # The oracle: x -> -x about the arena's centre on the flat [position, velocity], the
 # action's x with it.
 ORACLE = Mirror.reflection(4, 2, state_dims=[0, 2], centre=0.0, action_dims=[0])
 RECIPE = dataclasses.replace(
-    RECIPES["point_mass"], task=HalfArenaPointMass, dataset=half_arena_dataset
+    RECIPES["point_mass"],
+    task=HalfArenaPointMass,
+    dataset=half_arena_dataset,
+    split_evaluators=mirrored_evaluators,
 )
 
 

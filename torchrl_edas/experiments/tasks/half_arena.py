@@ -10,11 +10,12 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_edas.experiments.seeds import Seeds
+from torchrl_edas.experiments.evaluation import GoalEnvEvaluator
+from torchrl_edas.experiments.seeds import Seeds, make_generator
 from torchrl_edas.experiments.tasks.datasets import collect
 from torchrl_edas.experiments.tasks.point_mass import PointMassTask
 
-__all__ = ["HalfArenaPointMass", "half_arena_dataset"]
+__all__ = ["HalfArenaPointMass", "half_arena_dataset", "mirrored_evaluators"]
 
 
 class HalfArenaPointMass(PointMassTask):
@@ -76,3 +77,39 @@ def half_arena_dataset(
         num_trajectories, split="train", generator=Seeds(seed).generator("data/goals")
     )
     return collect(task, goals, steps=steps, seed=seed, noise_std=noise_std, progress=progress)
+
+
+def mirrored_evaluators(
+    task: HalfArenaPointMass, *, episodes: int, steps: int, seed: int
+) -> dict[str, GoalEnvEvaluator]:
+    """``{"train": ..., "test": ...}``: test episode ``i`` is train episode ``i`` mirrored
+    (start and goal with ``x -> -x``), so both splits ask for the same journeys and a test
+    success below the train one is what the mirror did not carry across. (The lab's matched
+    starts translate the train displacement to the test goal, which leaves the arena here:
+    the train goals are not at its centre.)
+
+    Examples:
+        >>> evaluators = mirrored_evaluators(HalfArenaPointMass(), episodes=4, steps=200, seed=0)
+        >>> train, test = (evaluators[s].initial for s in ("train", "test"))
+        >>> torch.equal(test["position"][:, 0], -train["position"][:, 0])
+        True
+        >>> torch.equal(test["goal"][:, 1], train["goal"][:, 1])
+        True
+    """
+    seeds = Seeds(seed)
+    goals = task.sample_goals(episodes, generator=seeds.generator("eval/goals/train"))
+    train_seed, test_seed = seeds.child("eval/train"), seeds.child("eval/test")
+    position, velocity = task.sample_starts(episodes, generator=make_generator(seed=train_seed))
+    flip = torch.tensor([-1.0, 1.0])
+    return {
+        "train": GoalEnvEvaluator(
+            task, goals, starts=(position, velocity), steps=steps, seed=train_seed
+        ),
+        "test": GoalEnvEvaluator(
+            task,
+            goals * flip,
+            starts=(position * flip, velocity * flip),
+            steps=steps,
+            seed=test_seed,
+        ),
+    }
