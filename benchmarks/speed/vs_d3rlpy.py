@@ -8,21 +8,33 @@ interleaved repeat after repeat, medians compared:
 
 - ``update``: one gradient step on a fixed batch (d3rlpy's ``algo.update(batch)``; ours:
   ``CRRLoss`` forward and backward, Adam and the target update as the lab's loop runs them:
-  ``adam`` and ``soft_update`` of ``torchrl_edas.experiments.training``; ``ours fast``
-  with what ``TrainConfig(fast=True)`` changes, the critics in a loop and Adam's fused
-  kernel; ``ours, TorchRL SoftUpdate`` with TorchRL's own target updater);
+  ``adam`` and ``soft_update`` of ``torchrl_edas.experiments.training``. ``ours``: the
+  defaults (``TrainConfig()``: the critics in a loop, Adam's fused kernel, pandas looked up
+  once, ``cache_pandas_lookup``); ``ours fast=False``: ``TrainConfig(fast=False)``, the
+  critics under ``vmap`` and Adam's multi-tensor kernel; ``ours, TorchRL SoftUpdate``: the
+  defaults with TorchRL's own target updater);
 - ``full``: sample a batch, then the update (d3rlpy's ``ReplayBuffer.sample_transition_batch``;
   ours: a TorchRL ``TensorDictReplayBuffer`` with ``EquivariantAugment``).
 
 Without d3rlpy installed (or with ``--no-d3rlpy``) it says so and times our side alone.
+Importing d3rlpy imports pandas, which makes tensordict's per-output ``find_spec("pandas")``
+cheap for our side too (``benchmarks/speed/from_any_find_spec.py``); the defaults get the
+same through ``cache_pandas_lookup``, as ``train_offline`` does.
 
-``--compiled`` adds both learners compiled: d3rlpy's ``compile_graph=True`` and ours with
-``torch.compile`` of the loss's forward, as ``TrainConfig(compile=True)`` (the optimizer
-and the target update stay eager).
+``--compiled`` adds both learners compiled: d3rlpy's ``compile_graph=True`` and ours with the
+defaults and ``torch.compile`` of the loss's forward, as ``TrainConfig(compile=True)`` (the
+optimizer and the target update stay eager), twice: ``cold cache`` compiles into an empty
+``TORCHINDUCTOR_CACHE_DIR`` (a fresh folder of this run, unless ``--cache-dir``), ``warm
+cache`` again after ``torch._dynamo.reset()``, whose warm-up column is that of a fresh
+process on the cache the cold one filled (what a second run of the same shapes pays). The
+``break-even`` line divides each warm-up by the compiled step's saving against ``ours``:
+the steps from which compiling pays (``compile_pays``, ``COMPILE_WARMUP_S`` and
+``COMPILE_SAVING_S`` in ``torchrl_edas/experiments/training/loop.py`` hold the cold one at
+128 x 128).
 
     pip install d3rlpy==2.8.1   # or: pip install -e ".[benchmarks]"
     python benchmarks/speed/vs_d3rlpy.py [--num-cells 128 128] [--repeats 10] [--steps 20] \
-        [--warmup 20] [--transitions 30000] [--compiled] [--no-d3rlpy]
+        [--warmup 20] [--transitions 30000] [--compiled] [--cache-dir DIR] [--no-d3rlpy]
 """
 
 from __future__ import annotations
@@ -30,13 +42,21 @@ from __future__ import annotations
 import argparse
 import functools
 import importlib.util
+import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+# The C++ compiler in this process, not in inductor's worker pool, so that its CPU time is
+# counted (a shared machine: a warm-up's wall seconds depend on the others' load). Inductor
+# reads it when its config is first imported.
+os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
@@ -60,6 +80,7 @@ from torchrl_edas import (
     goal_conditioned_qvalue,
 )
 from torchrl_edas.experiments.training import adam, soft_update
+from torchrl_edas.experiments.training.loop import cache_pandas_lookup
 
 N, LENGTH, BATCH = 30_000, 300, 256
 KEYS = ["position", "velocity", "goal"]
@@ -73,7 +94,7 @@ class Ours:
         data: TensorDict,
         cells: tuple[int, ...],
         compiled: bool,
-        fast: bool = False,
+        fast: bool = True,
         torchrl_soft_update: bool = False,
     ) -> None:
         nets = {"in_keys": KEYS, "num_cells": cells, "goal_keys": POINT_MASS_GOALS}
@@ -93,6 +114,7 @@ class Ours:
             self.updater = SoftUpdate(self.loss, tau=0.005)
         else:
             self.updater = soft_update(self.loss, 0.005)
+        cache_pandas_lookup()  # as train_offline does
         self.rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=BATCH)
         self.rb.extend(data)
         transform = EquivariantAugment(point_mass_bounds(), goal_keys=POINT_MASS_GOALS)
@@ -141,6 +163,43 @@ class D3rlpy:
         self.update(self.dataset.sample_transition_batch(BATCH))
 
 
+def commit() -> str:
+    """The checkout's commit, with ``+changes`` where tracked files differ from it."""
+    root = Path(__file__).resolve().parents[2]
+    git = functools.partial(subprocess.run, cwd=root, capture_output=True, text=True)
+    rev = git(["git", "rev-parse", "--short", "HEAD"]).stdout.strip() or "unknown"
+    dirty = git(["git", "status", "--porcelain", "--untracked-files=no"]).stdout.strip()
+    return rev + ("+changes" if dirty else "")
+
+
+def cpu_seconds() -> float:
+    """CPU seconds of this process and its finished children (the C++ compiler's runs)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def warm_up(learner, steps: int) -> tuple[float, float]:
+    """Wall and CPU seconds of ``steps`` updates then ``steps`` full steps (a compiled learner
+    compiles here)."""
+    start, cpu = time.perf_counter(), cpu_seconds()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        seconds_per_call(learner.update, steps)
+        seconds_per_call(learner.full, steps)
+    return time.perf_counter() - start, cpu_seconds() - cpu
+
+
+def fresh_process_warm_up(args: argparse.Namespace, cache: str) -> tuple[float, float]:
+    """The compiled learner's warm-up (wall, CPU seconds) in a new process on the compile
+    cache ``cache``."""
+    cmd = [sys.executable, __file__, "--warm-up-only", "--warmup", str(args.warmup)]
+    cmd += ["--transitions", str(args.transitions), "--num-cells", *map(str, args.num_cells)]
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": cache}
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
+    wall, cpu = out.split()[-2:]
+    return float(wall), float(cpu)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
@@ -149,8 +208,20 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=20, help="steps before timing")
     parser.add_argument("--transitions", type=int, default=N, help="in trajectories of 300")
     parser.add_argument("--compiled", action="store_true")
+    parser.add_argument(
+        "--cache-dir", help="compile cache of the cold row (default: a new empty folder)"
+    )
     parser.add_argument("--no-d3rlpy", action="store_true", help="time our side alone")
+    parser.add_argument("--warm-up-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    np.random.seed(0)  # noqa: NPY002 - d3rlpy's sampler draws from NumPy's global state
+    data = point_mass_like(args.transitions, LENGTH)
+    cells = tuple(args.num_cells)
+    if args.warm_up_only:  # the fresh process of fresh_process_warm_up
+        print(*warm_up(Ours(data, cells, True), args.warmup))
+        return
     peer = not args.no_d3rlpy and importlib.util.find_spec("d3rlpy") is not None
     if not peer and not args.no_d3rlpy:
         print(
@@ -158,31 +229,25 @@ def main() -> None:
             "timing our side alone, no ratio to d3rlpy",
             file=sys.stderr,
         )
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    np.random.seed(0)  # noqa: NPY002 - d3rlpy's sampler draws from NumPy's global state
-    data = point_mass_like(args.transitions, LENGTH)
-    cells = tuple(args.num_cells)
+    cache = args.cache_dir or tempfile.mkdtemp(prefix="vs_d3rlpy_inductor_")
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = cache  # read by inductor at each compile
     learners = {
         **({"d3rlpy": D3rlpy(data, cells, False)} if peer else {}),
         "ours": Ours(data, cells, False),
+        "ours fast=False": Ours(data, cells, False, fast=False),
         "ours, TorchRL SoftUpdate": Ours(data, cells, False, torchrl_soft_update=True),
-        "ours fast": Ours(data, cells, False, fast=True),
     }
     if args.compiled:
         learners |= {
             **({"d3rlpy compiled": D3rlpy(data, cells, True)} if peer else {}),
-            "ours compiled": Ours(data, cells, True),
-            "ours fast compiled": Ours(data, cells, True, fast=True),
+            "ours compiled, cold cache": Ours(data, cells, True),
         }
-    warm = {}
-    for name, learner in learners.items():
-        start = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            seconds_per_call(learner.update, args.warmup)
-            seconds_per_call(learner.full, args.warmup)
-        warm[name] = time.perf_counter() - start
+    warm = {name: warm_up(learner, args.warmup) for name, learner in learners.items()}
+    if args.compiled:
+        torch._dynamo.reset()  # the warm row compiles again, from the cache the cold one filled
+        learners["ours compiled, warm cache"] = Ours(data, cells, True)
+        warm_up(learners["ours compiled, warm cache"], args.warmup)
+        warm["ours compiled, warm cache"] = fresh_process_warm_up(args, cache)
     timers = {
         (name, kind): functools.partial(seconds_per_call, getattr(learner, kind), args.steps)
         for name, learner in learners.items()
@@ -191,21 +256,30 @@ def main() -> None:
     med = {key: statistics.median(t) * 1e3 for key, t in interleaved(timers, args.repeats).items()}
     print(
         f"torch {torch.__version__}, 1 thread, networks {cells}, batch {BATCH}, medians of "
-        f"{args.repeats} interleaved repeats of {args.steps} steps"
+        f"{args.repeats} interleaved repeats of {args.steps} steps, at {commit()}"
     )
     for name in learners:
         print(
             f"{name:>26}: update {med[name, 'update']:7.2f} ms, full step "
-            f"{med[name, 'full']:7.2f} ms (warm-up {warm[name]:.1f} s)"
+            f"{med[name, 'full']:7.2f} ms (warm-up {warm[name][0]:.1f} s, "
+            f"{warm[name][1]:.1f} s CPU)"
         )
     for name in learners:
         if name.startswith("ours") and peer:
-            peer = "d3rlpy compiled" if "compiled" in name else "d3rlpy"
             print(
-                f"{name} / {peer} rate: update {med[peer, 'update'] / med[name, 'update']:.2f}x"
-                f", full step {med[peer, 'full'] / med[name, 'full']:.2f}x; full step / d3rlpy "
-                f"eager {med['d3rlpy', 'full'] / med[name, 'full']:.2f}x"
+                f"{name} / d3rlpy rate: update {med['d3rlpy', 'update'] / med[name, 'update']:.2f}x"
+                f", full step {med['d3rlpy', 'full'] / med[name, 'full']:.2f}x"
             )
+    if args.compiled:
+        saving = (med["ours", "full"] - med["ours compiled, cold cache", "full"]) / 1e3
+        for kind in ("cold", "warm"):
+            wall, cpu = warm[f"ours compiled, {kind} cache"]
+            steps = f"{cpu / saving:,.0f} steps" if saving > 0 else "never (no saving)"
+            print(
+                f"break-even, {kind} cache: warm-up {cpu:.1f} s CPU ({wall:.1f} s wall) / "
+                f"saving {saving * 1e3:.2f} ms a full step = {steps}"
+            )
+        print(f"compile cache: {cache}")
 
 
 if __name__ == "__main__":

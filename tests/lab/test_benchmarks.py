@@ -155,7 +155,7 @@ def test_vs_d3rlpy_times_its_own_side_and_names_the_missing_peer():
     proc = script("benchmarks/speed/vs_d3rlpy.py", "--repeats", "1", "--steps", "1", "--warmup",
                   "1", "--transitions", "600", "--num-cells", "8")  # fmt: skip
     names = re.findall(r"^ *(.+?): update +[\d.]+ ms, full step +[\d.]+ ms", proc.stdout, re.M)
-    ours = ["ours", "ours, TorchRL SoftUpdate", "ours fast"]
+    ours = ["ours", "ours fast=False", "ours, TorchRL SoftUpdate"]
     if importlib.util.find_spec("d3rlpy") is None:
         assert names == ours and "d3rlpy is not installed" in proc.stderr
         assert " / d3rlpy" not in proc.stdout

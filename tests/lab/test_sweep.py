@@ -100,7 +100,7 @@ SWEEP_DEFAULTS = {
     "num_trajectories": 100, "dynamics_steps": 3000, "bound_steps": 1500, "held_out": 20,
     "ensemble": None, "eval_episodes": 50, "augment_p": 1.0, "train.steps": 1500,
     "train.batch_size": 256, "train.lr": 3e-4, "train.num_cells": (128, 128),
-    "train.relabel_ratio": 0.5, "train.fast": False,
+    "train.relabel_ratio": 0.5, "train.fast": True,
 }  # fmt: skip
 SWEEP_QUICK = {
     "num_trajectories": 4, "dynamics_steps": 20, "bound_steps": 10, "held_out": 2,
@@ -126,9 +126,9 @@ def test_the_sweep_config_is_the_examples_with_one_home_per_setting(capsys):
     assert SweepConfig.QUICK == SWEEP_QUICK
     assert {k: _get(quick_cfg, k) for k in SWEEP_QUICK} == SWEEP_QUICK
     assert quick_cfg.eval_steps is None
-    argv = ["--train.steps", "7", "--train.num-cells", "8", "8", "--train.fast"]
+    argv = ["--train.steps", "7", "--train.num-cells", "8", "8", "--train.no-fast"]
     train = parse_config(SweepConfig, [*argv, "--train.lr", "1e-3", "--quick"]).train
-    assert (train.steps, train.num_cells, train.fast, train.lr) == (7, (8, 8), True, 1e-3)
+    assert (train.steps, train.num_cells, train.fast, train.lr) == (7, (8, 8), False, 1e-3)
     assert train.batch_size == 32  # --quick's, for what the command line leaves
     with pytest.raises(SystemExit):
         parse_config(SweepConfig, ["--steps", "7"])  # gone: --train.steps

@@ -259,16 +259,100 @@ def test_loss_settings_and_ready_losses_reach_the_loop():
 
 
 @pytest.mark.parametrize("learner", ["crr", "iql"])
-def test_fast_settings_train_the_same_networks_rounded_otherwise(learner):
-    """fast: CRR's critics in a loop, Adam's fused kernel; the same algorithm, so the same
-    networks up to float32 rounding after a few steps."""
+def test_fast_settings_are_the_default_and_train_the_same_networks_rounded_otherwise(learner):
+    """fast, the default: CRR's critics in a loop, Adam's fused kernel; fast=False, the vmap
+    and multi-tensor path, is the same algorithm, so the same networks up to float32 rounding
+    after a few steps."""
     config = TrainConfig(learner=learner, steps=4, batch_size=16, num_cells=(8,))
-    default, fast = _run(config), _run(dataclasses.replace(config, fast=True))
-    assert fast.optimizer.defaults["fused"] and not default.optimizer.defaults["fused"]
+    assert config.fast
+    old, default = _run(dataclasses.replace(config, fast=False)), _run(config)
+    assert default.optimizer.defaults["fused"] and not old.optimizer.defaults["fused"]
+    assert old.optimizer.defaults["foreach"]
     if learner == "crr":
-        assert fast.loss.deactivate_vmap and not default.loss.deactivate_vmap
-    for (name, a), b in zip(default.loss.state_dict().items(), fast.loss.state_dict().values()):
+        assert default.loss.deactivate_vmap and not old.loss.deactivate_vmap
+    for (name, a), b in zip(old.loss.state_dict().items(), default.loss.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+
+
+def _compiles(monkeypatch, *, warmup: float = 1.0, saving: float = 0.25) -> list:
+    """Records the losses ``torch.compile`` is asked for (returning them as they are), with a
+    break-even of ``warmup / saving`` CRR steps."""
+    from torchrl_edas import CRRLoss
+    from torchrl_edas.experiments.training import loop
+
+    compiled = []
+    monkeypatch.setattr(loop.torch, "compile", lambda fn: compiled.append(fn) or fn)
+    monkeypatch.setitem(loop.COMPILE_WARMUP_S, CRRLoss, warmup)
+    monkeypatch.setitem(loop.COMPILE_SAVING_S, CRRLoss, saving)
+    return compiled
+
+
+@pytest.mark.parametrize(
+    ("steps", "start", "compiled"), [(3, 0, False), (5, 0, True), (6, 2, False)]
+)
+def test_compile_auto_compiles_crr_from_the_break_even_of_the_steps_left(
+    monkeypatch, steps, start, compiled
+):
+    """``compile="auto"`` (the default): compiled when the steps still to run, times the
+    saving a step, pass the warm-up (here 1 s / 0.25 s = 4 steps); no real compile."""
+    from torchrl_edas.experiments.training import loop, offline_buffer
+
+    calls = _compiles(monkeypatch)
+    assert TrainConfig().compile == "auto"
+    if start == 0:
+        result = _run(TrainConfig(steps=steps, batch_size=16, num_cells=(8,)))
+        assert [c is result.loss for c in calls] == ([True] if compiled else [])
+    else:  # a resumed run counts the steps it has left
+        loss, _ = make_loss(batch(64), TrainConfig(num_cells=(8,)), in_keys=KEYS)
+        rb = offline_buffer(batch(64), batch_size=16)
+        loop.train_offline(loss, rb, steps=steps, start=start, progress=False)
+        assert calls == []
+
+
+def test_compile_auto_keeps_the_other_learners_and_the_main_jobs_budget_eager(monkeypatch):
+    """Without a measured saving (IQL here) no budget compiles; with the measured constants
+    the main job's 1,500 CRR steps stay eager and a long run compiles."""
+    from torchrl_edas import CRRLoss
+    from torchrl_edas.experiments.training.loop import compile_pays
+
+    config = TrainConfig(learner="iql", steps=6, batch_size=16, num_cells=(8,))
+    calls = _compiles(monkeypatch, warmup=0.0)
+    _run(config)
+    assert calls == []
+    monkeypatch.undo()
+    crr, _ = make_loss(batch(64), TrainConfig(num_cells=(8,)), in_keys=KEYS)
+    assert isinstance(crr, CRRLoss) and not compile_pays(crr, 1500) and compile_pays(crr, 10**6)
+    assert not compile_pays(make_loss(batch(64), config, in_keys=KEYS)[0], 10**6)
+
+
+@pytest.mark.parametrize("value", ["yes", 1, None])
+def test_a_compile_setting_other_than_true_false_or_auto_is_refused(value):
+    from torchrl_edas.experiments.training import loop
+
+    with pytest.raises(ValueError, match=f"compile must be True, False or 'auto', got {value!r}"):
+        TrainConfig(compile=value)
+    loss, _ = make_loss(batch(64), TrainConfig(num_cells=(8,)), in_keys=KEYS)
+    with pytest.raises(ValueError, match="compile must be True, False or 'auto'"):
+        loop.train_offline(loss, None, steps=1, compile=value)
+
+
+def test_the_pandas_look_up_is_cached_installed_or_not(monkeypatch):
+    """tensordict looks pandas up at every module output: a module that is not installed is
+    marked absent in sys.modules (find_spec answers None at once), an installed one imported."""
+    import importlib.util
+
+    from torchrl_edas.experiments.training import loop
+
+    absent = "a_module_that_is_not_installed"
+    monkeypatch.delitem(sys.modules, absent, raising=False)
+    assert not loop._cache_lookup(absent)
+    assert sys.modules[absent] is None and importlib.util.find_spec(absent) is None
+    with pytest.raises(ModuleNotFoundError):
+        __import__(absent)
+    del sys.modules[absent]
+    assert loop._cache_lookup("json") and importlib.util.find_spec("json") is not None
+    installed = importlib.util.find_spec("pandas") is not None
+    assert loop.cache_pandas_lookup() is installed and "pandas" in sys.modules
 
 
 def test_the_target_update_is_torchrls_soft_update_bit_for_bit(monkeypatch):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from collections.abc import Mapping, Sequence
+from typing import Literal
 
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -90,18 +91,20 @@ class TrainConfig:
     """TD3+BC's weight of the critic term against behaviour cloning."""
     cql_min_q_weight: float = 1.0
     """CQL's weight of the conservative term."""
-    fast: bool = False
-    """The fastest settings measured on a CPU: CRR's critics evaluated in a loop instead of
-    under ``vmap`` (``CRRLoss(deactivate_vmap=True)``) and Adam's fused kernel, for every
-    learner. The same algorithm, rounded differently: the networks agree with the default's
-    to float32 rounding, not bit for bit (how closely: docs/design-notes.md "Fast
-    settings"). Off by default, so a seeded run of the documented settings stays
-    bit-identical (benchmarks/speed/vs_d3rlpy.py, docs/design-notes.md "Fast settings")."""
-    compile: bool = False
+    fast: bool = True
+    """The fastest eager settings measured on a CPU: CRR's critics evaluated in a loop
+    (``CRRLoss(deactivate_vmap=True)``, its default) and Adam's fused kernel, for every
+    learner. ``False`` (``--train.no-fast``): CRR's critics under ``vmap`` and Adam's
+    multi-tensor kernel. The same algorithm, rounded differently: the networks agree to
+    float32 rounding, not bit for bit (docs/design-notes.md "Fast settings")."""
+    compile: bool | Literal["auto"] = "auto"
     """``torch.compile`` the loss's forward (its backward through AOT autograd); the
-    optimizer and the target update stay eager. Costs a warm-up of tens of seconds on a CPU
-    and then saves time at every CRR step with ``fast`` (how much:
-    benchmarks/speed/vs_d3rlpy.py): worth it for runs of more than a few thousand steps."""
+    optimizer and the target update stay eager. ``"auto"``: compile when the run's steps
+    pass the measured break-even of the compile warm-up against the per-step saving
+    (:func:`~torchrl_edas.experiments.training.loop.compile_pays`: CRR from about 4,000 steps
+    at batch 256 on a CPU; the learners without a measured saving stay eager). torch keeps
+    the compiled kernels in its on-disk cache (``TORCHINDUCTOR_CACHE_DIR``), so a second run
+    of the same shapes warms up faster (docs/api/training.md, "Compiling")."""
     loss_kwargs: dict = dataclasses.field(default_factory=dict)
     """Further keyword arguments of the learner's loss, passed as they are (e.g. CRRLoss's
     ``n_action_samples``, ``advantage_type``, ``weight_type``, ``max_weight``,
@@ -112,6 +115,8 @@ class TrainConfig:
             raise ValueError(f"learner must be one of {LEARNERS}, got {self.learner!r}")
         if not 0.0 <= self.relabel_ratio <= 1.0:
             raise ValueError(f"relabel_ratio must be in [0, 1], got {self.relabel_ratio}")
+        if not (isinstance(self.compile, bool) or self.compile == "auto"):
+            raise ValueError(f"compile must be True, False or 'auto', got {self.compile!r}")
 
 
 def make_loss(
@@ -167,7 +172,7 @@ def make_loss(
     qvalue = goal_conditioned_qvalue(data, action_key=action_key, **nets)
     spec = Bounded(-1.0, 1.0, data.get(action_key).shape[-1:])
     if learner == "crr":
-        hp = {"beta": config.beta, **({"deactivate_vmap": True} if config.fast else {}), **extra}
+        hp = {"beta": config.beta, "deactivate_vmap": config.fast, **extra}
         loss = CRRLoss(actor, qvalue, **hp)
     elif learner == "iql":
         value = goal_conditioned_value(data, **nets)

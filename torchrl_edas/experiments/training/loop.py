@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
+from typing import Literal
 
 import torch
 from torchrl.data import TensorDictReplayBuffer
@@ -11,7 +14,80 @@ from torchrl.objectives import LossModule, SoftUpdate
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
-__all__ = ["ForeachSoftUpdate", "adam", "soft_update", "train_offline"]
+from torchrl_edas.objectives import CRRLoss
+
+__all__ = [
+    "COMPILE_SAVING_S",
+    "COMPILE_WARMUP_S",
+    "ForeachSoftUpdate",
+    "adam",
+    "cache_pandas_lookup",
+    "compile_pays",
+    "soft_update",
+    "train_offline",
+]
+
+# The cold-cache warm-up of a compiled CRR step and the time it then saves a full step against
+# the eager default (batch 256, networks 128 x 128, one torch thread, AMD EPYC), from
+# ``python benchmarks/speed/vs_d3rlpy.py --num-cells 128 128 --compiled`` at efe18b4
+# (benchmarks/results/vs_d3rlpy.txt: "ours fast" 15.34 ms, "ours fast compiled" 8.09 ms after
+# a 23.8 s warm-up). Losses without a measured saving are not compiled by ``compile="auto"``.
+COMPILE_WARMUP_S = {CRRLoss: 23.8}
+COMPILE_SAVING_S = {CRRLoss: 0.00725}
+
+
+def compile_pays(loss: LossModule, steps: int) -> bool:
+    """Whether ``steps`` compiled steps of ``loss`` save more time than compiling costs.
+
+    The break-even is :data:`COMPILE_WARMUP_S` over :data:`COMPILE_SAVING_S`, measured once on
+    a CPU for each loss class with a measured saving (a subclass counts as its class); a loss
+    of another class is never worth it here. The warm-up is that of an empty compile cache:
+    with torch's on-disk cache already holding the run's kernels it is shorter, so the choice
+    errs towards eager.
+
+    Examples:
+        >>> from torchrl.objectives import BCLoss
+        >>> loss = CRRLoss.__new__(CRRLoss)  # the class is what decides
+        >>> compile_pays(loss, 100), compile_pays(loss, 100_000)
+        (False, True)
+        >>> compile_pays(BCLoss.__new__(BCLoss), 100_000)
+        False
+    """
+    for cls, warmup in COMPILE_WARMUP_S.items():
+        if isinstance(loss, cls):
+            return steps * COMPILE_SAVING_S[cls] > warmup
+    return False
+
+
+def cache_pandas_lookup() -> bool:
+    """Makes tensordict's per-output ``importlib.util.find_spec("pandas")`` a dictionary look-up,
+    and says whether pandas can be imported.
+
+    tensordict 0.14's ``TensorDict.from_any``, which ``TensorDictModule`` calls on every
+    output tensor, asks ``find_spec("pandas")`` each time: a search of ``sys.path`` unless
+    pandas is in ``sys.modules`` (``benchmarks/speed/from_any_find_spec.py`` measures it).
+    This imports pandas once where it is installed, and otherwise records it in
+    ``sys.modules`` as ``None``, Python's own mark of a module that cannot be imported
+    (``import pandas`` raises ``ModuleNotFoundError`` as it would anyway). Nothing else
+    changes: the same tensors, the same numbers.
+
+    Examples:
+        >>> import importlib.util
+        >>> installed = cache_pandas_lookup()
+        >>> (importlib.util.find_spec("pandas") is not None) == installed
+        True
+    """
+    return _cache_lookup("pandas")
+
+
+def _cache_lookup(name: str) -> bool:
+    """``name`` imported where it is installed, else marked absent (``None``) in sys.modules."""
+    if name not in sys.modules:
+        if importlib.util.find_spec(name) is None:
+            sys.modules[name] = None
+        else:
+            importlib.import_module(name)
+    return sys.modules[name] is not None
 
 
 def adam(loss: LossModule, lr: float, *, fused: bool = False) -> torch.optim.Adam:
@@ -84,7 +160,7 @@ def train_offline(
     callback_every: int | None = None,
     after_step: Callable[[int, torch.optim.Optimizer], None] | None = None,
     updater: SoftUpdate | None = None,
-    compile: bool = False,
+    compile: bool | Literal["auto"] = "auto",
 ) -> dict[str, float]:
     """Adam on ``loss_*`` of ``loss`` over ``steps`` buffer samples, Polyak targets.
 
@@ -115,7 +191,8 @@ def train_offline(
         callbacks, callback_every: see above.
         after_step: called as ``after_step(step, optimizer)`` after each update (a
             checkpoint writer, say).
-        compile: run the loss's forward through ``torch.compile``.
+        compile: run the loss's forward through ``torch.compile``; ``"auto"``: where the
+            steps left to run pay for the warm-up (:func:`compile_pays`).
         updater: the target updater (default: a ``SoftUpdate`` at ``tau`` where the loss
             has targets). TorchRL's updaters copy the online networks into the targets when
             built, so a resumed run passes the one it built before loading its targets.
@@ -148,6 +225,11 @@ def train_offline(
         optimizer = adam(loss, lr)
     if updater is None:
         updater = soft_update(loss, tau)
+    if not (isinstance(compile, bool) or compile == "auto"):
+        raise ValueError(f"compile must be True, False or 'auto', got {compile!r}")
+    if compile == "auto":
+        compile = compile_pays(loss, steps - start)
+    cache_pandas_lookup()  # eager TensorDictModules look pandas up on every output
     forward = torch.compile(loss) if compile else loss
     sums, count, metrics = None, 0, {}
     sampling = updating = 0.0
