@@ -1,4 +1,5 @@
-"""The lab's side of docs/reliability.md: cached stages damaged, killed, shared or repeated."""
+"""The lab's side of docs/reliability.md: cached stages damaged, killed, shared or repeated, and a
+sweep's cells killed and damaged."""
 
 from __future__ import annotations
 
@@ -191,3 +192,30 @@ def test_every_usual_mistake_gets_an_error_or_a_warning_that_names_it(tmp_path):
     # path or set (process ids, temporary paths and a set's order differ from run to run).
     for what, got in rows.items():
         assert f"| {what} | {re.split(r'[0-9/{]', got)[0]}" in page, what
+
+
+@pytest.mark.slow
+def test_sweep_fault_suite_ends_with_the_uninterrupted_summary(tmp_path):
+    """A tiny Point Mass sweep with a Ray worker killed mid-cell, its driver killed and the
+    sweep rerun, a cell's result truncated, one emptied: summary.json byte-identical to the
+    uninterrupted run's each time (benchmarks/studies/sweep_faults.py)."""
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks/studies/sweep_faults.py"), "--train-steps", "50",
+         "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=900, cwd=ROOT,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    report = json.loads((tmp_path / "sweep_faults.json").read_text())
+    assert [r["fault"] for r in report["rows"]] == [
+        "Ray worker SIGKILL",
+        "driver SIGKILL, rerun",
+        "result.json truncated to half",
+        "result.json emptied ({})",
+    ]
+    for row in report["rows"]:
+        assert row["holds"] is True and row["summary.json identical"] is True, row
+    worker, driver = report["rows"][:2]
+    assert "attempts {'point_mass/seed-" in worker["got"]  # the killed cell ran twice
+    assert "killed run: interrupted" in driver["got"] and ", 0 alive after it;" in driver["got"]
+    assert report["all_hold"] and (tmp_path / "sweep_faults.md").exists()
