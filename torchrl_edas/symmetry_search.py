@@ -392,7 +392,8 @@ def discover_mirrors(
             ``None``: from the models' Jacobian.
         coupling: the link threshold of :func:`coupled_groups`.
         confidence, tolerance: of each candidate's share test.
-        search_samples: held-out transitions used for the search (the rest certify).
+        search_samples: held-out transitions used for the search, at most half of them
+            (the rest certify).
         centre_steps: Gauss-Newton steps of the centre.
         periods: angles' periods, as for :class:`ValidityCheck`.
         generator, seed: for the split between search and certificate.

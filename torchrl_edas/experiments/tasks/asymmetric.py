@@ -143,7 +143,9 @@ def planar_dataset(
         (torch.Size([400]), True)
     """
     if num_trajectories < 1 or steps < 1:
-        raise ValueError(f"need num_trajectories, steps >= 1, got {num_trajectories}, {steps}")
+        raise ValueError(
+            f"planar_dataset: need num_trajectories, steps >= 1, got {num_trajectories}, {steps}"
+        )
     g = Seeds(seed).generator("data/planar")
     r, d = goal_range, system.dims
     position = (torch.rand(num_trajectories, d, generator=g, dtype=torch.float64) * 2 - 1) * r
