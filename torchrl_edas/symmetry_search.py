@@ -381,12 +381,14 @@ def discover_mirrors(
 
     Args:
         models: fitted dynamics models (two or more: their disagreement excuses what they
-            cannot know), one model, or a :class:`ValidityCheck` (its models and periods).
+            cannot know), one model, or a :class:`ValidityCheck` (its models, state keys and
+            periods; a check of its own is calibrated on ``data``, the one given left as it is).
         data: held-out transitions ``[N]`` (not those the models were fitted on) with the
             state keys, the action and ``(next_key, k)``.
 
     Keyword Args:
         state_keys, action_key: default: the first model's (a :class:`DynamicsModel`'s).
+            The models read the state keys and the action only.
         next_key: where next states live.
         groups: flat coordinate indices that mirror together, a partition of the state;
             ``None``: from the models' Jacobian.
@@ -541,6 +543,7 @@ def _resolve(models, state_keys, action_key, periods):
     """The models as a list, their state keys, action key and periods, checked."""
     if isinstance(models, ValidityCheck):
         periods = periods if periods is not None else models.periods_by_key
+        state_keys = state_keys if state_keys is not None else models.state_keys
         models = list(models.models)
     elif isinstance(models, TensorDictModuleBase):
         models = [models]

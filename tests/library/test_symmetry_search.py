@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from torchrl_edas import DynamicsModel
+from torchrl_edas import DynamicsModel, ValidityCheck
 from torchrl_edas.symmetry_search import (
     MirrorReport,
     _nearest_signed_permutation,
@@ -195,6 +195,13 @@ def test_the_nearest_signed_permutation():
         noisy = p + 0.05 * torch.randn(m, m, generator=g, dtype=torch.float64)
         found, signs, dist = _nearest_signed_permutation(noisy)
         assert (found, signs) == (perm, sign) and dist < 0.3
+
+
+def test_a_validity_check_gives_its_models_and_keys():
+    check = ValidityCheck([exact(gravity=2.0), exact(gravity=2.0)], state_keys=KEYS)
+    report = discover_mirrors(check, mass_data(gravity=2.0), seed=0)
+    assert maps(report) == {X_MIRROR}
+    assert not len(check.delta_scale)  # the check given is not calibrated by the search
 
 
 def test_one_model_warns():
