@@ -299,9 +299,9 @@ def _end_interrupted(root: Path) -> None:
         write_json(file, record)
         print(
             f"run {record['run_id']} (process {record['pid']}, started {record['started']}) "
-            f"was interrupted after {len(record['computed'])} computed cells in "
-            f"{record['wall_seconds']:.0f} s; ended {len(ended)} of its Ray processes that "
-            f"were left running{f' {ended}' if ended else ''}",
+            f"was interrupted with {len(record['computed'])} of its "
+            f"{len(record['to_compute'])} cells computed, after {record['wall_seconds']:.0f} s; "
+            f"ended {len(ended)} of its Ray processes left running{f' {ended}' if ended else ''}",
             file=sys.stderr,
             flush=True,
         )
