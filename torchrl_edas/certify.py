@@ -23,7 +23,13 @@ from torchrl_edas.data import transitions
 from torchrl_edas.utils import check_positive, key_str, make_generator
 from torchrl_edas.validity import ValidityCheck
 
-__all__ = ["Certificate", "certify_bounds", "refuting_samples"]
+__all__ = ["EFFECT", "Certificate", "certify_bounds", "refuting_samples"]
+
+EFFECT = 0.5
+"""The default ``effect`` of :func:`certify_bounds`: a width the share test refutes still passes
+when the translated mean error is at most this much above the untranslated one (in units of
+the latter, at the test's confidence) and at most ``0.5 + 2 * tolerance`` of the transitions
+are worse (docs/design-notes.md, "A certificate robust to models that are not equivariant")."""
 
 
 @dataclasses.dataclass
@@ -34,12 +40,18 @@ class Certificate:
         bounds: the certified :class:`TranslationBounds`, each learned interval scaled
             toward 0 by its dimension's certified factor, then all by the joint factor.
         learned: the bounds that were certified.
-        dims: per flat state dimension, ``{"name", "scale", "tests"}``: the certified factor
-            and every test run on it, largest width first, each ``{"scale", "width",
-            "worse", "upper", "passed"}`` (``worse``: the share of transitions the
-            translation made worse, ``upper``: its upper confidence bound).
+        dims: per flat state dimension, ``{"name", "scale", "decided", "tests"}``: the
+            certified factor, what decided it (one line: the refuting and the passing test,
+            and whether the joint test cut it further), and every test run on it, largest
+            width first, each ``{"scale", "width", "worse", "upper", "effect",
+            "effect_upper", "passed", "by"}`` (``worse``: the share of transitions the
+            translation made worse, ties half; ``upper``: its upper confidence bound;
+            ``effect``: the mean change of the error in units of ``floor``, and its upper
+            bound; ``by``: the rule that decided, ``"share"``, ``"effect"`` or ``"refuted"``).
         joint: the joint tests, each with the factor applied to every dimension at once.
         confidence, tolerance, samples: the test's settings and the transitions it used.
+        effect, floor: the effect size that passes a width the share test refutes, and the
+            noise floor it is measured in (the mean untranslated error less disagreement).
     """
 
     bounds: TranslationBounds
@@ -49,42 +61,40 @@ class Certificate:
     confidence: float
     tolerance: float
     samples: int
+    effect: float = 0.0
+    floor: float = 0.0
 
     def report(self) -> str:
-        """One line per dimension: certified and learned width, and the deciding tests."""
+        """One line per dimension: certified and learned width, and what decided it."""
         width = self.bounds.flat()[1] - self.bounds.flat()[0]
         lines = []
         for d, dim in enumerate(self.dims):
             learned = dim["tests"][0]["width"]
-            kept = next((t for t in dim["tests"] if t["passed"]), None)
-            failed = [t for t in dim["tests"] if not t["passed"]]
-            why = []
-            if failed:
-                t = failed[-1]
-                why.append(f"width {t['width']:.3g}: {_share(t)}")
-            if kept is not None and kept["scale"] > 0:
-                why.append(f"width {kept['width']:.3g}: {_share(kept)}")
+            decided = dim.get("decided") or _decided(dim["tests"], 1.0)
             lines.append(
                 f"{dim['name']}: certified width {width[d].item():.3g} of the learned "
-                f"{learned:.3g} ({'; '.join(why) or 'every width passed'})"
+                f"{learned:.3g} ({decided})"
             )
         last = self.joint[-1]
         lines.append(
             f"jointly: factor {last['scale']:.3g}, {_share(last)}; a width passes when at most "
             f"{0.5 + self.tolerance:.0%} are worse at {self.confidence:.0%} one-sided "
-            f"confidence, on {self.samples} held-out transitions"
+            f"confidence, or at most {0.5 + 2 * self.tolerance:.0%} with the mean error at "
+            f"most {self.effect:g} x the floor {self.floor:.3g} above the untranslated; on "
+            f"{self.samples} held-out transitions"
         )
         return "\n".join(lines)
 
     @classmethod
     def from_dict(cls, state: Mapping) -> Certificate:
         """The certificate :meth:`to_dict` wrote (bounds rebuilt as ``TranslationBounds``)."""
-        missing = {f.name for f in dataclasses.fields(cls)} - set(state)
+        required = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING}
+        missing = required - set(state)
         if missing:
             raise ValueError(
                 f"a certificate needs the entries {sorted(missing)}, got {sorted(state)}"
             )
-        fields = {f.name: state[f.name] for f in dataclasses.fields(cls)}
+        fields = {f.name: state[f.name] for f in dataclasses.fields(cls) if f.name in state}
         fields["bounds"] = TranslationBounds.from_dict(state["bounds"])
         fields["learned"] = TranslationBounds.from_dict(state["learned"])
         return cls(**fields)
@@ -99,6 +109,8 @@ class Certificate:
             "confidence": self.confidence,
             "tolerance": self.tolerance,
             "samples": self.samples,
+            "effect": self.effect,
+            "floor": self.floor,
         }
 
 
@@ -109,6 +121,7 @@ def certify_bounds(
     *,
     confidence: float = 0.95,
     tolerance: float = 0.05,
+    effect: float = EFFECT,
     steps: int = 20,
     next_key: str = "next",
     periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
@@ -139,9 +152,24 @@ def certify_bounds(
     **Per dimension, then jointly.** Dimension ``d`` alone is translated (the others stay)
     by offsets drawn from its learned interval scaled by ``2^(-k/2)``, ``k = 0, 1, ...,
     steps``; the widest passing one is kept, none passing keeps ``[0, 0]``. Then every
-    dimension at its certified width is translated at once, all scaled down together by the
-    same factors until that joint test passes. Each test runs at ``confidence`` on its own
-    (the scan is sequential: the first passing width from the top is kept).
+    dimension at its certified width is translated at once; while that joint test fails,
+    the dimensions that were cut are scaled down together by the same factors (those whose
+    learned width passed alone stay: the joint harm is the sum of the cut ones' small harms
+    at the edge of their own tests), and if it still fails with them at 0, all dimensions.
+    Each test runs at ``confidence`` on its own (the scan is sequential: the first passing
+    width from the top is kept).
+
+    **The effect size** (``effect``). Models fitted to data are at their best at the data's
+    states: any move away, along a symmetry too, makes their error a little worse on a small
+    majority of transitions, and a share test with enough transitions reads that as
+    asymmetry (a cart's position on a rail cut to a few % of its range, though the physics
+    moves under 1% of the transitions). A physics that is not symmetric makes nearly every
+    transition worse (the share climbs steeply with the width) *and* by an amount comparable
+    to the models' own error. So a width the share test refutes still passes when the upper
+    ``confidence`` bound of the mean change is at most ``effect`` times the noise floor, the
+    mean untranslated ``e_i(0) - v_i(0)``, and the share's upper bound stays at most ``0.5 +
+    2 * tolerance`` (the guard). ``effect=0`` is the share test alone. Each test records
+    which rule decided it (``"by"``: ``"share"``, ``"effect"`` or ``"refuted"``).
 
     Args:
         bounds: the learned bounds.
@@ -153,6 +181,8 @@ def certify_bounds(
     Keyword Args:
         confidence: of each one-sided test, in ``(0, 1)``.
         tolerance: how far above one half the share of worse transitions may be.
+        effect: the largest mean growth of the error, in units of the mean untranslated
+            error, that passes a width the share test alone refutes (``>= 0``; 0: none).
         steps: the scan's length (the smallest width tried is ``2^(-steps/2)`` of the learned).
         next_key: where next states live.
         periods: angles' periods, as for :class:`ValidityCheck` (taken from ``models``
@@ -191,6 +221,8 @@ def certify_bounds(
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     check_positive(tolerance=tolerance, steps=steps)
+    if not (isinstance(effect, (int, float)) and 0 <= effect < math.inf):
+        raise ValueError(f"effect must be a finite number >= 0, got {effect!r}")
     if len(models) == 1:
         warnings.warn(
             "certify_bounds got 1 dynamics model: one model has no disagreement to excuse what "
@@ -226,13 +258,26 @@ def certify_bounds(
     low, high = low.to(like.dtype), high.to(like.dtype)
     base_error, base_spread = check.statistics(data, torch.zeros(n, len(low), dtype=like.dtype))
     names = _dim_names(bounds)
+    # The noise floor: the models' mean untranslated error (minus their disagreement), what
+    # they do not resolve where nothing moved; the effect is the mean change against it.
+    floor = (base_error - base_spread).double().mean().item()
 
     def test(scale: torch.Tensor) -> dict:
         error, spread = check.statistics(data, uniform_offsets(low * scale, high * scale, n, gen))
-        change = (error - spread) - (base_error - base_spread)
+        change = ((error - spread) - (base_error - base_spread)).double()
         worse = ((change > 0).double() + 0.5 * (change == 0).double()).mean().item()
         upper = worse + z * math.sqrt(max(worse * (1 - worse), 0.25 / n) / n)
-        return {"worse": worse, "upper": upper, "passed": upper <= 0.5 + tolerance}
+        # The mean change's upper bound (normal, one-sided), in units of the floor.
+        mean = change.mean().item() / floor
+        mean_upper = mean + z * change.std().item() / math.sqrt(n) / floor
+        if upper <= 0.5 + tolerance:
+            decided = "share"
+        elif upper <= 0.5 + 2 * tolerance and mean_upper <= effect:
+            decided = "effect"
+        else:
+            decided = "refuted"
+        return {"worse": worse, "upper": upper, "effect": mean, "effect_upper": mean_upper,
+                "passed": decided != "refuted", "by": decided}  # fmt: skip
 
     factors = [2 ** (-k / 2) for k in range(steps + 1)]
     dims, certified = [], torch.zeros_like(low)
@@ -248,13 +293,28 @@ def certify_bounds(
                 certified[d] = factor
                 break
         dims.append({"name": names[d], "scale": certified[d].item(), "tests": tests})
-    joint = []
-    for factor in [*factors, 0.0]:
-        result = test(certified * factor)
-        joint.append({"scale": factor, **result})
-        if result["passed"] or factor == 0.0:
+    # Jointly, the small harms of the dimensions held at the edge of their own test add up;
+    # a dimension whose learned width passed alone is not to blame for them. So the joint scan
+    # first scales the cut dimensions only ("cut"), and all of them ("all") only if that fails
+    # with the cut ones at 0.
+    kept = torch.tensor([dim["tests"][0]["passed"] for dim in dims])
+    joint, factor_by_dim = [], torch.zeros_like(low)
+    for group in ("cut", "all") if kept.any() and not kept.all() else ("all",):
+        for factor in [*factors, 0.0]:
+            factor_by_dim = torch.full_like(low, factor)
+            if group == "cut":
+                factor_by_dim[kept] = 1.0
+            result = test(certified * factor_by_dim)
+            joint.append({"scale": factor, "scaled": group, **result})
+            if result["passed"]:
+                break
+        if joint[-1]["passed"]:
             break
-    scale = certified * joint[-1]["scale"]
+    if not joint[-1]["passed"]:
+        factor_by_dim = torch.zeros_like(low)
+    scale = certified * factor_by_dim
+    for d, dim in enumerate(dims):
+        dim["decided"] = _decided(dim["tests"], factor_by_dim[d].item())
     out = TranslationBounds.from_flat(low * scale, high * scale, keys=keys, shapes=bounds.shapes)
     return Certificate(
         bounds=out.to(bounds.dtype),
@@ -264,6 +324,8 @@ def certify_bounds(
         confidence=confidence,
         tolerance=tolerance,
         samples=n,
+        effect=float(effect),
+        floor=floor,
     )
 
 
@@ -298,4 +360,26 @@ def _dim_names(bounds: TranslationBounds) -> list[str]:
 
 
 def _share(test: dict) -> str:
-    return f"{test['worse']:.1%} worse (upper {test['upper']:.1%})"
+    effect = ""
+    if "effect" in test:
+        effect = f", mean error {test['effect']:+.3g} x floor (upper {test['effect_upper']:.3g})"
+    by = f", by {test['by']}" if test.get("by") in ("share", "effect") else ""
+    return f"{test['worse']:.1%} worse (upper {test['upper']:.1%}{effect}{by})"
+
+
+def _decided(tests: list[dict], joint: float) -> str:
+    """What set a dimension's width: the last refuted test, the kept one, the joint factor."""
+    kept = next((t for t in tests if t["passed"]), None)
+    failed = [t for t in tests if not t["passed"]]
+    why = []
+    if kept is not None and kept is tests[0]:
+        why.append(f"the learned width passed: {_share(kept)}")
+    if failed:
+        why.append(f"refuted at width {failed[-1]['width']:.3g}: {_share(failed[-1])}")
+    if kept is None:
+        why.append("no width passed")
+    elif kept is not tests[0]:
+        why.append(f"kept width {kept['width']:.3g}: {_share(kept)}")
+    if joint < 1 and kept is not None:
+        why.append(f"then the joint test scaled it by {joint:.3g}")
+    return "; ".join(why)
