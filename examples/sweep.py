@@ -35,8 +35,8 @@ import shlex
 import sys
 
 from torchrl_edas.experiments.aggregate import update_results_page, write_summary
-from torchrl_edas.experiments.config import parse_config, resolve_workers
-from torchrl_edas.experiments.sweep import SweepConfig, ray_init, run_sweep
+from torchrl_edas.experiments.config import parse_config
+from torchrl_edas.experiments.sweep import SweepConfig, run_sweep
 
 
 @dataclasses.dataclass
@@ -65,10 +65,6 @@ def main(cfg: Config) -> dict:
     """The sweep and its summary; raises SystemExit(1) after them when a cell of the grid is
     not done (run_sweep has printed each, with why)."""
     cfg.check()
-    if cfg.engine == "ray" and cfg.allow_remote:
-        # Joined here, told so: run_sweep's ray_init, not told, finds Ray initialized.
-        workers = None if cfg.address else resolve_workers(cfg.workers)
-        ray_init(cfg.address, num_cpus=workers, allow_remote=True)
     sweep = run_sweep(cfg)
     summary = None
     if len(sweep["not_done"]) < sweep["cells"]:  # no finished cell: nothing to summarize

@@ -17,7 +17,6 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -620,18 +619,6 @@ def _loopback(address: str) -> bool:
     return ip.is_loopback or (mapped is not None and mapped.is_loopback)
 
 
-def _ray_pids(temp_dir: str) -> set[int]:
-    """Every process of the Ray instance whose files are in ``temp_dir``, and their children."""
-    roots = set()
-    for cmdline in glob.glob("/proc/[0-9]*/cmdline"):
-        try:
-            if temp_dir in Path(cmdline).read_bytes().decode(errors="ignore"):
-                roots.add(int(cmdline.split("/")[2]))
-        except OSError:
-            continue
-    return _descendants(roots)
-
-
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory) -> dict[str, dict]:
     """The quick grid's numbers from one process, one cell after another."""
@@ -812,35 +799,5 @@ def test_the_ray_processes_of_a_killed_driver_are_ended_by_the_next_run(tmp_path
         assert summary["runs"][-1]["status"] == "finished"
     finally:
         for pid in _descendants(_session(proc.pid)):
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-
-
-@pytest.mark.slow
-def test_a_sweep_runs_on_a_ray_cluster_it_is_given(tmp_path, reference):
-    """``--address``: a head node started on loopback, as a user would start a cluster's, and
-    the sweep's command line pointed at it (Ray's token authentication on both sides)."""
-    ray_env = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
-    ray_env["RAY_AUTH_MODE"] = "token"
-    env = {**os.environ, **ray_env}
-    temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    ray = str(Path(sys.executable).with_name("ray"))
-    start = [ray, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1"]
-    start += ["--num-cpus=2", "--include-dashboard=false", f"--temp-dir={temp_dir}"]
-    subprocess.run(start, env=env, check=True, capture_output=True, timeout=120)
-    try:
-        proc = _start(tmp_path, "--address", f"127.0.0.1:{port}", extra_env=ray_env)
-        out, _ = proc.communicate(timeout=300)
-        assert proc.returncode == 0, out[-3000:]
-        run = json.loads((tmp_path / "sweep.json").read_text())["runs"][-1]
-        assert not run["failures"] and run["address"] == f"127.0.0.1:{port}"
-        assert returns(tmp_path) == reference
-        addresses = _listening(_ray_pids(temp_dir))
-        assert addresses and all(_loopback(a) for a in addresses), addresses
-    finally:
-        for pid in _ray_pids(temp_dir):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)

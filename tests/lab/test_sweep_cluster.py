@@ -215,7 +215,9 @@ def test_the_example_refuses_a_remote_address_and_takes_allow_remote(
     with pytest.warns(UserWarning, match="allow_remote: joining"), pytest.raises(Joined):
         example.main(cfg)
     assert no_dial == [{"address": "10.0.0.5:6379", "log_to_driver": False}]
-    assert not (tmp_path / "sweep").exists()
+    # run_sweep joined (its ray_init was told allow_remote): its run record says why it stopped
+    (record,) = (tmp_path / "sweep" / "runs").glob("*.json")
+    assert json.loads(record.read_text())["status"].startswith("stopped: ")
 
 
 # --- the listeners of a head started as the docs say (slow) -----------------------------

@@ -10,7 +10,8 @@ killed, say) gives the same numbers::
 
     <output_dir>/<task>/seed-<s>/shared/                  dataset, dynamics, bounds, ...
     <output_dir>/<task>/seed-<s>/<learner>-<variant>/     train, eval stages; result.json
-    <output_dir>/sweep.json                               the grid, wall time, failures
+    <output_dir>/runs/<run id>.json                       each run's record, from its start
+    <output_dir>/sweep.json                               the grid, the runs, stage seconds
 
 :func:`run_sweep` runs the cells as Ray tasks (``engine="ray"``: a local Ray instance, or
 the cluster at ``address``; a task whose worker dies is retried) or one after another in
@@ -23,7 +24,7 @@ Each task is built from its :class:`~torchrl_edas.experiments.recipes.TaskRecipe
 :mod:`.config` (:class:`SweepConfig`, :func:`sweep_training`, :class:`Cell`, :func:`grid`,
 :data:`VARIANTS`, :data:`REFUSED`),
 :mod:`.cells` (:func:`run_shared`, :func:`run_cell`) and :mod:`.engines`
-(:func:`run_sweep`, :func:`ray_init`).
+(:func:`run_sweep`), :mod:`.cluster` (:func:`ray_init`, :func:`~.cluster.check_address`).
 """
 
 from torchrl_edas.experiments.sweep.cells import run_cell, run_shared

@@ -398,7 +398,11 @@ def _on_ray(cfg: SweepConfig, todo: list[Cell], run: _Run) -> None:
     import ray
 
     local = cfg.address is None
-    ray_init(cfg.address, num_cpus=resolve_workers(cfg.workers) if local else None)
+    ray_init(
+        cfg.address,
+        num_cpus=resolve_workers(cfg.workers) if local else None,
+        allow_remote=cfg.allow_remote,
+    )
     try:
         run.write()  # the local instance's processes, before any cell runs
         options = {"num_cpus": 1, "max_retries": cfg.retries, "retry_exceptions": False}
