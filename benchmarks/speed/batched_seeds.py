@@ -30,6 +30,8 @@ from pathlib import Path
 
 import torch
 
+import torchrl_edas
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
 from _common import ROOT, point_mass_bounds
 
@@ -52,6 +54,7 @@ def main() -> None:
         help="TrainConfig.fast: its default, or set",
     )  # fmt: skip
     parser.add_argument("--out", default=str(ROOT / "results" / "batched_seeds.txt"))
+    parser.add_argument("--note", default="", help="a line for the header (what code ran)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     recipe = RECIPES["point_mass"]
@@ -103,7 +106,8 @@ def main() -> None:
                   f"batched {times[k, 'batched'][-1]:.2f} s", flush=True)  # fmt: skip
     lines = [
         f"# {' '.join(sys.argv)}",
-        f"# commit {_commit()}, torch {torch.__version__}, {torch.get_num_threads()} thread, "
+        f"# torchrl_edas {_source()}{'; ' + args.note if args.note else ''}",
+        f"# torch {torch.__version__}, {torch.get_num_threads()} thread, "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared)",
         f"# Point Mass, {args.trajectories} trajectories, variant {args.variant}, learner "
         f"{config.learner}, steps {config.steps}, batch {config.batch_size}, num_cells "
@@ -140,11 +144,16 @@ def _agreement(alone: list, runs: list) -> tuple[float, bool]:
     return diff, same
 
 
-def _commit() -> str:
-    out = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
-    )
-    return out.stdout.strip() or "unknown"
+def _source() -> str:
+    """Where the imported torchrl_edas comes from: its git commit (and whether its files
+    differ from it), or its folder when it is not in a git work tree."""
+    folder = Path(torchrl_edas.__file__).resolve().parent
+    git = functools.partial(subprocess.run, capture_output=True, text=True, cwd=folder)
+    commit = git(["git", "rev-parse", "--short", "HEAD"]).stdout.strip()
+    if not commit:
+        return f"from {folder} (not a git work tree)"
+    dirty = git(["git", "status", "--porcelain", "--", "."]).stdout.strip()
+    return f"at commit {commit}" + (" with uncommitted changes" if dirty else "")
 
 
 if __name__ == "__main__":

@@ -222,10 +222,17 @@ def train_policies(
                     achieved_key=achieved_key, goal_key=goal_key)
             for k in range(members)
         ]  # fmt: skip
+        losses = [b["loss"] for b in built]
+        template = losses[0]  # the loss whose code runs, on each member's parameters
+        if config.learner == "crr":
+            # CRR's critics under vmap, nested in the members': one call for the ensemble,
+            # where the loop (a single run's faster path) pays a batched unbind and
+            # to_module per critic. The same loss, rounded as the stacked products are.
+            hp = {**config.loss_kwargs, "deactivate_vmap": False}
+            critics = dataclasses.replace(config, loss_kwargs=hp)
+            template = make_loss(datas[0], critics, in_keys=in_keys, goal_keys=goal_keys)[0]
     finally:
         torch.set_rng_state(outer_rng)
-    losses = [b["loss"] for b in built]
-    template = losses[0]
     # The stacked state of every member's loss: parameters (trained), targets and the
     # input statistics; its leaves are the optimizer's.
     states = [TensorDict.from_module(loss, as_module=False) for loss in losses]
