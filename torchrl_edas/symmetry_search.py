@@ -362,11 +362,12 @@ def discover_mirrors(
     **Centre and action map, from the models.** On ``search_samples`` held-out states, for
     the state map ``M_c s = c + S (s - c)``: the action map ``A`` solves, in least squares,
     the action Jacobians' equivariance ``B(M_c s) A = S B(s)`` and is rounded to the nearest
-    signed permutation; the centre starts at the middle of the data's range and takes
-    Gauss-Newton steps (``centre_steps``) on the equivariance error ``f(M_c s, A a) - M_c
-    f(s, a)``, a pseudo-inverse leaving the coordinates the error does not depend on where
-    they are (a translation-invariant position keeps the middle, whose mirror maps the data
-    onto itself; a velocity goes to 0, which its position's integration demands).
+    signed permutation; the centre starts at the data's median and takes Gauss-Newton
+    steps (``centre_steps``) on the equivariance error ``f(M_c s, A a) - M_c f(s, a)``, a
+    pseudo-inverse leaving the coordinates the error does not depend on where they are (a
+    translation-invariant position keeps the median, whose mirror maps the data onto itself
+    as far as they are symmetric; a velocity goes to 0, which its position's integration
+    demands).
 
     **Certificate.** On the other held-out transitions, transition ``i`` is *worse* mirrored
     when ``e_i(M) - v_i(M) > e_i - v_i`` (``e``: the error of the models' mean prediction
@@ -473,7 +474,7 @@ def discover_mirrors(
     d, dtype = s_all.shape[-1], s_all.dtype
     f = _Models(models, check, state_keys, action_key, shapes, s_all)
     sigma = s_all.std(0).clamp_min(1e-12)
-    middle = (s_all.amax(0) + s_all.amin(0)) / 2
+    middle = _centre_start(s_all)
     s = flatten([search.get(k) for k in state_keys], (n_search,))
     a = search.get(action_key).to(dtype)
     a_sigma = a.std(0).clamp_min(1e-12)
@@ -645,6 +646,13 @@ def _fit(f: _Models, s, a, base_step, b_base, perm, sign, middle, sigma, a_sigma
         centre, mirror, loss = trial, candidate, trial_loss
     action_map, dist = solve_action(mirror)
     return make(centre, action_map), dist
+
+
+def _centre_start(states: torch.Tensor) -> torch.Tensor:
+    """Where each centre starts: the data's median, per coordinate. A symmetric distribution
+    has it at its centre of symmetry, and one extreme state does not move it (it does move
+    the middle of the range: a Reacher's shoulder, unwrapped past pi)."""
+    return states.median(0).values
 
 
 def _flat_names(keys, shapes) -> list[str]:

@@ -90,10 +90,10 @@ def test_the_squares_mirrors_are_found_with_their_action_maps():
     for c in report.candidates:
         assert c.action_fit < 1e-3 and c.search_error < 1e-6
         # Where the mirror sends the origin: velocities mirror about 0 (the position's
-        # integration pins their centre), positions about the middle of the data's range
+        # integration pins their centre), positions about the data's median
         # (the physics does not pin it); a centre on a swap's fixed line plays no part.
         offset = c.mirror.apply_state(torch.zeros(4, dtype=torch.float64))
-        assert offset[2:].abs().max() < 1e-9 and offset[:2].abs().max() < 0.01
+        assert offset[2:].abs().max() < 1e-9 and offset[:2].abs().max() < 0.1
 
 
 def test_a_fitted_ensemble_finds_the_mirror_and_its_action_map():
@@ -138,7 +138,7 @@ def test_a_mirror_into_states_the_models_disagree_on_is_unsupported():
         models, mass_data(x_range=(0.0, 1.0)), state_keys=KEYS, groups=[[0, 2], [1, 3]], seed=0
     )
     x = next(c for c in report.candidates if c.name == "negate position[0], velocity[0]")
-    assert x.accepted and abs(x.mirror.centre[0] - 0.5) < 0.01, str(report)
+    assert x.accepted and abs(x.mirror.centre[0] - 0.5) < 0.03, str(report)
     swaps = [c for c in report.candidates if c.name.startswith("swap")]
     assert swaps and all(c.reason.startswith("unsupported") for c in swaps), str(report)
     assert all(c.unknown > 0.2 and c.upper <= 0.55 for c in swaps)
