@@ -21,11 +21,13 @@ and both against the width).
     python benchmarks/studies/maze_grid_curve.py [--env-ids PointMaze_UMaze-v3 ...]
         [--cells 0.0625 0.125 0.25 0.5] [--std-widths 0.15] [--trajectories 100]
         [--batches 20] [--redraws 6] [--out benchmarks/results] [--name maze_grid_curve]
+        [--replot]   # only redraw the figure from the JSON
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -146,8 +148,9 @@ def plot(rows: list[dict], path: Path) -> None:
         y = [100 * r["valid"] for r in mine]
         curve.plot(x, y, "o-", color=color, label=env_id)
         for r in mine:
-            curve.annotate(f"{r['width']:g}", (r["translated"], 100 * r["valid"]), fontsize=7,
-                           xytext=(3, 3), textcoords="offset points")  # fmt: skip
+            if r["width"] >= 0.25:  # the finer grids crowd the 100% line
+                curve.annotate(f"1/{1 / r['width']:.0f}", (r["translated"], 100 * r["valid"]),
+                               fontsize=7, xytext=(3, 3), textcoords="offset points")  # fmt: skip
         for r in rows:
             if r["env_id"] == env_id and r["grid"] == "std":
                 curve.plot(r["translated"], 100 * r["valid"], "x", color=color, ms=9)
@@ -158,7 +161,7 @@ def plot(rows: list[dict], path: Path) -> None:
     curve.axvline(0.5, color="grey", lw=0.8)
     curve.set_xlabel("share of the batch translated")
     curve.set_ylabel("physically valid, % of the translated")
-    curve.set_title("grid widths in maze cells (o, labelled); x: 0.15 std (the old grid)")
+    curve.set_title("grid cells in maze cells (o; 1/4 and wider labelled), x: 0.15 std")
     curve.legend(fontsize=7)
     width.set_xscale("log", base=2)
     width.set_xlabel("grid cell, in maze cells")
@@ -188,8 +191,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--name", default="maze_grid_curve")
+    parser.add_argument("--replot", action="store_true", help="redraw --out/--name.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.replot:
+        rows = json.loads((Path(args.out) / f"{args.name}.json").read_text())["rows"]
+        plot(rows, Path(args.out) / f"{args.name}.png")
+        return
     try:
         for env_id in args.env_ids:
             MazeTask(env_id).support_grid(max(args.cells))  # refuse before any fit
