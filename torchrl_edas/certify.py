@@ -51,7 +51,7 @@ class Certificate:
         joint: the joint tests, each with the factor applied to every dimension at once.
         confidence, tolerance, samples: the test's settings and the transitions it used.
         effect, floor: the effect size that passes a width the share test refutes, and the
-            noise floor it is measured in (the mean untranslated error less disagreement).
+            noise floor it is measured in (the mean untranslated error).
     """
 
     bounds: TranslationBounds
@@ -167,7 +167,7 @@ def certify_bounds(
     transition worse (the share climbs steeply with the width) *and* by an amount comparable
     to the models' own error. So a width the share test refutes still passes when the upper
     ``confidence`` bound of the mean change is at most ``effect`` times the noise floor, the
-    mean untranslated ``e_i(0) - v_i(0)``, and the share's upper bound stays at most ``0.5 +
+    mean untranslated error ``e_i(0)``, and the share's upper bound stays at most ``0.5 +
     2 * tolerance`` (the guard). ``effect=0`` is the share test alone. Each test records
     which rule decided it (``"by"``: ``"share"``, ``"effect"`` or ``"refuted"``).
 
@@ -258,9 +258,11 @@ def certify_bounds(
     low, high = low.to(like.dtype), high.to(like.dtype)
     base_error, base_spread = check.statistics(data, torch.zeros(n, len(low), dtype=like.dtype))
     names = _dim_names(bounds)
-    # The noise floor: the models' mean untranslated error (minus their disagreement), what
-    # they do not resolve where nothing moved; the effect is the mean change against it.
-    floor = (base_error - base_spread).double().mean().item()
+    # The noise floor: the models' mean untranslated error, what they do not resolve where
+    # nothing moved; the effect is the mean change against it. Not the error less the
+    # disagreement: models can disagree by more than their mean errs, and a floor <= 0 would
+    # flip the rule.
+    floor = base_error.double().mean().clamp_min(torch.finfo(torch.float64).tiny).item()
 
     def test(scale: torch.Tensor) -> dict:
         error, spread = check.statistics(data, uniform_offsets(low * scale, high * scale, n, gen))

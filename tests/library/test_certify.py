@@ -108,3 +108,19 @@ def test_more_effect_never_narrows_a_dimension_alone(effect, seed):
     more = certify_bounds(LEARNED, data, _models(), seed=seed, effect=effect)
     for a, b in zip(plain.dims, more.dims, strict=True):
         assert b["scale"] >= a["scale"]
+
+
+def test_the_floor_is_positive_when_the_models_disagree_more_than_they_err():
+    # Two models off by +-0.05 on v: their mean is exact, their disagreement is not. A floor
+    # of error less disagreement would be negative and flip the effect rule.
+    def off(sign):
+        def step(x, v, a):
+            nx, nv = x + 0.1 * v, 0.9 * v + 0.1 * a
+            return nx, nv + sign * 0.05 + 1e-3 * torch.sin(1000 * a)
+
+        keys = dict(in_keys=["x", "v", "action"], out_keys=[("next", "x"), ("next", "v")])
+        return TensorDictModule(step, **keys)
+
+    cert = certify_bounds(LEARNED, _data(2000), [off(1), off(-1)], seed=0)
+    assert cert.floor > 0
+    assert cert.bounds.width["v"].item() < 0.1  # v is still no symmetry
