@@ -362,11 +362,11 @@ def discover_mirrors(
     **Centre and action map, from the models.** On ``search_samples`` held-out states, for
     the state map ``M_c s = c + S (s - c)``: the action map ``A`` solves, in least squares,
     the action Jacobians' equivariance ``B(M_c s) A = S B(s)`` and is rounded to the nearest
-    signed permutation; the centre starts at the data's median and takes Gauss-Newton
-    steps (``centre_steps``) on the equivariance error ``f(M_c s, A a) - M_c f(s, a)``, a
-    pseudo-inverse leaving the coordinates the error does not depend on where they are (a
-    translation-invariant position keeps the median, whose mirror maps the data onto itself
-    as far as they are symmetric; a velocity goes to 0, which its position's integration
+    signed permutation; the centre starts at the middle of the data's range and takes
+    Gauss-Newton steps (``centre_steps``) on the equivariance error ``f(M_c s, A a) - M_c
+    f(s, a)``, a pseudo-inverse leaving the coordinates the error does not depend on where
+    they are (a translation-invariant position keeps the middle, whose mirror maps the
+    data's range onto itself; a velocity goes to 0, which its position's integration
     demands).
 
     **Certificate.** On the other held-out transitions, transition ``i`` is *worse* mirrored
@@ -649,10 +649,12 @@ def _fit(f: _Models, s, a, base_step, b_base, perm, sign, middle, sigma, a_sigma
 
 
 def _centre_start(states: torch.Tensor) -> torch.Tensor:
-    """Where each centre starts: the data's median, per coordinate. A symmetric distribution
-    has it at its centre of symmetry, and one extreme state does not move it (it does move
-    the middle of the range: a Reacher's shoulder, unwrapped past pi)."""
-    return states.median(0).values
+    """Where each centre starts: the middle of the data's range, per coordinate, whose
+    mirror maps the range onto itself. Not the median: where the data rest at one state
+    (Point Mass at its goal), the median is that state, and the mirror about it refuted
+    mirrors the middle of the range passes (docs/design-notes.md, "Where a mirror's centre
+    starts")."""
+    return (states.amax(0) + states.amin(0)) / 2
 
 
 def _flat_names(keys, shapes) -> list[str]:

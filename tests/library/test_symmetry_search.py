@@ -90,7 +90,7 @@ def test_the_squares_mirrors_are_found_with_their_action_maps():
     for c in report.candidates:
         assert c.action_fit < 1e-3 and c.search_error < 1e-6
         # Where the mirror sends the origin: velocities mirror about 0 (the position's
-        # integration pins their centre), positions about the data's median
+        # integration pins their centre), positions about the middle of the data's range
         # (the physics does not pin it); a centre on a swap's fixed line plays no part.
         offset = c.mirror.apply_state(torch.zeros(4, dtype=torch.float64))
         assert offset[2:].abs().max() < 1e-9 and offset[:2].abs().max() < 0.1
