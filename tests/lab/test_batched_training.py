@@ -183,6 +183,7 @@ def test_a_member_does_not_depend_on_its_neighbours(data, order):
         (_config(), {"seeds": []}, ValueError, "seeds: at least one"),
         (_config(), {"augment": "ready"}, TypeError, r"augment\[0\] is a ready Equivariant"),
         (_config(), {"generators": [None]}, ValueError, r"generators: one, or one per seed"),
+        (_config(), {"checkpoints": "run.pt"}, ValueError, r"checkpoints: one path per seed"),
     ],
 )
 def test_bad_input_is_refused(data, config, kwargs, error, match):

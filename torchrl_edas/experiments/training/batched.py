@@ -210,9 +210,11 @@ def train_policies(
                 "functools.partial) so each member draws from its own generator"
             )
     gens = _per_member(generators, members, "generators") if generators is not None else None
-    paths = None if checkpoints is None else _per_member(checkpoints, members, "checkpoints")
-    if paths is not None and len(checkpoints) != members:
-        raise ValueError(f"checkpoints: one per seed ({members}), got {len(checkpoints)}")
+    if checkpoints is not None and (
+        isinstance(checkpoints, (str, Path)) or len(checkpoints) != members
+    ):
+        raise ValueError(f"checkpoints: one path per seed ({members}), got {checkpoints!r}")
+    paths = None if checkpoints is None else list(checkpoints)
     datas = [stored(d) for d in _per_member(data, members, "data")]
     outer_rng = torch.get_rng_state()
     try:
