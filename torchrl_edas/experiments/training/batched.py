@@ -29,7 +29,7 @@ from torchrl_edas.data import stored
 from torchrl_edas.experiments.training.buffer import offline_buffer
 from torchrl_edas.experiments.training.checkpoints import _CHECKPOINT_FORMAT, _plain, _save
 from torchrl_edas.experiments.training.learners import TrainConfig, make_loss
-from torchrl_edas.experiments.training.loop import adam, soft_update
+from torchrl_edas.experiments.training.loop import adam, cache_pandas_lookup, soft_update
 from torchrl_edas.experiments.training.policy import TrainResult
 from torchrl_edas.objectives import crr as _crr
 from torchrl_edas.utils import key_str, make_generator
@@ -277,6 +277,7 @@ def train_policies(
     # take: the stacked batch is checked before the call (_check_actions), the branch
     # skipped inside it (its guard, is_compiling, answers True there alone).
     skip = _patched(_crr, "is_compiling", lambda: True) if is_crr else contextlib.nullcontext()
+    cache_pandas_lookup()  # as train_offline: eager TensorDictModules look pandas up per output
     bar = tqdm(range(1, config.steps + 1), desc="train x" + str(members), disable=not progress)
     with skip:
         for step in bar:
