@@ -27,8 +27,9 @@ optimizer and the target update stay eager), twice: ``cold cache`` compiles into
 ``TORCHINDUCTOR_CACHE_DIR`` (a fresh folder of this run, unless ``--cache-dir``), ``warm
 cache`` again after ``torch._dynamo.reset()``, whose warm-up column is that of a fresh
 process on the cache the cold one filled (what a second run of the same shapes pays). The
-``break-even`` line divides each warm-up by the compiled step's saving against ``ours``:
-the steps from which compiling pays (``compile_pays``, ``COMPILE_WARMUP_S`` and
+``break-even`` line divides each warm-up by the compiled step's saving against ``ours``,
+both in CPU seconds (the machine is shared: wall seconds move with the others' load): the
+steps from which compiling pays (``compile_pays``; ``COMPILE_WARMUP_S`` and
 ``COMPILE_SAVING_S`` in ``torchrl_edas/experiments/training/loop.py`` hold the cold one at
 128 x 128).
 
@@ -178,6 +179,14 @@ def cpu_seconds() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
+def cpu_seconds_per_call(fn, calls: int) -> float:
+    """Mean CPU seconds of ``fn()`` over ``calls`` calls."""
+    start = cpu_seconds()
+    for _ in range(calls):
+        fn()
+    return (cpu_seconds() - start) / calls
+
+
 def warm_up(learner, steps: int) -> tuple[float, float]:
     """Wall and CPU seconds of ``steps`` updates then ``steps`` full steps (a compiled learner
     compiles here)."""
@@ -253,6 +262,10 @@ def main() -> None:
         for name, learner in learners.items()
         for kind in ("update", "full")
     }
+    if args.compiled:  # the break-even in CPU seconds, as the warm-up: robust to the load
+        for name in ("ours", "ours compiled, cold cache"):
+            step = learners[name].full
+            timers[name, "cpu"] = functools.partial(cpu_seconds_per_call, step, args.steps)
     med = {key: statistics.median(t) * 1e3 for key, t in interleaved(timers, args.repeats).items()}
     print(
         f"torch {torch.__version__}, 1 thread, networks {cells}, batch {BATCH}, medians of "
@@ -271,13 +284,13 @@ def main() -> None:
                 f", full step {med['d3rlpy', 'full'] / med[name, 'full']:.2f}x"
             )
     if args.compiled:
-        saving = (med["ours", "full"] - med["ours compiled, cold cache", "full"]) / 1e3
+        saving = (med["ours", "cpu"] - med["ours compiled, cold cache", "cpu"]) / 1e3
         for kind in ("cold", "warm"):
             wall, cpu = warm[f"ours compiled, {kind} cache"]
             steps = f"{cpu / saving:,.0f} steps" if saving > 0 else "never (no saving)"
             print(
                 f"break-even, {kind} cache: warm-up {cpu:.1f} s CPU ({wall:.1f} s wall) / "
-                f"saving {saving * 1e3:.2f} ms a full step = {steps}"
+                f"saving {saving * 1e3:.2f} ms CPU a full step = {steps}"
             )
         print(f"compile cache: {cache}")
 

@@ -101,7 +101,7 @@ class TrainConfig:
     """``torch.compile`` the loss's forward (its backward through AOT autograd); the
     optimizer and the target update stay eager. ``"auto"``: compile when the run's steps
     pass the measured break-even of the compile warm-up against the per-step saving
-    (:func:`~torchrl_edas.experiments.training.loop.compile_pays`: CRR from about 4,000 steps
+    (:func:`~torchrl_edas.experiments.training.loop.compile_pays`: CRR from about 10,000 steps
     at batch 256 on a CPU; the learners without a measured saving stay eager). torch keeps
     the compiled kernels in its on-disk cache (``TORCHINDUCTOR_CACHE_DIR``), so a second run
     of the same shapes warms up faster (docs/api/training.md, "Compiling")."""

@@ -27,13 +27,14 @@ __all__ = [
     "train_offline",
 ]
 
-# The cold-cache warm-up of a compiled CRR step and the time it then saves a full step against
-# the eager default (batch 256, networks 128 x 128, one torch thread, AMD EPYC), from
-# ``python benchmarks/speed/vs_d3rlpy.py --num-cells 128 128 --compiled`` at efe18b4
-# (benchmarks/results/vs_d3rlpy.txt: "ours fast" 15.34 ms, "ours fast compiled" 8.09 ms after
-# a 23.8 s warm-up). Losses without a measured saving are not compiled by ``compile="auto"``.
-COMPILE_WARMUP_S = {CRRLoss: 23.8}
-COMPILE_SAVING_S = {CRRLoss: 0.00725}
+# The warm-up of a compiled CRR step on an empty compile cache and the time a compiled full
+# step then saves against the eager default, both in CPU seconds (batch 256, networks
+# 128 x 128, one torch thread, AMD EPYC): the "break-even, cold cache" line of
+# ``python benchmarks/speed/vs_d3rlpy.py --num-cells 128 128 --repeats 7 --compiled`` at
+# 1df2c27 (benchmarks/results/vs_d3rlpy.txt), 76.1 s / 7.50 ms = 10,145 steps. Losses
+# without a measured saving are not compiled by ``compile="auto"``.
+COMPILE_WARMUP_S = {CRRLoss: 76.1}
+COMPILE_SAVING_S = {CRRLoss: 0.0075}
 
 
 def compile_pays(loss: LossModule, steps: int) -> bool:
