@@ -58,7 +58,8 @@ class CartRail:
         pole_length: float = 0.5,
     ) -> None:
         values = {"limit": limit, "force": force, "dt": dt, "gravity": gravity,
-                  "cart_mass": cart_mass, "pole_mass": pole_mass, "pole_length": pole_length}  # fmt: skip
+                  "cart_mass": cart_mass, "pole_mass": pole_mass,
+                  "pole_length": pole_length}  # fmt: skip
         for name, value in values.items():
             if not value > 0:
                 raise ValueError(f"CartRail: {name} must be > 0, got {value}")
