@@ -122,13 +122,22 @@ def cart_rail_dataset(
 
     Starts: the cart uniform in ``[-start_range, start_range]`` at rest, the pole at a uniform
     angle and rest. Actions: uniform in ``[-1, 1]`` at every step. Keys: ``position``,
-    ``velocity``, ``action`` and ``("next", "position")``, ``("next", "velocity")`` (float64;
-    the action float32, as a policy writes it).
+    ``velocity``, ``action`` and ``("next", "position")``, ``("next", "velocity")`` (float64
+    all, the action too: a replay of the stored transition is exact).
 
     Examples:
         >>> data = cart_rail_dataset(2, 10, seed=0)
         >>> data.batch_size, data["position"].shape, data["next", "velocity"].shape
         (torch.Size([20]), torch.Size([20, 3]), torch.Size([20, 2]))
+        >>> # Replayed, a transition is what was recorded; translated along x (away from the
+        >>> # rail's ends), its step is the same: x is a symmetry there.
+        >>> p, v, a = data["position"], data["velocity"], data["action"]
+        >>> bool((CartRail().step(p, v, a)[0] == data["next", "position"]).all())
+        True
+        >>> moved = p + torch.tensor([0.1, 0.0, 0.0], dtype=torch.float64)
+        >>> step = CartRail().step(moved, v, a)[0] - moved
+        >>> torch.allclose(step, data["next", "position"] - p)
+        True
     """
     if episodes < 1 or steps < 1:
         raise ValueError(f"need episodes >= 1 and steps >= 1, got {episodes} and {steps}")
@@ -149,7 +158,7 @@ def cart_rail_dataset(
     # Episode by episode, step by step: [episodes, steps] flattened.
     p, v, a, np_, nv = (torch.stack([r[i] for r in rows], 1).flatten(0, 1) for i in range(5))
     return TensorDict(
-        {"position": p, "velocity": v, "action": a.float(),
+        {"position": p, "velocity": v, "action": a,
          "next": {"position": np_, "velocity": nv}},
         [episodes * steps],
     )  # fmt: skip
