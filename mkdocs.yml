@@ -46,6 +46,8 @@ nav:
           - certify_bounds, Certificate: api/certify.md
           - ValidityCheck, equivariance_errors: api/validity.md
           - EquivariantAugment, augment: api/augment.md
+          - Mirror, MirrorAugment: api/mirror.md
+          - discover_mirrors, MirrorReport: api/symmetry_search.md
           - HindsightRelabel: api/relabel.md
           - Networks: api/networks.md
           - CRRLoss: api/objectives.md

@@ -4,7 +4,10 @@ The library, in the order of the algorithm: data (:mod:`.data`), step 1 (:mod:`.
 the offsets' bounds (:mod:`.bounds`), step 2 (:mod:`.learner`; in words: :mod:`.report`) and
 its check on held-out data (:mod:`.certify`), per-sample validity (:mod:`.validity`), step 3
 (:mod:`.augment`, :mod:`.relabel`), networks for any TorchRL loss (:mod:`.networks`), the
-losses TorchRL lacks (:mod:`.objectives`) and the export of a trained policy (:mod:`.export`).
+losses TorchRL lacks (:mod:`.objectives`), saving and exporting a trained policy
+(:mod:`.checkpoint`, :mod:`.export`), and beyond translations: mirrors of the state with their
+action maps (:mod:`.mirror`, :mod:`.mirror_augment`), found and certified from a dynamics
+model (:mod:`.symmetry_search`).
 It needs torch, torchrl, tensordict, tqdm and numpy only; the lab that reproduces the paper
 lives in :mod:`torchrl_edas.experiments` (extras).
 """
@@ -29,6 +32,7 @@ from torchrl_edas.networks import (
 from torchrl_edas.objectives import CRRLoss
 from torchrl_edas.relabel import HindsightRelabel
 from torchrl_edas.report import symmetry_report
+from torchrl_edas.symmetry_search import MirrorCandidate, MirrorReport, discover_mirrors
 from torchrl_edas.validity import ValidityCheck, equivariance_errors
 
 __all__ = [
@@ -41,11 +45,14 @@ __all__ = [
     "HindsightRelabel",
     "Mirror",
     "MirrorAugment",
+    "MirrorCandidate",
+    "MirrorReport",
     "Standardized",
     "TranslationBounds",
     "ValidityCheck",
     "augment",
     "certify_bounds",
+    "discover_mirrors",
     "equivariance_errors",
     "export_policy",
     "exported_inputs",

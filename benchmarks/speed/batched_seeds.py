@@ -53,7 +53,7 @@ def main() -> None:
         "--fast", choices=("default", "on", "off"), default="default",
         help="TrainConfig.fast: its default, or set",
     )  # fmt: skip
-    parser.add_argument("--out", default=str(ROOT / "results" / "batched_seeds.txt"))
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "batched_seeds.txt"))
     parser.add_argument("--note", default="", help="a line for the header (what code ran)")
     args = parser.parse_args()
     torch.set_num_threads(1)

@@ -1,13 +1,16 @@
 """Point Mass with its data in one half of the arena: do mirrors carry a CRR policy across?
 
-The dataset's starts and goals (and so every reached state) lie in ``x > 0.05``
-(:class:`~torchrl_edas.experiments.tasks.half_arena.HalfArenaPointMass`); test goals lie in
-``x < -0.05``. For each seed, the steps of ``examples/crr_point_mass.py`` (dynamics model,
+The dataset's starts and its goal ``(0.15, 0)`` (and so every reached state) lie in
+``x > 0.05`` (:class:`~torchrl_edas.experiments.tasks.half_arena.HalfArenaPointMass`); the
+test episodes are the train ones mirrored, ``x -> -x``. For each seed, the steps of
+``examples/crr_point_mass.py`` (dynamics model,
 learned bounds certified on held-out trajectories, offline goal-conditioned CRR) train the
 variants ``none``, ``edas`` (the certified translations), ``mirror`` (the hand-written
-mirror ``x -> -x`` of position and velocity, the action's x negated: the oracle; the
-"learned mirror" row uses it too until discovery lands) and ``mirror_edas`` (mirror, then
-translation, in one ``Compose``), then evaluates train and test goals. Writes
+mirror ``x -> -x`` of position and velocity, the action's x negated: the oracle),
+``learned`` (the mirrors :func:`~torchrl_edas.symmetry_search.discover_mirrors` finds and
+certifies from the certifying ensemble and the held-out trajectories, about the centres it
+finds) and each mirror then translated (``mirror_edas``, ``learned_edas``: one
+``Compose``), then evaluates train and test goals. Writes
 ``<stem>.json`` and ``<stem>.png`` to ``--out`` and prints the table.
 
     python benchmarks/studies/mirror_policies.py [--seeds 0 1 2] [--train-steps 1500]
@@ -19,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from functools import partial
@@ -41,7 +43,7 @@ from torchrl_edas import (
     MirrorAugment,
     certify_bounds,
 )
-from torchrl_edas.experiments.config import CertifiedConfig, example_training
+from torchrl_edas.experiments.config import CertifiedConfig, example_training, parse_config
 from torchrl_edas.experiments.example import Run
 from torchrl_edas.experiments.pipeline import Variant
 from torchrl_edas.experiments.plots import save_figure
@@ -51,8 +53,9 @@ from torchrl_edas.experiments.tasks.half_arena import (
     half_arena_dataset,
     mirrored_evaluators,
 )
+from torchrl_edas.symmetry_search import discover_mirrors
 
-VARIANTS = ("none", "edas", "mirror", "mirror_edas")
+VARIANTS = ("none", "edas", "mirror", "mirror_edas", "learned", "learned_edas")
 # The oracle: x -> -x about the arena's centre on the flat [position, velocity], the
 # action's x with it.
 ORACLE = Mirror.reflection(4, 2, state_dims=[0, 2], centre=0.0, action_dims=[0])
@@ -83,6 +86,9 @@ def one_seed(seed: int, args) -> dict:
         eval_episodes=args.eval_episodes,
         progress=False,
     )
+    if args.quick:  # the examples' --quick budgets, for a test of the steps
+        argv = ["--quick", "--seed", str(seed), "--output-dir", cfg.output_dir, "--no-progress"]
+        cfg = parse_config(Config, argv)
     run = Run(cfg, "mirror_policies", known=VARIANTS)
     recipe, task = RECIPE, RECIPE.task()
     keys = list(recipe.state_keys)
@@ -99,12 +105,22 @@ def one_seed(seed: int, args) -> dict:
     goals = dict(recipe.goal_keys)
     edas = partial(EquivariantAugment, bounds, goal_keys=goals)
     mirror = partial(MirrorAugment, ORACLE, state_keys=keys, goal_keys=goals, p=0.5)
+    # The learned mirrors: what the certifying ensemble allows, found and certified on the
+    # held-out trajectories (no mirror given).
+    report = discover_mirrors(check, held_out, seed=seed)
+    print(report)
     variants = {
         "none": Variant(CRRLoss),
         "edas": Variant(CRRLoss, augment=edas),
         "mirror": Variant(CRRLoss, augment=mirror),
         "mirror_edas": Variant(CRRLoss, augment=compose(mirror, edas)),
     }
+    if report.mirrors:
+        learned_mirror = partial(
+            MirrorAugment, report.mirrors, state_keys=keys, goal_keys=goals, p=0.5
+        )
+        variants["learned"] = Variant(CRRLoss, augment=learned_mirror)
+        variants["learned_edas"] = Variant(CRRLoss, augment=compose(learned_mirror, edas))
     evaluators = recipe.evaluators(task, episodes=cfg.eval_episodes, seed=seed)
     start = time.perf_counter()
     trained = run.train(data, variants, evaluators, recipe, reward_fn=task.reward)
@@ -112,6 +128,7 @@ def one_seed(seed: int, args) -> dict:
     return {
         "seed": seed,
         "bounds": bounds.to_dict(),
+        "discovery": report.to_dict(),
         "data_x_min": float(x.min()),
         "data_share_x_gt_0": float((x > 0).double().mean()),
         "train_seconds": time.perf_counter() - start,
@@ -126,14 +143,19 @@ ROWS = {  # table row -> variant trained
     "none": "none",
     "translations (certified)": "edas",
     "mirror (hand-written oracle)": "mirror",
-    "learned mirror (= oracle until discovery lands)": "mirror",
-    "mirror + translations": "mirror_edas",
+    "mirror (oracle) + translations": "mirror_edas",
+    "learned mirrors (discover_mirrors)": "learned",
+    "learned mirrors + translations": "learned_edas",
 }
 
 
 def table(runs: list[dict]) -> list[dict]:
+    """One row per variant; a variant some seed did not train (no mirror found) is left out,
+    the seeds that found none named in the runs' ``discovery``."""
     rows = []
     for label, variant in ROWS.items():
+        if any(variant not in r["success"] for r in runs):
+            continue
         train = [r["success"][variant]["train"] for r in runs]
         test = [r["success"][variant]["test"] for r in runs]
         mean_train, mean_test = sum(train) / len(train), sum(test) / len(test)
@@ -152,18 +174,30 @@ def table(runs: list[dict]) -> list[dict]:
 
 
 def targets(rows: list[dict]) -> dict:
-    by = {r["variant"]: r for r in rows}
-    m, n, t, b = by["mirror"], by["none"], by["edas"], by["mirror_edas"]
+    """The issue's targets on the means over seeds (None: not judged, a variant missing)."""
+    by = {r["variant"]: r["mean_test"] for r in rows}
+    train = {r["variant"]: r["mean_train"] for r in rows}
+    learned = by.get("learned")
+    both = by.get("learned_edas")
     return {
-        "mirror test >= 0.9 train": m["mean_test"] >= 0.9 * m["mean_train"],
-        "none test < 0.1": n["mean_test"] < 0.1,
-        "both >= better of the two": b["mean_test"] >= max(m["mean_test"], t["mean_test"]),
-        # None: not judged, the learned row trains the oracle's mirror until discovery lands.
-        "learned within 0.05 of oracle": None,
+        "oracle mirror test >= 0.9 train": by["mirror"] >= 0.9 * train["mirror"],
+        "learned mirrors test >= 0.9 train": None
+        if learned is None
+        else learned >= 0.9 * train["learned"],
+        "none test < 0.1": by["none"] < 0.1,
+        "learned + translations >= the better of the two": None
+        if both is None
+        else both >= max(learned, by["edas"]),
+        "learned within 0.05 of the oracle": None
+        if learned is None
+        else abs(learned - by["mirror"]) <= 0.05,
+        "learned + translations within 0.05 of oracle + translations": None
+        if both is None
+        else abs(both - by["mirror_edas"]) <= 0.05,
     }
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def plot(rows: list[dict], path: Path, numbers: dict) -> None:
     fig = Figure(figsize=(7, 3.2))
     ax = fig.subplots()
     for i, r in enumerate(rows):
@@ -178,7 +212,7 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.set_ylim(0, 1.05)
     ax.set_title("Point Mass, data in x > 0: test goals in x < 0", fontsize=9)
     ax.legend(fontsize=7)
-    save_figure(fig, path)
+    save_figure(fig, path, numbers)
 
 
 def main() -> None:
@@ -189,6 +223,7 @@ def main() -> None:
     parser.add_argument("--runs", default="runs/mirror_policies")
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--stem", default="mirror_policies")
+    parser.add_argument("--quick", action="store_true", help="tiny budgets: checks the steps")
     args = parser.parse_args()
     torch.set_num_threads(1)
     start = time.perf_counter()
@@ -216,8 +251,7 @@ def main() -> None:
         "runs": runs,
         "seconds": time.perf_counter() - start,
     }
-    (out / f"{args.stem}.json").write_text(json.dumps(doc, indent=2) + "\n")
-    plot(rows, out / args.stem)
+    plot(rows, out / args.stem, doc)  # the figure, and its numbers beside it
     print(f"wrote {out / args.stem}.json and .png in {doc['seconds']:.0f} s")
 
 

@@ -269,3 +269,21 @@ def test_every_benchmark_script_is_run_by_a_test():
         and [str(s.relative_to(ROOT)) for s in scripts if str(s.relative_to(ROOT)) not in tests]
         == []
     )
+
+
+@pytest.mark.slow
+def test_mirror_policies_trains_every_variant_and_writes_its_table(tmp_path):
+    out = script("benchmarks/studies/mirror_policies.py", "--quick", "--seeds", "0",
+                 "--eval-episodes", "2", "--runs", str(tmp_path / "runs"),
+                 "--out", str(tmp_path)).stdout  # fmt: skip
+    doc = json.loads((tmp_path / "mirror_policies.json").read_text())
+    (run,) = doc["runs"]
+    variants = {"none", "edas", "mirror", "mirror_edas"}
+    # the learned variants train exactly when discovery accepted a mirror
+    if run["discovery"]["candidates"] and any(
+        c["accepted"] for c in run["discovery"]["candidates"]
+    ):
+        variants |= {"learned", "learned_edas"}
+    assert set(run["success"]) == variants
+    assert {r["variant"] for r in doc["rows"]} == variants
+    assert (tmp_path / "mirror_policies.png").exists() and "none test < 0.1" in out

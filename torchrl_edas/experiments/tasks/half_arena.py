@@ -1,8 +1,10 @@
 """Point Mass with its data in one half of the arena: does a mirror carry a policy across?
 
-The train starts and goals lie in ``x > margin``, the test goals in ``x < -margin``: no
+The train starts lie in ``x >= margin`` and the train goal is a point of that half (by
+default ``(0.15, 0)``); the test episodes are the train ones mirrored, ``x -> -x``. No
 transition of the data reaches the test half (up to the controller's noise), so only an
-augmentation that maps the data there (the mirror ``x -> -x``) can help a policy reach them.
+augmentation that maps the data there (the mirror, or a translation by ``-0.3`` in ``x``)
+can help a policy reach the test goal.
 """
 
 from __future__ import annotations
@@ -19,24 +21,46 @@ __all__ = ["HalfArenaPointMass", "half_arena_dataset", "mirrored_evaluators"]
 
 
 class HalfArenaPointMass(PointMassTask):
-    """Point Mass whose train starts and goals lie in ``x >= margin``, test goals in
-    ``x <= -margin`` (``y`` anywhere within the ranges).
+    """Point Mass whose train starts lie in ``x >= margin`` and whose train goal is one point
+    of that half, ``train_goal`` (the example's task asks for one train goal, the arena's
+    centre, too); test episodes are the train ones mirrored (:func:`mirrored_evaluators`).
+    ``train_goal=None`` draws a train goal per episode, uniform in ``x >= margin`` (harder: a
+    goal-conditioned policy over a half-plane of goals), the test goals their mirror half.
 
     Examples:
         >>> task = HalfArenaPointMass()
         >>> g = torch.Generator().manual_seed(0)
-        >>> train, test = task.sample_goals(50, generator=g), task.sample_goals(50, split="test")
+        >>> task.sample_goals(2, generator=g).tolist(), task.sample_goals(1, split="test").tolist()
+        ([[0.15, 0.0], [0.15, 0.0]], [[-0.15, 0.0]])
+        >>> spread = HalfArenaPointMass(train_goal=None)
+        >>> train = spread.sample_goals(50, generator=g)
+        >>> test = spread.sample_goals(50, split="test")
         >>> bool((train[:, 0] >= 0.05).all()), bool((test[:, 0] <= -0.05).all())
         (True, True)
         >>> bool((task.sample_starts(50, generator=g)[0][:, 0] >= 0.05).all())
         True
     """
 
-    def __init__(self, *, margin: float = 0.05, **kwargs) -> None:
+    def __init__(
+        self,
+        *,
+        margin: float = 0.05,
+        train_goal: tuple[float, float] | None = (0.15, 0.0),
+        **kwargs,
+    ) -> None:
         super().__init__(**kwargs)
         if not 0 <= margin < self.goal_range:
             raise ValueError(f"margin must be in [0, goal_range={self.goal_range}), got {margin}")
-        self.margin = margin
+        if train_goal is not None and not (
+            len(train_goal) == 2
+            and margin <= train_goal[0] <= self.goal_range
+            and abs(train_goal[1]) <= self.goal_range
+        ):
+            raise ValueError(
+                f"train_goal must be (x, y) with {margin} <= x <= {self.goal_range} and "
+                f"|y| <= {self.goal_range}, got {train_goal}"
+            )
+        self.margin, self.train_goal = margin, train_goal
 
     def sample_starts(self, n, *, generator=None):
         r = self.start_range
@@ -44,10 +68,13 @@ class HalfArenaPointMass(PointMassTask):
         return position, torch.zeros_like(position)
 
     def sample_goals(self, n, *, split="train", generator=None):
-        """Train goals in the right half (``x >= margin``), test goals their mirror half."""
+        """The train goal (or goals uniform in ``x >= margin``), test goals their mirror."""
         self._check_split(split)
         g = self.goal_range
-        goals = self._uniform([self.margin, -g], [g, g], n, generator)
+        if self.train_goal is not None:
+            goals = torch.tensor([self.train_goal], dtype=torch.float64).expand(n, 2).clone()
+        else:
+            goals = self._uniform([self.margin, -g], [g, g], n, generator)
         if split != "train":
             goals[:, 0] = -goals[:, 0]
         return goals
