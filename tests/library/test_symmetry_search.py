@@ -11,12 +11,8 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from torchrl_edas import DynamicsModel, ValidityCheck
-from torchrl_edas.symmetry_search import (
-    MirrorReport,
-    _nearest_signed_permutation,
-    coupled_groups,
-    discover_mirrors,
-)
+from torchrl_edas.symmetry_candidates import _nearest_signed_permutation
+from torchrl_edas.symmetry_search import MirrorReport, coupled_groups, discover_mirrors
 
 DT, DAMPING = 0.1, 0.5
 KEYS = ["position", "velocity"]
