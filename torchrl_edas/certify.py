@@ -23,13 +23,16 @@ from torchrl_edas.data import transitions
 from torchrl_edas.utils import check_positive, key_str, make_generator
 from torchrl_edas.validity import ValidityCheck
 
-__all__ = ["EFFECT", "Certificate", "certify_bounds", "refuting_samples"]
+__all__ = ["ROBUST_EFFECT", "Certificate", "certify_bounds", "refuting_samples"]
 
-EFFECT = 0.5
-"""The default ``effect`` of :func:`certify_bounds`: a width the share test refutes still passes
-when the translated mean error is at most this much above the untranslated one (in units of
-the latter, at the test's confidence) and at most ``0.5 + 2 * tolerance`` of the transitions
-are worse (docs/design-notes.md, "A certificate robust to models that are not equivariant")."""
+ROBUST_EFFECT = 0.5
+"""The ``effect`` of :func:`certify_bounds` for models that are not equivariant where the
+physics is: a width the share test refutes still passes when the translated mean error is at
+most this much above the untranslated one (in units of the latter, at the test's confidence)
+and at most ``0.5 + 2 * tolerance`` of the transitions are worse. Not the default (``0``, the
+share test alone): it widens dimensions that are no symmetry 1.4 to 3 times (Reacher's wrist
+from 0.3% to 1.3% of its range, where the simulator changes 92.5% of the transitions);
+docs/design-notes.md, "A certificate robust to models that are not equivariant"."""
 
 
 @dataclasses.dataclass
@@ -121,7 +124,7 @@ def certify_bounds(
     *,
     confidence: float = 0.95,
     tolerance: float = 0.05,
-    effect: float = EFFECT,
+    effect: float = 0.0,
     steps: int = 20,
     next_key: str = "next",
     periods: Mapping[NestedKey, Sequence[float | None]] | None = None,
@@ -182,7 +185,9 @@ def certify_bounds(
         confidence: of each one-sided test, in ``(0, 1)``.
         tolerance: how far above one half the share of worse transitions may be.
         effect: the largest mean growth of the error, in units of the mean untranslated
-            error, that passes a width the share test alone refutes (``>= 0``; 0: none).
+            error, that passes a width the share test alone refutes (``>= 0``; default 0:
+            the share test alone; :data:`ROBUST_EFFECT` for models that are not equivariant
+            where the physics is).
         steps: the scan's length (the smallest width tried is ``2^(-steps/2)`` of the learned).
         next_key: where next states live.
         periods: angles' periods, as for :class:`ValidityCheck` (taken from ``models``
@@ -274,7 +279,7 @@ def certify_bounds(
         mean_upper = mean + z * change.std().item() / math.sqrt(n) / floor
         if upper <= 0.5 + tolerance:
             decided = "share"
-        elif upper <= 0.5 + 2 * tolerance and mean_upper <= effect:
+        elif effect > 0 and upper <= 0.5 + 2 * tolerance and mean_upper <= effect:
             decided = "effect"
         else:
             decided = "refuted"

@@ -6,7 +6,8 @@ dataset, ``--num-trajectories``; the cart: :func:`cart_rail_dataset`, 40 random-
 of 150 steps), ``--ensemble`` dynamics models (the cart: 3), the learned bounds (Eq. 2, step
 1's model) and the certificate of :func:`torchrl_edas.certify_bounds` on the first ``n`` of a
 held-out set, ``n`` in ``--sizes``, with the share test alone (``effect=0``) and with the
-effect-size rule (``effect=EFFECT``). Then, on ``--replay`` held-out transitions, the physics'
+effect-size rule (``effect=ROBUST_EFFECT``). Then, on ``--replay`` held-out transitions, the
+physics'
 own translated error (the simulator replays ``s + u, a``) against the models', per dimension
 at the learned width and at the certified one: what the simulator says the share test should
 see. Writes ``certified_widths.json`` and ``.png`` to ``--out``; training stages are cached in
@@ -35,7 +36,7 @@ from _common import output_folder
 
 from torchrl_edas import BoundLearner, DynamicsModel, TranslationBounds, ValidityCheck
 from torchrl_edas.bounds import uniform_offsets
-from torchrl_edas.certify import EFFECT, certify_bounds
+from torchrl_edas.certify import ROBUST_EFFECT, certify_bounds
 from torchrl_edas.experiments.pipeline import fit_bounds, fit_dynamics, fit_ensemble
 from torchrl_edas.experiments.plots import save_figure
 from torchrl_edas.experiments.recipes import RECIPES
@@ -72,7 +73,7 @@ def main() -> None:
             if n > len(held):
                 print(f"{system}: only {len(held)} held-out transitions, {n} skipped")
                 continue
-            for effect in (0.0, EFFECT):
+            for effect in (0.0, ROBUST_EFFECT):
                 cert = certify_bounds(learned, held[:n], models, effect=effect, seed=args.seed)
                 width = (cert.bounds.flat()[1] - cert.bounds.flat()[0]).tolist()
                 for d, name in enumerate(names):
@@ -83,12 +84,12 @@ def main() -> None:
                         "decided": cert.dims[d]["decided"],
                     })  # fmt: skip
                 reports[f"{system}-{n}-{effect:g}"] = cert.report()
-            print(f"\n{system}, {n} held-out, effect {EFFECT:g}:\n{cert.report()}")
+            print(f"\n{system}, {n} held-out, effect {ROBUST_EFFECT:g}:\n{cert.report()}")
         replays += _replay(system, held[: args.replay], models, learned, names, rows, args)
         print(f"{system}: {time.perf_counter() - start:.0f} s")
     _print(rows, replays)
     out = output_folder(args.out)
-    numbers = {"settings": vars(args), "effect": EFFECT, "rows": rows, "replay": replays,
+    numbers = {"settings": vars(args), "effect": ROBUST_EFFECT, "rows": rows, "replay": replays,
                "reports": reports}  # fmt: skip
     (out / "certified_widths.json").write_text(json.dumps(numbers, indent=2))
     save_figure(_figure(rows), out / "certified_widths", numbers)
@@ -148,7 +149,7 @@ def _replay(system, held, models, learned: TranslationBounds, names, rows, args)
     biggest = max(args.sizes)
     for d, name in enumerate(names):
         certified = next(r["certified"] for r in rows[::-1] if r["system"] == system
-                         and r["dim"] == name and r["effect"] == EFFECT
+                         and r["dim"] == name and r["effect"] == ROBUST_EFFECT
                          and r["held_out"] == biggest)  # fmt: skip
         learned_width = (high[d] - low[d]).item()
         for label, factor in (("learned", 1.0), ("certified", certified / learned_width)):
@@ -183,7 +184,7 @@ def _print(rows: list[dict], replays: list[dict]) -> None:
     for r in rows:
         if r["effect"] != 0.0:
             continue
-        new = next(x for x in rows if x["effect"] == EFFECT and x["system"] == r["system"]
+        new = next(x for x in rows if x["effect"] == ROBUST_EFFECT and x["system"] == r["system"]
                    and x["dim"] == r["dim"] and x["held_out"] == r["held_out"])  # fmt: skip
         print(f"{r['system']:<11}{r['dim']:<12}{r['held_out']:>9}{r['learned'] / r['span']:>9.1%}"
               f"{r['share']:>12.2%}{new['share']:>10.2%}")  # fmt: skip
@@ -202,7 +203,7 @@ def _figure(rows: list[dict]) -> Figure:
     for ax, system in zip(axes, systems, strict=True):
         mine = [r for r in rows if r["system"] == system]
         for i, dim in enumerate(dict.fromkeys(r["dim"] for r in mine)):
-            for effect, style in ((0.0, ":"), (EFFECT, "-")):
+            for effect, style in ((0.0, ":"), (ROBUST_EFFECT, "-")):
                 these = [r for r in mine if r["dim"] == dim and r["effect"] == effect]
                 ax.plot([r["held_out"] for r in these],
                         np.maximum([r["share"] for r in these], 1e-5), style, c=f"C{i}",

@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from torchrl_edas import TranslationBounds, certify_bounds
-from torchrl_edas.certify import EFFECT, Certificate
+from torchrl_edas.certify import ROBUST_EFFECT, Certificate
 
 LATTICE, SPURIOUS, NOISE = 0.2, 0.7, 0.01
 
@@ -43,7 +43,7 @@ LEARNED = TranslationBounds({"x": ([-0.5], [0.5]), "v": ([-0.5], [0.5])})
 
 
 def test_a_spurious_dependence_keeps_the_symmetric_width_and_cuts_the_other():
-    cert = certify_bounds(LEARNED, _data(4000), _models(), seed=0)
+    cert = certify_bounds(LEARNED, _data(4000), _models(), seed=0, effect=ROBUST_EFFECT)
     width = cert.bounds.width
     assert width["x"].item() == pytest.approx(1.0)  # the learned width, kept
     assert width["v"].item() < 0.1  # still cut
@@ -51,11 +51,11 @@ def test_a_spurious_dependence_keeps_the_symmetric_width_and_cuts_the_other():
     assert x["tests"][0]["passed"] and x["tests"][0]["by"] == "effect"
     assert "the learned width passed" in x["decided"] and "by effect" in x["decided"]
     assert "refuted at width" in v["decided"]
-    assert cert.effect == EFFECT and cert.floor > 0
+    assert cert.effect == ROBUST_EFFECT and cert.floor > 0
 
 
 def test_the_share_test_alone_reads_the_spurious_dependence_as_asymmetry():
-    cert = certify_bounds(LEARNED, _data(4000), _models(), seed=0, effect=0.0)
+    cert = certify_bounds(LEARNED, _data(4000), _models(), seed=0)  # the default: effect=0
     assert cert.bounds.width["x"].item() < 0.2
     assert all(t["by"] in ("share", "refuted") for d in cert.dims for t in d["tests"])
 
@@ -74,7 +74,7 @@ def test_the_guard_refutes_a_width_most_transitions_are_worse_at():
 
 
 def test_a_joint_failure_scales_the_cut_dimensions_first():
-    cert = certify_bounds(LEARNED, _data(4000), _models(), seed=0)
+    cert = certify_bounds(LEARNED, _data(4000), _models(), seed=0, effect=ROBUST_EFFECT)
     scanned = {t["scaled"] for t in cert.joint}
     assert scanned == {"cut"}  # x, whose learned width passed, was never scaled jointly
     assert cert.bounds.width["x"].item() == pytest.approx(1.0)
@@ -121,6 +121,6 @@ def test_the_floor_is_positive_when_the_models_disagree_more_than_they_err():
         keys = dict(in_keys=["x", "v", "action"], out_keys=[("next", "x"), ("next", "v")])
         return TensorDictModule(step, **keys)
 
-    cert = certify_bounds(LEARNED, _data(2000), [off(1), off(-1)], seed=0)
+    cert = certify_bounds(LEARNED, _data(2000), [off(1), off(-1)], seed=0, effect=ROBUST_EFFECT)
     assert cert.floor > 0
     assert cert.bounds.width["v"].item() < 0.1  # v is still no symmetry
