@@ -4,15 +4,22 @@ each gets; every time ``summary.json`` must be byte-identical to the uninterrupt
 1. A reference sweep, uninterrupted: point_mass, variants none and edas, learner crr,
    seeds 0 and 1 (4 cells, 2 shared-stage pairs), ``--quick`` budgets, on a local Ray
    instance of 2 workers.
-2. A Ray worker SIGKILLed in the middle of a cell: Ray runs the cell again (the run's record,
-   ``runs/<id>.json``, counts its attempts), the sweep exits 0.
-3. The driver SIGKILLed once its first cell is done (its Ray instance left running), then
-   the same command again: the second run marks the first's record interrupted (with the
-   cells it finished), ends the Ray processes it recorded, finds the finished cells and
-   computes the rest.
-4. A copy of the reference with one cell's ``result.json`` truncated to half, then one with
-   it emptied (``{}``), each swept again (in this process, one cell after another): the
-   damage named and the cell recomputed (its stages load).
+
+Every fault then starts from a copy of the reference's stages (the shared ones: dataset,
+dynamics, bounds, ensemble, certificate; and the cells'), without its run records and
+summary, less the cells it needs computed (:data:`RECOMPUTE`): no fault computes the shared
+stages again, and the sweep over the copy computes only those cells.
+
+2. A Ray worker SIGKILLed in the middle of a cell (1 cell to compute, 1 worker): Ray runs
+   the cell again (the run's record, ``runs/<id>.json``, counts its attempts), the sweep
+   exits 0.
+3. The driver SIGKILLed once its first cell is done (2 cells to compute, 1 worker: the
+   second is computing then; its Ray instance left running), then the same command again:
+   the second run marks the first's record interrupted (with the cells it finished), ends
+   the Ray processes it recorded, finds the finished cell and computes the rest.
+4. A copy with one cell's ``result.json`` truncated to half, then one with it emptied
+   (``{}``), each swept again (in this process, no Ray): the damage named and the cell
+   recomputed (its stages load).
 Prints a markdown table and writes it with the rows as JSON to ``--out``
 (docs/reliability.md shows a run of it; a single example's stages are
 ``fault_injection.py``'s).
@@ -41,11 +48,29 @@ SCRIPT = ROOT / "examples" / "sweep.py"
 GRID = ["--tasks", "point_mass", "--variants", "none", "edas", "--learners", "crr"]
 GRID += ["--seeds", "0", "1"]
 DAMAGED = "point_mass/seed-1/crr-edas"  # the cell whose result.json is damaged
+# The cells each Ray fault's copy of the reference lacks: one for the worker to die in; two
+# of one seed for the driver (one finished before its kill, one computing at it).
+RECOMPUTE = {
+    "worker": ["point_mass/seed-0/crr-none"],
+    "driver": ["point_mass/seed-1/crr-none", "point_mass/seed-1/crr-edas"],
+}
 
 
-def arguments(out: Path, steps: int, extra: list[str]) -> list[str]:
-    return ["--quick", "--no-progress", *GRID, "--train.steps", str(steps), "--workers", "2",
-            "--reps", "200", *extra, "--output-dir", str(out)]  # fmt: skip
+def arguments(out: Path, steps: int, extra: list[str], workers: int = 2) -> list[str]:
+    return ["--quick", "--no-progress", *GRID, "--train.steps", str(steps), "--workers",
+            str(workers), "--reps", "200", *extra, "--output-dir", str(out)]  # fmt: skip
+
+
+def copy_reference(ref: Path, out: Path, recompute: list[str]) -> None:
+    """``out``: the reference's task folders (every stage, shared and cells'), less the
+    cells ``recompute`` names (a sweep over it computes those alone); its run records
+    (``runs/``), ``sweep.json`` and aggregates stay behind."""
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    for task in GRID[1 : GRID.index("--variants")]:
+        shutil.copytree(ref / task, out / task)
+    for name in recompute:
+        shutil.rmtree(out / name)
 
 
 def env() -> dict:
@@ -119,11 +144,13 @@ def main() -> None:
         raise RuntimeError(f"the reference sweep failed:\n{log_tail(ref)}")
     reference = (ref / "summary.json").read_bytes()
     (run,) = records(ref)
+    cells = run["computed"]
     print(f"reference: {len(run['computed'])} cells in {time.perf_counter() - at:.0f} s")
 
     # 2. A worker killed mid-cell.
     out = work / "worker"
-    proc = start(out, arguments(out, args.train_steps, extra))
+    copy_reference(ref, out, RECOMPUTE["worker"])
+    proc = start(out, arguments(out, args.train_steps, extra, workers=1))
     killed, deadline = None, time.monotonic() + 600
     while killed is None and proc.poll() is None and time.monotonic() < deadline:
         if busy := cell_workers(proc.pid):
@@ -139,12 +166,15 @@ def main() -> None:
     got = f"worker {killed} killed; exit {code}; attempts {again or 'none above 1'}"
     got += f", {len(run['computed'])} computed, {len(run['failures'])} failed"
     ok = killed is not None and code == 0 and bool(again) and not run["failures"]
+    ok = ok and run["computed"] == RECOMPUTE["worker"]
     rows.append({"fault": "Ray worker SIGKILL", "where": "a running cell", "got": got,
                  "holds": ok, "summary.json identical": code == 0 and same(out)})  # fmt: skip
 
     # 3. The driver killed once a cell is done, then the sweep run again.
     out = work / "driver"
-    proc = start(out, arguments(out, args.train_steps, extra))
+    copy_reference(ref, out, RECOMPUTE["driver"])
+    command = arguments(out, args.train_steps, extra, workers=1)
+    proc = start(out, command)
     deadline = time.monotonic() + 600
     while time.monotonic() < deadline and proc.poll() is None:
         if any(r["computed"] for r in records(out)):
@@ -153,7 +183,7 @@ def main() -> None:
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=60)
     left = session(proc.pid)  # its Ray instance, without its driver
-    second = start(out, arguments(out, args.train_steps, extra))
+    second = start(out, command)
     code = second.wait(timeout=900)
     after = session(proc.pid)
     end_session(proc.pid)
@@ -167,7 +197,10 @@ def main() -> None:
         f"{len(last['found_done'])} found done, {len(last['computed'])} computed"
     )
     ok = first["status"] == "interrupted" and first["computed"] and code == 0 and not after
-    ok = ok and sorted(last["found_done"] + last["computed"]) == sorted(first["to_compute"])
+    # The rerun computes what the killed run left (a cell was computing at the kill).
+    ok = ok and first["to_compute"] == sorted(RECOMPUTE["driver"]) and last["computed"]
+    ok = ok and sorted(first["computed"] + last["computed"]) == sorted(RECOMPUTE["driver"])
+    ok = ok and sorted(last["found_done"] + last["computed"]) == sorted(cells)
     rows.append({"fault": "driver SIGKILL, rerun", "where": "after its first cell", "got": got,
                  "holds": bool(ok), "summary.json identical": code == 0 and same(out)})  # fmt: skip
 
@@ -180,8 +213,7 @@ def main() -> None:
         ("result.json emptied ({})", lambda text: "{}"),
     ):
         out = work / fault.split()[1]
-        shutil.rmtree(out, ignore_errors=True)
-        shutil.copytree(ref, out)
+        copy_reference(ref, out, [])
         path = out / DAMAGED / "result.json"
         path.write_text(damage(path.read_text()))
         argv = arguments(out, args.train_steps, [*extra, "--engine", "serial"])

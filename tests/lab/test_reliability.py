@@ -198,7 +198,8 @@ def test_every_usual_mistake_gets_an_error_or_a_warning_that_names_it(tmp_path):
 def test_sweep_fault_suite_ends_with_the_uninterrupted_summary(tmp_path):
     """A tiny Point Mass sweep with a Ray worker killed mid-cell, its driver killed and the
     sweep rerun, a cell's result truncated, one emptied: summary.json byte-identical to the
-    uninterrupted run's each time (benchmarks/studies/sweep_faults.py)."""
+    uninterrupted run's each time (benchmarks/studies/sweep_faults.py; each fault on a copy
+    of the uninterrupted run's stages less the cells it computes)."""
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks/studies/sweep_faults.py"), "--train-steps", "50",
          "--out", str(tmp_path)],
@@ -218,4 +219,5 @@ def test_sweep_fault_suite_ends_with_the_uninterrupted_summary(tmp_path):
     worker, driver = report["rows"][:2]
     assert "attempts {'point_mass/seed-" in worker["got"]  # the killed cell ran twice
     assert "killed run: interrupted" in driver["got"] and ", 0 alive after it;" in driver["got"]
+    assert "1 of 2 cells recorded" in driver["got"] and "1 computed" in driver["got"]
     assert report["all_hold"] and (tmp_path / "sweep_faults.md").exists()
