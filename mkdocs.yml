@@ -21,6 +21,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Concepts: concepts.md
+  - Beyond translations: beyond-translations.md
   - "Tutorial: augment your own replay buffer": tutorial.md
   - How-to:
       - Use with IQL, CQL, TD3+BC: how-to/offline-losses.md
@@ -36,7 +37,9 @@ nav:
       - Datasets larger than memory: how-to/larger-than-memory.md
   - Results: results.md
   - Reliability: reliability.md
-  - Design notes: design-notes.md
+  - Design notes:
+      - The library: design-notes.md
+      - The lab, sweeps, performance: design-notes-lab.md
   - API reference:
       - api/index.md
       - Library:

@@ -62,7 +62,7 @@ class Config(CertifiedConfig):
     """Trajectories in the dataset (300 steps each, all ending at rest at (0, 0))."""
     train: TrainConfig = dataclasses.field(default_factory=lambda: example_training(steps=1500))
     """Step 3's training (``--train.steps``, ...): 1,500 gradient steps of each offline policy
-    (docs/design-notes.md, "Point Mass trains 1,500 CRR steps")."""
+    (docs/design-notes-lab.md, "Point Mass trains 1,500 CRR steps")."""
     bc_relabel_ratio: float = 0.0
     """Hindsight relabelling share of the behaviour-cloning control. 0: plain BC of the data's
     actions toward the data's (translated) goals; relabelled goals would ask BC to imitate

@@ -25,8 +25,8 @@ MODEL_CHECK_ROWS = 4096
 """Transitions on which :meth:`BoundLearner.fit` measures its model's one-step error."""
 POOR_MODEL_SHARE = 0.5
 """A model whose one-step error exceeds this share of the error of ``s' = s`` is warned about:
-it explains less than half of the data's change (docs/design-notes.md, "A model too poor for
-bounds")."""
+it explains less than half of the data's change (docs/reliability.md, "The usual
+mistakes")."""
 TOLERANCES = ("shared", "per_dim")
 
 

@@ -293,6 +293,6 @@ def _centre_start(states: torch.Tensor) -> torch.Tensor:
     """Where each centre starts: the middle of the data's range, per coordinate, whose
     mirror maps the range onto itself. Not the median: where the data rest at one state
     (Point Mass at its goal), the median is that state, and the mirror about it refuted
-    mirrors the middle of the range passes (docs/design-notes.md, "Where a mirror's centre
-    starts")."""
+    mirrors the middle of the range passes (docs/design-notes.md, "Which coordinates mirror
+    together, and where a mirror's centre starts")."""
     return (states.amax(0) + states.amin(0)) / 2

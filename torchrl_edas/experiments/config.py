@@ -44,7 +44,7 @@ class ExperimentConfig:
     """TorchRL logger for the metrics: csv, tensorboard, wandb or mlflow ('' for none)."""
     num_threads: int = 1
     """torch threads per process (the variants train in parallel processes, one per core by
-    default: docs/design-notes.md, "One torch thread per process")."""
+    default: docs/design-notes-lab.md, "One torch thread per process")."""
     progress: bool = True
     """Show tqdm progress bars."""
 

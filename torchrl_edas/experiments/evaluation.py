@@ -267,7 +267,7 @@ def split_evaluators(
     task.start_range]`` along an axis, the displacement is reflected along that axis: the
     start moves to the other side of the goal, at the same distance (redrawing the
     displacement instead would keep only the short ones and make the test split easier:
-    docs/design-notes.md, "Matched test starts"). The
+    docs/design-notes-lab.md, "Matched test starts"). The
     uniform-start test episodes are then kept as a third split, ``"test_uniform"``, so
     those numbers are still reported.
 

@@ -9,7 +9,7 @@ A child's seed is a hash of the run's seed and the name, except for the names of
 :data:`OFFSETS` (which a stage must not take as its name): the datasets, the held-out data
 and the evaluation episodes of every run documented in docs/results.md drew from
 ``seed + offset``, and keeping those values keeps each of those runs reproducible to the
-last digit (docs/design-notes.md, "One seed tree").
+last digit (docs/design-notes-lab.md, "One seed tree").
 """
 
 from __future__ import annotations

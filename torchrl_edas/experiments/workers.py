@@ -32,7 +32,7 @@ def forked(jobs: Mapping[str, Callable[[], Any]], workers: int, progress: bool) 
     """``{name: job()}``, each job in a process forked from this one, ``workers`` at once.
 
     A forked child inherits the jobs (closures over the data and the evaluators, whose
-    MuJoCo states are costly to pickle: docs/design-notes.md, "Variants train in parallel");
+    MuJoCo states are costly to pickle: docs/design-notes-lab.md, "Variants train in parallel");
     only the results travel back, pickled.
     """
     ctx = multiprocessing.get_context("fork")

@@ -140,7 +140,7 @@ def ray_init(
     Ray is already initialized, nothing is started or checked.
 
     ``RAY_USAGE_STATS_ENABLED=0`` and ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` are set unless
-    the environment sets them (docs/design-notes.md, "Ray on loopback"): without them Ray
+    the environment sets them (docs/design-notes-lab.md, "Ray on loopback"): without them Ray
     binds its services to the machine's network interface and reports usage to its servers.
 
     Examples:

@@ -95,9 +95,9 @@ class SweepConfig(CertifiedConfig):
     ``--train.lr``, ``--train.num-cells``, ``--train.relabel-ratio``, ``--train.fast``, ...),
     the same for every task and learner; its ``learner`` is the grid's (``--learners``).
     Relabelling is that of the learners with a critic (crr, iql, td3bc, cql); bc and bc_mse
-    imitate the data's own goals (0). ``--train.fast``: CRR's critics in a loop, Adam's fused
-    kernel: faster on a CPU, rounded differently (networks equal to float32 rounding, not bit
-    for bit)."""
+    imitate the data's own goals (0). ``--train.no-fast``: CRR's critics under ``vmap`` and
+    multi-tensor Adam instead of the default loop and fused kernel (slower on a CPU, rounded
+    differently: networks equal to float32 rounding, not bit for bit)."""
     eval_episodes: int = 50
     """Evaluation episodes per split."""
     eval_steps: int | None = None

@@ -28,7 +28,7 @@ class GoalEnv(EnvBase):
     ``max_steps``, so no dm_control time limit (1000 steps) ever resets one behind the
     user's back. The physics is the suite's own compiled model (:class:`BatchedPhysics`),
     compiled once for all ``batch_size`` copies instead of once per ``DMControlEnv``
-    (docs/design-notes.md, "Building and stepping many MuJoCo states").
+    (docs/design-notes-lab.md, "Building and stepping many MuJoCo states").
 
     ``reset()`` draws starts from ``start_sampler`` and goals from ``goal_sampler``;
     ``reset(td, set_state=True)`` takes whichever of the position, velocity and goal

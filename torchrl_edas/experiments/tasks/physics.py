@@ -13,7 +13,7 @@ class BatchedPhysics:
     """``batch`` MuJoCo states sharing the compiled model of one dm_control suite task.
 
     The suite's XML is parsed and compiled once; each of the ``batch`` copies is one
-    ``MjData`` of that model (what each costs: docs/design-notes.md, "Building and stepping
+    ``MjData`` of that model (what each costs: docs/design-notes-lab.md, "Building and stepping
     many MuJoCo states").
     Stepping calls ``mujoco.mj_step`` directly, which is what dm_control's
     ``Physics.step`` does for these tasks (one physics step per control step: the suite's

@@ -96,7 +96,7 @@ class TrainConfig:
     (``CRRLoss(deactivate_vmap=True)``, its default) and Adam's fused kernel, for every
     learner. ``False`` (``--train.no-fast``): CRR's critics under ``vmap`` and Adam's
     multi-tensor kernel. The same algorithm, rounded differently: the networks agree to
-    float32 rounding, not bit for bit (docs/design-notes.md "Fast settings")."""
+    float32 rounding, not bit for bit (docs/design-notes-lab.md, "Fast by default")."""
     compile: bool | Literal["auto"] = "auto"
     """``torch.compile`` the loss's forward (its backward through AOT autograd); the
     optimizer and the target update stay eager. ``"auto"``: compile when the run's steps

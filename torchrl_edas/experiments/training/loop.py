@@ -97,7 +97,7 @@ def adam(loss: LossModule, lr: float, *, fused: bool = False) -> torch.optim.Ada
 
     torch picks the per-tensor loop on a CPU by default; the multi-tensor one computes the
     same numbers, one kernel per operation for all parameters instead of one per parameter
-    (docs/design-notes.md, "CRRLoss against d3rlpy's CRR"). The fused one does every
+    (docs/design-notes-lab.md, "CRRLoss against d3rlpy's CRR"). The fused one does every
     operation in one kernel, faster again, but rounds differently (``TrainConfig.fast``).
     """
     kernel = {"fused": True} if fused else {"foreach": True}
@@ -109,7 +109,8 @@ class ForeachSoftUpdate(SoftUpdate):
 
     ``SoftUpdate`` lerps ``target.data`` towards ``source.data``: two ``.data`` views of each
     parameter TensorDict, rebuilt at every step, cost a measurable share of a CRR update
-    (docs/design-notes.md, "Fast settings, target updates"; benchmarks/speed/vs_d3rlpy.py).
+    (docs/design-notes-lab.md, "Fast by default, compiled when it pays";
+    benchmarks/speed/vs_d3rlpy.py).
     This lerps the parameter TensorDicts themselves under ``no_grad``: the same
     multi-tensor kernel on the same tensors, so the same numbers, bit for bit.
 
