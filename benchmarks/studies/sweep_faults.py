@@ -13,7 +13,7 @@ stages again, and the sweep over the copy computes only those cells.
 2. A Ray worker SIGKILLed in the middle of a cell (1 cell to compute, 1 worker): Ray runs
    the cell again (the run's record, ``runs/<id>.json``, counts its attempts), the sweep
    exits 0.
-3. The driver SIGKILLed once its first cell is done (2 cells to compute, 1 worker: the
+3. The driver SIGKILLed once its first cell is done (3 cells to compute, 1 worker: the
    second is computing then; its Ray instance left running), then the same command again:
    the second run marks the first's record interrupted (with the cells it finished), ends
    the Ray processes it recorded, finds the finished cell and computes the rest.
@@ -48,12 +48,14 @@ SCRIPT = ROOT / "examples" / "sweep.py"
 GRID = ["--tasks", "point_mass", "--variants", "none", "edas", "--learners", "crr"]
 GRID += ["--seeds", "0", "1"]
 DAMAGED = "point_mass/seed-1/crr-edas"  # the cell whose result.json is damaged
-# The cells each Ray fault's copy of the reference lacks: one for the worker to die in; two
-# of one seed for the driver (one finished before its kill, one computing at it).
+# The cells each Ray fault's copy of the reference lacks: one for the worker to die in;
+# three for the driver, on one worker: one finished before its kill, one computing at it
+# (which the orphaned worker may still finish), one its Ray never starts (the rerun's).
 RECOMPUTE = {
     "worker": ["point_mass/seed-0/crr-none"],
-    "driver": ["point_mass/seed-1/crr-none", "point_mass/seed-1/crr-edas"],
-}
+    "driver": ["point_mass/seed-0/crr-edas", "point_mass/seed-1/crr-none",
+               "point_mass/seed-1/crr-edas"],
+}  # fmt: skip
 
 
 def arguments(out: Path, steps: int, extra: list[str], workers: int = 2) -> list[str]:

@@ -219,5 +219,5 @@ def test_sweep_fault_suite_ends_with_the_uninterrupted_summary(tmp_path):
     worker, driver = report["rows"][:2]
     assert "attempts {'point_mass/seed-" in worker["got"]  # the killed cell ran twice
     assert "killed run: interrupted" in driver["got"] and ", 0 alive after it;" in driver["got"]
-    assert "1 of 2 cells recorded" in driver["got"] and "1 computed" in driver["got"]
+    assert "1 of 3 cells recorded" in driver["got"]  # the rerun computed the rest
     assert report["all_hold"] and (tmp_path / "sweep_faults.md").exists()
