@@ -287,3 +287,38 @@ def test_mirror_policies_trains_every_variant_and_writes_its_table(tmp_path):
     assert set(run["success"]) == variants
     assert {r["variant"] for r in doc["rows"]} == variants
     assert (tmp_path / "mirror_policies.png").exists() and "none test < 0.1" in out
+
+
+def test_from_any_find_spec_prints_the_look_ups_cost_and_share_of_a_step():
+    out = script("benchmarks/speed/from_any_find_spec.py", "--calls", "20", "--repeats", "1",
+                 "--steps", "2", "--num-cells", "16").stdout  # fmt: skip
+    assert "find_spec" in out and "%" in out
+
+
+@pytest.mark.slow
+def test_batched_seeds_times_k_members_against_k_single_runs(tmp_path):
+    out = tmp_path / "batched.txt"
+    script("benchmarks/speed/batched_seeds.py", "--steps", "2", "--repeats", "1", "--ks", "1",
+           "2", "--trajectories", "4", "--out", str(out))  # fmt: skip
+    rows = [line.split() for line in out.read_text().splitlines() if line[:1].isdigit()]
+    assert [r[0] for r in rows] == ["1", "2"] and all(r[-1] == "True" for r in rows)
+
+
+@pytest.mark.slow
+def test_certified_widths_certifies_each_size_with_and_without_the_effect_rule(tmp_path):
+    script("benchmarks/studies/certified_widths.py", "--systems", "cart_rail", "--sizes", "60",
+           "120", "--replay", "40", "--ensemble", "2", "--num-trajectories", "3",
+           "--dynamics-steps", "20", "--bound-steps", "10", "--cache", str(tmp_path / "cache"),
+           "--out", str(tmp_path))  # fmt: skip
+    doc = json.loads((tmp_path / "certified_widths.json").read_text())
+    cells = {(r["held_out"], r["effect"]) for r in doc["rows"]}
+    assert cells == {(60, 0.0), (120, 0.0), (60, 0.5), (120, 0.5)}
+    assert (tmp_path / "certified_widths.png").exists()
+
+
+@pytest.mark.slow
+def test_mirror_discovery_lists_every_candidate_of_a_system(tmp_path):
+    script("benchmarks/studies/mirror_discovery.py", "--systems", "gravity", "--ensemble", "2",
+           "--held-out", "6", "--dynamics-steps", "20", "--out", str(tmp_path))  # fmt: skip
+    doc = json.loads((tmp_path / "mirror_discovery.json").read_text())
+    assert "gravity" in json.dumps(doc) and (tmp_path / "mirror_discovery.md").exists()
