@@ -7,7 +7,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import glob
-import ipaddress
+import importlib.util
 import json
 import os
 import pickle
@@ -574,49 +574,15 @@ def test_a_maze_sweep_translates_its_wide_box_through_the_validity_check(tmp_pat
 # --- Ray (slow) ------------------------------------------------------------------------
 
 
-def _descendants(roots: set[int]) -> set[int]:
-    parent = {}
-    for stat in glob.glob("/proc/[0-9]*/stat"):
-        try:
-            fields = Path(stat).read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        parent[int(stat.split("/")[2])] = int(fields[1])
-    found, grew = set(roots), True
-    while grew:
-        more = {pid for pid, pp in parent.items() if pp in found} - found
-        found |= more
-        grew = bool(more)
-    return found
-
-
-def _listening(pids: set[int]) -> list[str]:
-    """The local addresses of every TCP socket listening in ``pids``."""
-    inodes = set()
-    for pid in pids:
-        for fd in glob.glob(f"/proc/{pid}/fd/*"):
-            try:
-                link = os.readlink(fd)
-            except OSError:
-                continue
-            if link.startswith("socket:["):
-                inodes.add(link[8:-1])
-    out = []
-    for table, family in (("/proc/net/tcp", socket.AF_INET), ("/proc/net/tcp6", socket.AF_INET6)):
-        for line in Path(table).read_text().splitlines()[1:]:
-            fields = line.split()
-            if fields[3] == "0A" and fields[9] in inodes:  # 0A: LISTEN
-                raw = bytes.fromhex(fields[1].split(":")[0])
-                # the kernel prints each 32-bit word in host (little-endian) order
-                raw = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
-                out.append(socket.inet_ntop(family, raw))
-    return out
-
-
-def _loopback(address: str) -> bool:
-    ip = ipaddress.ip_address(address)
-    mapped = getattr(ip, "ipv4_mapped", None)
-    return ip.is_loopback or (mapped is not None and mapped.is_loopback)
+def _sockets():
+    """The listener sampler of benchmarks/studies/sweep_listeners.py (one home for reading
+    /proc's processes and sockets): descendants(pids), listeners(pids), loopback(address)."""
+    spec = importlib.util.spec_from_file_location(
+        "sweep_listeners", ROOT / "benchmarks/studies/sweep_listeners.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 @pytest.fixture(scope="module")
@@ -663,14 +629,15 @@ def test_local_ray_gives_the_numbers_of_one_process_and_listens_on_loopback_only
     try:
         while proc.stdout.readline().strip() != "ready":
             assert proc.poll() is None, "the Ray driver exited before it was ready"
-        addresses = _listening(_descendants({proc.pid}))
+        sockets = _sockets()
+        addresses = [a for _, a, _, _ in sockets.listeners(sockets.descendants({proc.pid}))]
         proc.stdin.write("go\n")
         proc.stdin.flush()
         out, _ = proc.communicate(timeout=300)
     finally:
         proc.kill()
     assert proc.returncode == 0
-    assert addresses and all(_loopback(a) for a in addresses), addresses
+    assert addresses and all(sockets.loopback(a) for a in addresses), addresses
     done = json.loads(out.strip().splitlines()[-1])
     assert not done["initialized"]  # run_sweep shut down the instance it found
     assert not done["run"]["failures"] and done["run"]["workers"] == 2
@@ -733,7 +700,8 @@ def test_a_killed_worker_is_retried_and_a_killed_driver_resumes_to_the_same_numb
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=60)
     time.sleep(2)
-    for pid in _descendants(_session(proc.pid)):  # Ray's agents, left without their driver
+    # Ray's agents, left without their driver
+    for pid in _sockets().descendants(_session(proc.pid)):
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
     finished = {p: p.stat().st_mtime_ns for p in root.glob("*/seed-*/*/result.json")}
@@ -798,6 +766,6 @@ def test_the_ray_processes_of_a_killed_driver_are_ended_by_the_next_run(tmp_path
         assert ended and set(ended) <= {p["pid"] for p in record["ray_processes"]}
         assert summary["runs"][-1]["status"] == "finished"
     finally:
-        for pid in _descendants(_session(proc.pid)):
+        for pid in _sockets().descendants(_session(proc.pid)):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
