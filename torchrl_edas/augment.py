@@ -14,6 +14,7 @@ from torchrl_edas.data import flatten, unflatten
 from torchrl_edas.goals import (
     GOAL_CHECK_MIN_ROWS,
     check_goal_keys,
+    check_sampling,
     checked_goal,
     dims_count,
     dims_list,
@@ -140,15 +141,7 @@ class EquivariantAugment(Transform):
     ) -> None:
         if not isinstance(bounds, TranslationBounds):
             raise TypeError(f"bounds must be a TranslationBounds, got {type(bounds)}")
-        if not (isinstance(p, (int, float)) and 0.0 <= p <= 1.0):
-            raise ValueError(f"p must be a probability in [0, 1], got {p!r}")
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator, got {type(generator)}")
-        if goal_keys is not None and not isinstance(goal_keys, Mapping):
-            raise TypeError(
-                f"goal_keys must be a mapping {{goal_key: state_key}}, e.g. "
-                f"{{'goal': 'position'}}, got {type(goal_keys).__name__} {goal_keys!r}"
-            )
+        check_sampling(p, generator, goal_keys)
         if validity is not None:
             if not isinstance(validity, ValidityCheck):
                 raise TypeError(f"validity must be a ValidityCheck, got {type(validity)}")

@@ -37,6 +37,29 @@ below :data:`GOAL_TRACKING_RATIO`, so that chance closeness in a batch of random
 not name them: the project's tasks' goals give 0.00 to 0.01 for their own coordinates)."""
 
 
+def check_sampling(p, generator, goal_keys) -> None:
+    """The arguments every augmenting transform takes alike: ``p`` a probability,
+    ``generator`` a ``torch.Generator`` or None, ``goal_keys`` a mapping or None; raises
+    naming the one at fault.
+
+    Examples:
+        >>> check_sampling(0.5, None, {"goal": "position"})
+        >>> check_sampling(1.5, None, None)
+        Traceback (most recent call last):
+        ...
+        ValueError: p must be a probability in [0, 1], got 1.5
+    """
+    if not (isinstance(p, (int, float)) and 0.0 <= p <= 1.0):
+        raise ValueError(f"p must be a probability in [0, 1], got {p!r}")
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator, got {type(generator)}")
+    if goal_keys is not None and not isinstance(goal_keys, Mapping):
+        raise TypeError(
+            "goal_keys must be a mapping {goal_key: state_key}, e.g. {'goal': 'position'}, "
+            f"got {type(goal_keys).__name__} {goal_keys!r}"
+        )
+
+
 def goal_source(value) -> tuple[NestedKey, list[int] | slice | None]:
     """One ``goal_keys`` value as ``(state key, dims)``, the coordinates a goal lives in.
 

@@ -9,7 +9,7 @@ from tensordict import NestedKey, TensorDictBase, unravel_key
 from torchrl.envs.transforms import Transform
 
 from torchrl_edas.data import flatten, unflatten
-from torchrl_edas.goals import goal_source
+from torchrl_edas.goals import check_sampling, goal_source
 from torchrl_edas.mirror import Mirror
 from torchrl_edas.utils import key_str
 from torchrl_edas.validity import ValidityCheck
@@ -110,15 +110,7 @@ class MirrorAugment(Transform):
             )
         if isinstance(state_keys, (str, tuple)) or not state_keys:
             raise ValueError(f"state_keys must be a non-empty list of keys, got {state_keys!r}")
-        if not (isinstance(p, (int, float)) and 0.0 <= p <= 1.0):
-            raise ValueError(f"p must be a probability in [0, 1], got {p!r}")
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator, got {type(generator)}")
-        if goal_keys is not None and not isinstance(goal_keys, Mapping):
-            raise TypeError(
-                "goal_keys must be a mapping {goal_key: state_key}, e.g. {'goal': 'position'}, "
-                f"got {type(goal_keys).__name__} {goal_keys!r}"
-            )
+        check_sampling(p, generator, goal_keys)
         state_keys = [unravel_key(k) for k in state_keys]
         goals = {}
         for g, value in (goal_keys or {}).items():
