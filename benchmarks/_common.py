@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import json
+import shutil
 import statistics
 import subprocess
 import sys
@@ -41,6 +43,23 @@ def output_folder(path: str | Path) -> Path:
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+def finish_fault_study(
+    out: Path, stem: str, table: str, summary: str, rows: list[dict], ok: bool, work: Path | None
+) -> None:
+    """Prints ``summary``, writes ``<stem>.md`` (the table, then the summary) and
+    ``<stem>.json`` (``rows``, ``all_hold``, ``summary``) into ``out``, removes the scratch
+    folder ``work`` (None: kept) and exits 0 when ``ok``, else 1: the end of every fault study."""
+    print(summary)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.md").write_text(f"{table}\n\n{summary}\n")
+    (out / f"{stem}.json").write_text(
+        json.dumps({"rows": rows, "all_hold": ok, "summary": summary}, indent=1)
+    )
+    if work is not None:
+        shutil.rmtree(work, ignore_errors=True)
+    sys.exit(0 if ok else 1)
 
 
 def point_mass_bounds() -> TranslationBounds:

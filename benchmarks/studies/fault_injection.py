@@ -37,6 +37,9 @@ from pathlib import Path
 
 from torchrl_edas.experiments.stages import MANIFEST, check_manifest, stage_seconds
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import finish_fault_study
+
 ROOT = Path(__file__).resolve().parents[2]  # the repository
 SCRIPT = ROOT / "examples" / "crr_point_mass.py"
 ARGS = ["--quick", "--no-progress", "--workers", "1", "--logger", ""]
@@ -221,15 +224,8 @@ def main() -> None:
         f"every final result equal to the uninterrupted run's: {ok}; "
         f"{time.perf_counter() - start:.0f} s in all"
     )
-    print(summary)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "fault_injection.md").write_text(f"{table}\n\n{summary}\n")
-    (args.out / "fault_injection.json").write_text(
-        json.dumps({"rows": rows, "all_hold": ok, "summary": summary}, indent=1)
-    )
-    if args.work is None:
-        shutil.rmtree(work, ignore_errors=True)
-    sys.exit(0 if ok else 1)
+    scratch = work if args.work is None else None
+    finish_fault_study(args.out, "fault_injection", table, summary, rows, ok, scratch)
 
 
 if __name__ == "__main__":

@@ -43,6 +43,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import finish_fault_study
+
 ROOT = Path(__file__).resolve().parents[2]  # the repository
 SCRIPT = ROOT / "examples" / "sweep.py"
 GRID = ["--tasks", "point_mass", "--variants", "none", "edas", "--learners", "crr"]
@@ -247,15 +250,8 @@ def main() -> None:
         f"handled and summary.json byte-identical to the uninterrupted run's: {ok}; "
         f"{time.perf_counter() - began:.0f} s in all"
     )
-    print(summary)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "sweep_faults.md").write_text(f"{table}\n\n{summary}\n")
-    (args.out / "sweep_faults.json").write_text(
-        json.dumps({"rows": rows, "all_hold": ok, "summary": summary}, indent=1)
-    )
-    if args.work is None:
-        shutil.rmtree(work, ignore_errors=True)
-    sys.exit(0 if ok else 1)
+    scratch = work if args.work is None else None
+    finish_fault_study(args.out, "sweep_faults", table, summary, rows, ok, scratch)
 
 
 if __name__ == "__main__":
