@@ -272,8 +272,7 @@ def certify_bounds(
     def test(scale: torch.Tensor) -> dict:
         error, spread = check.statistics(data, uniform_offsets(low * scale, high * scale, n, gen))
         change = ((error - spread) - (base_error - base_spread)).double()
-        worse = ((change > 0).double() + 0.5 * (change == 0).double()).mean().item()
-        upper = worse + z * math.sqrt(max(worse * (1 - worse), 0.25 / n) / n)
+        worse, upper = share_bound((change > 0).double() + 0.5 * (change == 0).double(), z)
         # The mean change's upper bound (normal, one-sided), in units of the floor.
         mean = change.mean().item() / floor
         mean_upper = mean + z * change.std().item() / math.sqrt(n) / floor
@@ -334,6 +333,22 @@ def certify_bounds(
         effect=float(effect),
         floor=floor,
     )
+
+
+def share_bound(flags: torch.Tensor, z: float) -> tuple[float, float]:
+    """The share of ``flags`` (1, 0, or 0.5 for a tie, one per transition) and its upper
+    one-sided bound at the normal quantile ``z`` (the variance floored at that of 0.25 / n,
+    so a share of 0 or 1 still has a bound): the statistic of :func:`certify_bounds` and of
+    :func:`~torchrl_edas.symmetry_search.discover_mirrors`.
+
+    Examples:
+        >>> share, upper = share_bound(torch.tensor([1.0, 0.0, 0.5, 0.5]), 1.645)
+        >>> share, round(upper, 3)
+        (0.5, 0.911)
+    """
+    n = len(flags)
+    share = flags.double().mean().item()
+    return share, share + z * math.sqrt(max(share * (1 - share), 0.25 / n) / n)
 
 
 def refuting_samples(confidence: float = 0.95, tolerance: float = 0.05) -> int:

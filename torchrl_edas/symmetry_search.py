@@ -20,7 +20,7 @@ from tensordict import NestedKey, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import ReplayBuffer
 
-from torchrl_edas.certify import refuting_samples
+from torchrl_edas.certify import refuting_samples, share_bound
 from torchrl_edas.data import flatten, transitions, unflatten
 from torchrl_edas.mirror import Mirror
 from torchrl_edas.symmetry_candidates import (
@@ -149,14 +149,6 @@ class MirrorReport:
             f"{self.search_samples} in {self.seconds:.1f} s"
         )
         return "\n".join(lines)
-
-
-def _share(flags: torch.Tensor, z: float) -> tuple[float, float]:
-    """A share of transitions (ties as 0.5) and its upper one-sided bound, as
-    :func:`~torchrl_edas.certify_bounds` computes them (normal approximation)."""
-    n = len(flags)
-    share = flags.double().mean().item()
-    return share, share + z * math.sqrt(max(share * (1 - share), 0.25 / n) / n)
 
 
 def discover_mirrors(
@@ -331,8 +323,8 @@ def discover_mirrors(
         moved = float(((m_state - s_cert).abs() / sigma).amax())
         error, spread = check.statistics(mirrored, zeros)
         change = (error - spread) - (base_error - base_spread)
-        worse, upper = _share((change > 0).double() + 0.5 * (change == 0).double(), z)
-        unknown, unknown_upper = _share(spread > check.max_disagreement, z)
+        worse, upper = share_bound((change > 0).double() + 0.5 * (change == 0).double(), z)
+        unknown, unknown_upper = share_bound(spread > check.max_disagreement, z)
         accepted, reason = _verdict(
             moved, worse, upper, unknown, unknown_upper, tolerance, check.quantile
         )
