@@ -83,7 +83,7 @@ def env() -> dict:
 
 
 def start(out: Path, args: list[str]) -> subprocess.Popen:
-    """The sweep as a user runs it, in its own session (its Ray processes with it)."""
+    """The sweep as a user runs it, the leader of a new sid (its Ray processes share it)."""
     out.mkdir(parents=True, exist_ok=True)
     log = (out.parent / f"{out.name}.log").open("a")
     command = [sys.executable, str(SCRIPT), *args]
@@ -95,8 +95,8 @@ def log_tail(out: Path) -> str:
     return (out.parent / f"{out.name}.log").read_text()[-3000:]
 
 
-def session(sid: int) -> list[int]:
-    """The live (not zombie) processes of session ``sid``."""
+def processes_of(sid: int) -> list[int]:
+    """The live (not zombie) processes whose sid (``/proc/<pid>/stat``) is ``sid``."""
     pids = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
         with contextlib.suppress(OSError, ValueError):
@@ -107,9 +107,9 @@ def session(sid: int) -> list[int]:
 
 
 def cell_workers(sid: int) -> list[int]:
-    """Ray workers of session ``sid`` running a cell (Ray titles a busy worker by its task)."""
+    """Ray workers of sid ``sid`` running a cell (Ray titles a busy worker by its task)."""
     out = []
-    for pid in session(sid):
+    for pid in processes_of(sid):
         with contextlib.suppress(OSError):
             title = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="ignore")
             if title.startswith("ray::_cell_after_shared"):
@@ -117,8 +117,8 @@ def cell_workers(sid: int) -> list[int]:
     return out
 
 
-def end_session(sid: int) -> None:
-    for pid in session(sid):
+def end_all(sid: int) -> None:
+    for pid in processes_of(sid):
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
 
@@ -165,7 +165,7 @@ def main() -> None:
                 killed = busy[0]
         time.sleep(0.05)
     code = proc.wait(timeout=900)
-    end_session(proc.pid)
+    end_all(proc.pid)
     (run,) = records(out)
     again = {n: a for n, a in run["attempts"].items() if a > 1}
     got = f"worker {killed} killed; exit {code}; attempts {again or 'none above 1'}"
@@ -187,12 +187,12 @@ def main() -> None:
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=60)
-    left = session(proc.pid)  # its Ray instance, without its driver
+    left = processes_of(proc.pid)  # its Ray instance, without its driver
     second = start(out, command)
     code = second.wait(timeout=900)
-    after = session(proc.pid)
-    end_session(proc.pid)
-    end_session(second.pid)
+    after = processes_of(proc.pid)
+    end_all(proc.pid)
+    end_all(second.pid)
     first, last = records(out)
     got = (
         f"killed run: {first['status']}, {len(first['computed'])} of "

@@ -657,14 +657,14 @@ def _start(out: Path, *args: str, extra_env: dict | None = None) -> subprocess.P
     )  # fmt: skip
 
 
-def _cell_workers(session: int) -> list[int]:
-    """Ray workers of ``session`` running a cell (Ray titles a busy worker by its task)."""
+def _cell_workers(sid: int) -> list[int]:
+    """Ray workers of sid ``sid`` running a cell (Ray titles a busy worker by its task)."""
     pids = []
     for cmdline in glob.glob("/proc/[0-9]*/cmdline"):
         pid = int(cmdline.split("/")[2])
         try:
             title = Path(cmdline).read_bytes().decode(errors="ignore")
-            if title.startswith("ray::_cell_after_shared") and os.getsid(pid) == session:
+            if title.startswith("ray::_cell_after_shared") and os.getsid(pid) == sid:
                 pids.append(pid)
         except OSError:
             continue
